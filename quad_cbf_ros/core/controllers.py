@@ -1,0 +1,136 @@
+"""Nominal controllers of the paper's two simulations (no ROS, no PyBullet).
+
+* :class:`SpiralReference` and :class:`PDTracker`: the cascaded PD tracker of
+  Section IV-A. The outer loop turns the position and velocity error into a
+  desired acceleration, hence a thrust direction and magnitude; the inner
+  loop is a PD on the SO(3) attitude error, plus the gyroscopic term.
+* :class:`ConstantCommand`: a fixed command, e.g. the barrel roll of
+  Section IV-B, ``u0 = [19.67 N, 0, -5.13 N m, 0]``.
+
+Every controller maps ``(t, x)`` to ``u = [f_T, tau_x, tau_y, tau_z]``,
+clipped to the vehicle's input box (a controller saturates its outputs).
+"""
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from .rotation import rotation_matrix
+from .vehicle import _scalar, _vec, IF750A
+
+BARREL_ROLL_COMMAND = (19.67, 0.0, -5.13, 0.0)
+
+
+@dataclass(frozen=True)
+class SpiralReference:
+    """Spiral of Section IV-A (m, s, rad).
+
+    ``x = a t cos(w t)``, ``y = a t sin(w t)``, ``z = z0 + c t``,
+    ``psi = yaw``; the paper: a = 0.025 m/s, w = 0.2 rad/s, z0 = 3 m,
+    c = 0.06 m/s, psi = 0.
+    """
+
+    radial_rate_mps: float = 0.025
+    angular_rate_rps: float = 0.2
+    z0_m: float = 3.0
+    climb_rate_mps: float = 0.06
+    yaw_rad: float = 0.0
+
+    def __post_init__(self):
+        """Check the fields are finite numbers."""
+        for name in ('radial_rate_mps', 'angular_rate_rps', 'z0_m',
+                     'climb_rate_mps', 'yaw_rad'):
+            object.__setattr__(self, name, _scalar(name, getattr(self, name)))
+
+    def __call__(self, t):
+        """Position, velocity, acceleration (3,) each, at time t (s)."""
+        a, w = self.radial_rate_mps, self.angular_rate_rps
+        c, s = math.cos(w * t), math.sin(w * t)
+        pos = np.array([a * t * c, a * t * s, self.z0_m + self.climb_rate_mps * t])
+        vel = np.array([a * c - a * t * w * s, a * s + a * t * w * c,
+                        self.climb_rate_mps])
+        acc = np.array([-2 * a * w * s - a * t * w * w * c,
+                        2 * a * w * c - a * t * w * w * s, 0.0])
+        return pos, vel, acc
+
+
+@dataclass(frozen=True)
+class PDGains:
+    """Gains of the cascaded PD tracker.
+
+    ``kp_pos``, ``kd_pos`` (3 each, 1/s^2 and 1/s) shape the position loop;
+    ``att_freq_rps`` (3) and ``att_damping`` set the attitude loop as
+    ``K_R = J w_n^2``, ``K_w = 2 zeta J w_n`` per body axis.
+    """
+
+    kp_pos: tuple = (2.0, 2.0, 3.0)
+    kd_pos: tuple = (2.5, 2.5, 3.0)
+    att_freq_rps: tuple = (12.0, 12.0, 4.0)
+    att_damping: float = 0.9
+
+    def __post_init__(self):
+        """Validate: three gains > 0 per vector, damping > 0."""
+        for name in ('kp_pos', 'kd_pos', 'att_freq_rps'):
+            vals = _vec(name, getattr(self, name), 3)
+            if min(vals) <= 0.0:
+                raise ValueError(f'{name}: expected three values > 0, got '
+                                 f'{list(vals)!r}')
+            object.__setattr__(self, name, vals)
+        d = _scalar('att_damping', self.att_damping)
+        if d <= 0.0:
+            raise ValueError(f'att_damping: expected > 0, got {d!r}')
+        object.__setattr__(self, 'att_damping', d)
+
+
+class PDTracker:
+    """Cascaded PD tracker of a reference ``t -> (pos, vel, acc)``."""
+
+    def __init__(self, reference=None, gains=None, vehicle=IF750A):
+        """Track ``reference`` (default SpiralReference()) with ``gains``."""
+        self.reference = reference if reference is not None else SpiralReference()
+        self.gains = gains if gains is not None else PDGains()
+        self.vehicle = vehicle
+        j = np.asarray(vehicle.inertia_kgm2)
+        wn = np.asarray(self.gains.att_freq_rps)
+        self._k_r = j * wn ** 2
+        self._k_w = 2.0 * self.gains.att_damping * j * wn
+        self._yaw = getattr(self.reference, 'yaw_rad', 0.0)
+
+    def __call__(self, t, x):
+        """Nominal command (4,) at time t (s) and flat state x (13,)."""
+        veh = self.vehicle
+        pos_d, vel_d, acc_d = self.reference(t)
+        r, v = x[0:3], x[3:6]
+        R = rotation_matrix(x[6:10])
+        w_b = x[10:13]
+        g = self.gains
+        acc_cmd = (acc_d + np.asarray(g.kp_pos) * (pos_d - r)
+                   + np.asarray(g.kd_pos) * (vel_d - v))
+        acc_cmd[2] += veh.gravity_mps2
+        f_t = veh.mass_kg * float(acc_cmd @ R[:, 2])
+        n = float(np.linalg.norm(acc_cmd))
+        z_d = acc_cmd / n if n > 1e-6 else np.array([0.0, 0.0, 1.0])
+        x_c = np.array([math.cos(self._yaw), math.sin(self._yaw), 0.0])
+        y_d = np.cross(z_d, x_c)
+        ny = float(np.linalg.norm(y_d))
+        y_d = y_d / ny if ny > 1e-6 else np.array([0.0, 1.0, 0.0])
+        x_d = np.cross(y_d, z_d)
+        r_d = np.column_stack((x_d, y_d, z_d))
+        e_mat = r_d.T @ R - R.T @ r_d
+        e_r = 0.5 * np.array([e_mat[2, 1], e_mat[0, 2], e_mat[1, 0]])
+        j = np.asarray(veh.inertia_kgm2)
+        tau = -self._k_r * e_r - self._k_w * w_b + np.cross(w_b, j * w_b)
+        return veh.clip(np.concatenate(([f_t], tau)))
+
+
+class ConstantCommand:
+    """A fixed nominal command, e.g. the paper's barrel roll."""
+
+    def __init__(self, command=BARREL_ROLL_COMMAND, vehicle=IF750A):
+        """Hold ``command`` = [f_T, tau_x, tau_y, tau_z] (clipped to the box)."""
+        self.command = vehicle.clip(_vec('command', command, 4))
+
+    def __call__(self, t, x):
+        """Return the held command (4,), whatever the time and state."""
+        return self.command.copy()

@@ -1,0 +1,253 @@
+"""Scenario definitions: a vehicle, a start, a box, a filter and a nominal.
+
+A scenario is a YAML file with one top-level key ``scenario``; every field
+is optional and falls back to the dataclass defaults of the core (the one
+source of defaults). Unknown keys are errors, named with their path::
+
+    scenario:
+      name: spiral
+      duration_s: 80.0
+      control_rate_hz: 200.0
+      physics_rate_hz: 1000.0
+      vehicle: {mass_kg: 1.5, inertia_kgm2: [0.039, 0.051, 0.102],
+                u_min: [...], u_max: [...]}
+      initial_state: {position_m: [0, 0, 3], velocity_mps: [0, 0, 0],
+                      rpy_rad: [0, 0, 0], body_rates_rps: [0, 0, 0]}
+      filter: {safe_box: {min: [...], max: [...]},
+               gains: {p_xy: [...], p_z: [...]}, weights: [...], ...}
+      nominal: {type: pd_tracker, reference: {...}, gains: {...}}
+             | {type: constant, command: [19.67, 0.0, -5.13, 0.0]}
+
+The paper's two simulations are ``config/spiral.yaml`` and
+``config/barrel_roll.yaml``; :func:`load_scenario` takes such a name or a
+path.
+"""
+
+from dataclasses import dataclass, field, fields
+import math
+import os
+
+from .barriers import BarrierGains, SafeBox
+from .controllers import ConstantCommand, PDGains, PDTracker, SpiralReference
+from .dynamics import State
+from .filter import FilterConfig
+from .vehicle import _scalar, VehicleParams
+
+PACKAGE = 'quad_cbf_ros'
+BUILTIN_SCENARIOS = ('spiral', 'barrel_roll', 'barrel_roll_paper')
+
+
+def config_dir():
+    """Directory holding the package's YAML files.
+
+    Looked up, in order: ``$QUAD_CBF_ROS_CONFIG``; the source tree next to
+    this package; the ament index (``share/quad_cbf_ros/config``); the
+    install prefix of the running interpreter.
+    """
+    env = os.environ.get('QUAD_CBF_ROS_CONFIG')
+    if env:
+        return env
+    here = os.path.dirname(os.path.abspath(__file__))
+    src = os.path.normpath(os.path.join(here, '..', '..', 'config'))
+    if os.path.isfile(os.path.join(src, os.pardir, 'package.xml')):
+        return src
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        share = get_package_share_directory(PACKAGE)
+        cand = os.path.join(share, 'config')
+        if os.path.isdir(cand):
+            return cand
+    except Exception:  # noqa: BLE001 - not an ament install
+        pass
+    import sys
+    return os.path.join(sys.prefix, 'share', PACKAGE, 'config')
+
+
+def _check_keys(path, data, allowed):
+    if not isinstance(data, dict):
+        raise ValueError(f'{path}: expected a mapping, got {data!r}')
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise ValueError(f'{path}: unknown key(s) {unknown}; expected some '
+                         f'of {sorted(allowed)}')
+
+
+def _build(cls, path, data, rename=None, label=None):
+    """Build dataclass ``cls`` from a mapping, rejecting unknown keys.
+
+    ``label`` is the key the mapping sits under when the dataclass's own
+    messages already start with it.
+    """
+    rename = rename or {}
+    data = {} if data is None else data
+    names = [f.name for f in fields(cls) if f.init and not f.name.startswith('_')]
+    allowed = {rename.get(n, n) for n in names}
+    _check_keys(f'{path}.{label}' if label else path, data, allowed)
+    inv = {v: k for k, v in rename.items()}
+    kwargs = {inv.get(k, k): v for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        raise ValueError(f'{path}.{exc}') from None
+    except TypeError as exc:
+        raise ValueError(f'{path}: {exc}') from None
+
+
+@dataclass(frozen=True)
+class NominalSpec:
+    """Which nominal controller a scenario uses, and its settings.
+
+    ``kind`` is 'pd_tracker' (the paper's cascaded PD tracking a spiral) or
+    'constant' (a fixed command, e.g. the barrel roll).
+    """
+
+    kind: str = 'pd_tracker'
+    reference: SpiralReference = field(default_factory=SpiralReference)
+    gains: PDGains = field(default_factory=PDGains)
+    command: tuple = (19.67, 0.0, -5.13, 0.0)
+
+    def build(self, vehicle):
+        """Return the controller, a callable ``(t, x) -> u``."""
+        if self.kind == 'pd_tracker':
+            return PDTracker(self.reference, self.gains, vehicle)
+        return ConstantCommand(self.command, vehicle)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete, validated scenario (see the module docstring)."""
+
+    name: str = 'spiral'
+    duration_s: float = 80.0
+    control_rate_hz: float = 200.0
+    physics_rate_hz: float = 1000.0
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    initial_state: State = field(default_factory=lambda: State(
+        position_m=(0.0, 0.0, 3.0)))
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    nominal: NominalSpec = field(default_factory=NominalSpec)
+
+    def __post_init__(self):
+        """Validate the timing fields."""
+        for name in ('duration_s', 'control_rate_hz', 'physics_rate_hz'):
+            val = _scalar(name, getattr(self, name))
+            if val <= 0.0:
+                raise ValueError(f'{name}: expected a value > 0, got {val!r}')
+            object.__setattr__(self, name, val)
+        ratio = self.physics_rate_hz / self.control_rate_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                'physics_rate_hz: expected an integer multiple of '
+                f'control_rate_hz, got {self.physics_rate_hz!r} for '
+                f'{self.control_rate_hz!r}')
+
+    @property
+    def substeps(self):
+        """Physics steps per control step."""
+        return int(round(self.physics_rate_hz / self.control_rate_hz))
+
+    @property
+    def steps(self):
+        """Number of control steps in ``duration_s``."""
+        return int(math.floor(self.duration_s * self.control_rate_hz + 1e-9))
+
+    def with_overrides(self, duration_s=None, control_rate_hz=None):
+        """Copy with a new duration and/or control rate."""
+        from dataclasses import replace
+        kw = {}
+        if duration_s is not None:
+            kw['duration_s'] = duration_s
+        if control_rate_hz is not None:
+            kw['control_rate_hz'] = control_rate_hz
+        return replace(self, **kw) if kw else self
+
+
+def _state_from(path, data):
+    data = {} if data is None else data
+    _check_keys(path, data, {'position_m', 'velocity_mps', 'rpy_rad',
+                             'quaternion_xyzw', 'body_rates_rps'})
+    if 'rpy_rad' in data and 'quaternion_xyzw' in data:
+        raise ValueError(f'{path}: give rpy_rad or quaternion_xyzw, not both')
+    kw = {k: data[k] for k in ('position_m', 'velocity_mps', 'body_rates_rps')
+          if k in data}
+    try:
+        if 'quaternion_xyzw' in data:
+            return State(quaternion_xyzw=data['quaternion_xyzw'], **kw)
+        return State.from_euler(rpy_rad=data.get('rpy_rad', (0.0, 0.0, 0.0)),
+                                **kw)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f'{path}: {exc}') from None
+
+
+FILTER_KEYS = ('safe_box', 'gains', 'weights', 'slack_penalty', 'margin_m',
+               'solver', 'row_tolerance', 'thrust_floor_n',
+               'objective_refinements', 'buffer_m', 'max_iterations',
+               'exact_rescue')
+
+
+def filter_config_from_dict(data, vehicle, path='filter'):
+    """FilterConfig from a mapping (keys of FILTER_KEYS) and a vehicle."""
+    data = {} if data is None else dict(data)
+    _check_keys(path, data, FILTER_KEYS)
+    box = data.pop('safe_box', None)
+    # SafeBox and BarrierGains name their fields 'safe_box.min', 'gains.p_z'
+    box = _build(SafeBox, path, box, rename={'min_m': 'min', 'max_m': 'max'},
+                 label='safe_box')
+    gains = _build(BarrierGains, path, data.pop('gains', None), label='gains')
+    try:
+        return FilterConfig(box=box, gains=gains, vehicle=vehicle, **data)
+    except ValueError as exc:
+        raise ValueError(f'{path}.{exc}') from None
+
+
+def scenario_from_dict(data, source='<dict>'):
+    """Build a Scenario from the parsed YAML mapping (with ``scenario:``)."""
+    _check_keys(source, data, {'scenario'})
+    sc = data['scenario'] or {}
+    _check_keys('scenario', sc, {'name', 'duration_s', 'control_rate_hz',
+                                 'physics_rate_hz', 'vehicle',
+                                 'initial_state', 'filter', 'nominal'})
+    vehicle = _build(VehicleParams, 'scenario.vehicle', sc.get('vehicle'))
+    state = _state_from('scenario.initial_state', sc.get('initial_state'))
+    fcfg = filter_config_from_dict(sc.get('filter'), vehicle,
+                                   'scenario.filter')
+    nom = dict(sc.get('nominal') or {})
+    _check_keys('scenario.nominal', nom, {'type', 'reference', 'gains',
+                                          'command'})
+    kind = nom.get('type', 'pd_tracker')
+    if kind not in ('pd_tracker', 'constant'):
+        raise ValueError("scenario.nominal.type: expected 'pd_tracker' or "
+                         f"'constant', got {kind!r}")
+    spec = NominalSpec(
+        kind=kind,
+        reference=_build(SpiralReference, 'scenario.nominal.reference',
+                         nom.get('reference')),
+        gains=_build(PDGains, 'scenario.nominal.gains', nom.get('gains')),
+        command=tuple(nom.get('command', NominalSpec.command)))
+    try:
+        spec.build(vehicle)
+    except ValueError as exc:
+        raise ValueError(f'scenario.nominal.{exc}') from None
+    kw = {k: sc[k] for k in ('name', 'duration_s', 'control_rate_hz',
+                             'physics_rate_hz') if k in sc}
+    return Scenario(vehicle=vehicle, initial_state=state, filter=fcfg,
+                    nominal=spec, **kw)
+
+
+def scenario_path(name_or_path):
+    """Path of a built-in scenario name, or the given path itself."""
+    if os.path.sep in name_or_path or name_or_path.endswith(('.yaml', '.yml')):
+        return name_or_path
+    return os.path.join(config_dir(), f'{name_or_path}.yaml')
+
+
+def load_scenario(name_or_path):
+    """Load a scenario from a built-in name (see BUILTIN_SCENARIOS) or a path."""
+    import yaml
+    path = scenario_path(name_or_path)
+    if not os.path.isfile(path):
+        raise ValueError(f'scenario: no file {path!r} (built-in names: '
+                         f'{", ".join(BUILTIN_SCENARIOS)})')
+    with open(path, encoding='utf-8') as fh:
+        data = yaml.safe_load(fh)
+    return scenario_from_dict(data, source=path)

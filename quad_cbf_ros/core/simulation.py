@@ -1,0 +1,65 @@
+"""Offline (ROS-free) simulation of a scenario: RK4 physics, ZOH control.
+
+Each control step k at ``t_k = k / control_rate``: the nominal controller
+and the filter see the state x_k, the safe command is held for
+``substeps`` RK4 steps of ``1 / physics_rate`` each.
+"""
+
+import time
+
+import numpy as np
+
+from .dynamics import rk4_step
+from .filter import SafetyFilter
+from .runlog import RunLog
+
+
+def run_offline(scenario, progress=None, safety_filter=None):
+    """Simulate ``scenario`` (core.scenario.Scenario); return a RunLog.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    progress : callable(sim_time_s, duration_s) or None
+        Called about 100 times over the run.
+    safety_filter : SafetyFilter or None
+        Filter to use (default: built from ``scenario.filter``).
+
+    """
+    veh = scenario.vehicle
+    filt = safety_filter or SafetyFilter(scenario.filter)
+    nominal = scenario.nominal.build(veh)
+    n = scenario.steps
+    dt_c = 1.0 / scenario.control_rate_hz
+    sub = scenario.substeps
+    dt_p = dt_c / sub
+    t = np.arange(n) * dt_c
+    states = np.empty((n, 13))
+    u_nom = np.empty((n, 4))
+    u_safe = np.empty((n, 4))
+    slack = np.empty(n)
+    status = np.empty(n, dtype=object)
+    ftime = np.empty(n)
+    x = scenario.initial_state.to_array()
+    every = max(1, n // 100)
+    for k in range(n):
+        u0 = nominal(t[k], x)
+        res = filt.filter(x, u0)
+        states[k] = x
+        u_nom[k] = u0
+        u_safe[k] = res.command
+        slack[k] = res.slack_m
+        status[k] = res.status.value
+        ftime[k] = res.solve_time_s
+        for _ in range(sub):
+            x = rk4_step(x, res.command, dt_p, veh)
+        if progress is not None and (k % every == 0 or k == n - 1):
+            progress((k + 1) * dt_c, scenario.duration_s)
+    return RunLog(t, states, u_nom, u_safe, slack, status, ftime)
+
+
+def timed_run_offline(scenario, progress=None):
+    """run_offline plus the wall time it took (s)."""
+    t0 = time.perf_counter()
+    log = run_offline(scenario, progress)
+    return log, time.perf_counter() - t0
