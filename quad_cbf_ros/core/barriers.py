@@ -1,4 +1,5 @@
-"""Box barriers of the non-cascaded CBF: the families v0..v4 of the paper.
+"""
+Box barriers of the non-cascaded CBF: the families v0..v4 of the paper.
 
 For each axis a in {x, y, z} the box ``r_min <= r <= r_max`` gives two
 barrier candidates, ``h_max = r_max,a - r_a`` and ``h_min = r_a - r_min,a``
@@ -51,7 +52,8 @@ def elementary_symmetric(values, k):
 
 
 def ecbf_coefficients(gains):
-    """Coefficients of v_0..v_4 for one axis.
+    """
+    Coefficients of v_0..v_4 for one axis.
 
     Parameters
     ----------
@@ -138,7 +140,8 @@ class BarrierGains:
 
 
 def flat_derivatives(x, u, vehicle):
-    """Acceleration, jerk and snap of r (world, SI) by eq. (5), f_T held.
+    """
+    Acceleration, jerk and snap of r (world, SI) by eq. (5), f_T held.
 
     Parameters
     ----------
@@ -147,6 +150,7 @@ def flat_derivatives(x, u, vehicle):
     u : array (4,)
         [f_T (N), tau (N m, body)].
     vehicle : VehicleParams
+        Mass, inertia and gravity.
 
     Returns
     -------
@@ -172,7 +176,8 @@ def flat_derivatives(x, u, vehicle):
 
 
 class BarrierModel:
-    """Precomputed rows of the box CBF for one box, gain set and vehicle.
+    """
+    Precomputed rows of the box CBF for one box, gain set and vehicle.
 
     Build once (construction validates nothing new: it takes already
     validated dataclasses) and call :meth:`lifted_rows` every control step.
@@ -217,7 +222,8 @@ class BarrierModel:
         self._m_inv = 1.0 / vehicle.mass_kg
 
     def lifted_rows(self, x):
-        """Rows of the filter's constraints, affine in z = (f_T, w_x, w_y).
+        """
+        Rows of the filter's constraints, affine in z = (f_T, w_x, w_y).
 
         Parameters
         ----------
@@ -283,7 +289,7 @@ class BarrierModel:
         return c, a
 
     def row_values(self, x, u):
-        """True (bilinear) row values Gamma_k X_a (9,) at input u (4,)."""
+        """Return the true (bilinear) row values Gamma_k X_a (9,) at input u (4,)."""
         c, a = self.lifted_rows(x)
         f_t = float(u[0])
         return c + a @ np.array([f_t, f_t * u[1], f_t * u[2]])
@@ -295,7 +301,8 @@ class BarrierModel:
                           0.0)
 
     def barrier_values(self, x, u):
-        """v_0..v_4 of every face at state x and input u.
+        """
+        v_0..v_4 of every face at state x and input u.
 
         Returns
         -------
@@ -330,7 +337,8 @@ class BarrierModel:
 
 
 def barrier_values(x, u, vehicle, box, gains):
-    """v_0..v_4 (6 faces, 5 orders) at state x (13,) and input u (4,).
+    """
+    v_0..v_4 (6 faces, 5 orders) at state x (13,) and input u (4,).
 
     Convenience wrapper around :class:`BarrierModel` (which is faster when
     called repeatedly with the same box and gains).

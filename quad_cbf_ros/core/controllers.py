@@ -1,4 +1,5 @@
-"""Nominal controllers of the paper's two simulations (no ROS, no PyBullet).
+"""
+Nominal controllers of the paper's two simulations (no ROS, no PyBullet).
 
 * :class:`SpiralReference` and :class:`PDTracker`: the cascaded PD tracker of
   Section IV-A. The outer loop turns the position and velocity error into a
@@ -24,7 +25,8 @@ BARREL_ROLL_COMMAND = (19.67, 0.0, -5.13, 0.0)
 
 @dataclass(frozen=True)
 class SpiralReference:
-    """Spiral of Section IV-A (m, s, rad).
+    """
+    Spiral of Section IV-A (m, s, rad).
 
     ``x = a t cos(w t)``, ``y = a t sin(w t)``, ``z = z0 + c t``,
     ``psi = yaw``; the paper: a = 0.025 m/s, w = 0.2 rad/s, z0 = 3 m,
@@ -57,7 +59,8 @@ class SpiralReference:
 
 @dataclass(frozen=True)
 class PDGains:
-    """Gains of the cascaded PD tracker.
+    """
+    Gains of the cascaded PD tracker.
 
     ``kp_pos``, ``kd_pos`` (3 each, 1/s^2 and 1/s) shape the position loop;
     ``att_freq_rps`` (3) and ``att_damping`` set the attitude loop as

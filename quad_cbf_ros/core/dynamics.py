@@ -1,4 +1,5 @@
-"""Rigid-body quadrotor dynamics of eq. (1) with an RK4 integrator.
+"""
+Rigid-body quadrotor dynamics of eq. (1) with an RK4 integrator.
 
 The state is a flat float array of shape (13,)::
 
@@ -27,7 +28,8 @@ OMEGA = slice(10, 13)
 
 @dataclass(frozen=True)
 class State:
-    """Quadrotor state (SI units, world frame z up, body rates in body frame).
+    """
+    Quadrotor state (SI units, world frame z up, body rates in body frame).
 
     Attributes
     ----------
@@ -121,7 +123,8 @@ def derivative(x, u, vehicle):
 
 
 def rk4_step(x, u, dt, vehicle):
-    """One RK4 step of length dt (s) with u held; returns the new (13,) state.
+    """
+    One RK4 step of length dt (s) with u held; returns the new (13,) state.
 
     The quaternion is renormalised after the step.
     """

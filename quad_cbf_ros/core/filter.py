@@ -1,4 +1,5 @@
-r"""The non-cascaded CBF safety filter (paper, Section III-B).
+r"""
+The non-cascaded CBF safety filter (paper, Section III-B).
 
 The QP
 ------
@@ -107,7 +108,8 @@ STATUS_CODE = {FilterStatus.PASS_THROUGH: 0, FilterStatus.ACTIVE: 1,
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Everything the filter needs; validated on construction.
+    """
+    Everything the filter needs; validated on construction.
 
     Attributes
     ----------
@@ -130,7 +132,8 @@ class FilterConfig:
     thrust_floor_n : float > 0
         Smallest f_ref used to weigh torques in the lifted objective (N).
     objective_refinements : int >= 0
-        Re-solves with f_ref = f_T* when f_T* moved from f_ref by > 1 %.
+        At most this many re-solves that make the objective exact at the
+        answer (they stop once f_T* and tau* settle).
     buffer_m : float >= 0
         How far inside every (scaled) row the QP aims, in m.
     max_iterations : int > 0
@@ -150,7 +153,7 @@ class FilterConfig:
     solver: str = 'osqp'
     row_tolerance: float = 1.0e-6
     thrust_floor_n: float = 1.0
-    objective_refinements: int = 1
+    objective_refinements: int = 3
     buffer_m: float = 1.0e-3
     max_iterations: int = 500
     exact_rescue: bool = True
@@ -196,7 +199,7 @@ class FilterConfig:
                              f'{self.exact_rescue!r}')
 
     def effective_box(self):
-        """The box the filter enforces: ``box`` shrunk by ``margin_m``."""
+        """Return the box the filter enforces: ``box`` shrunk by ``margin_m``."""
         if self.margin_m == 0.0:
             return self.box
         try:
@@ -210,7 +213,8 @@ class FilterConfig:
 
 @dataclass(frozen=True, eq=False)
 class FilterResult:
-    """Outcome of one filter step.
+    """
+    Outcome of one filter step.
 
     Attributes
     ----------
@@ -219,9 +223,10 @@ class FilterResult:
         inside the input box.
     status : FilterStatus
     guarantee : bool
-        True when every CBF row holds for ``command`` (pass_through or
-        active); False when relaxed or fallback: the forward-invariance
-        argument does not cover this step.
+        True when every CBF row holds for ``command``: always for
+        pass_through and active, never for relaxed, and for fallback when
+        the fallback command happens to meet the rows (it is checked). When
+        False the forward-invariance argument does not cover this step.
     slack_m : float
         Largest true-row violation of ``command``, divided by Q_k (m);
         0 when the guarantee holds.
@@ -274,7 +279,8 @@ class FilterResult:
 
     @cached_property
     def active_faces(self):
-        """Faces (tuple of FACES names) with a row at its bound or violated.
+        """
+        Faces (tuple of FACES names) with a row at its bound or violated.
 
         "At its bound" means within ``buffer_m`` (scaled to row units) plus
         10 * row_tolerance of it.
@@ -292,9 +298,10 @@ class FilterResult:
 
 
 class SafetyFilter:
-    """Exponential-CBF safety filter for a box, one instance per vehicle.
+    """
+    Exponential-CBF safety filter for a box, one instance per vehicle.
 
-    Build it once from a :class:`FilterConfig`; call :meth:`filter` on every
+    Build it once from a :class:`FilterConfig`; call :meth:`step` on every
     control step. Not thread-safe (the QP workspaces are reused).
     """
 
@@ -321,11 +328,13 @@ class SafetyFilter:
         self.row_scale = self.model.q[np.repeat(np.arange(3), 3), orders]
         self._inv_scale = 1.0 / self.row_scale
         self._build_problem()
+        self._f_interval = (veh.u_min[0], veh.u_max[0])
         self._last_command = self.hover_command()
 
     # -- set-up ----------------------------------------------------------
     def _build_problem(self):
-        """Set up the QP in (f_T, v_x, v_y, sigma_1..3), s = k_s * sigma.
+        """
+        Set up the QP in (f_T, v_x, v_y, sigma_1..3), s = k_s * sigma.
 
         Rows (14)::
 
@@ -371,8 +380,9 @@ class SafetyFilter:
             [self.config.vehicle.hover_thrust_n, 0.0, 0.0, 0.0])
 
     # -- the step --------------------------------------------------------
-    def filter(self, x, u_nominal):
-        """Filter one nominal command.
+    def step(self, x, u_nominal):
+        """
+        Filter one nominal command.
 
         Parameters
         ----------
@@ -410,44 +420,19 @@ class SafetyFilter:
             if (g >= lo).all() and (g <= hi).all():
                 return self._result(x, u0.copy(), FilterStatus.PASS_THROUGH,
                                     g, t0, 0, '')
-        scale = self._inv_scale
+        a_s = a * self._inv_scale[:, None]
         buf = self.config.buffer_m
-        a_s = a * scale[:, None]
-        lo_s = (lo - c) * scale + buf
-        hi_s = (hi - c) * scale - buf
-        f_lo, f_hi = self._thrust_interval(a_s[self._THRUST_ROWS, 0],
-                                           lo_s[self._THRUST_ROWS],
-                                           hi_s[self._THRUST_ROWS])
-        snap = self._SNAP_ROWS
-        self._u_qp[0:3] = hi_s[snap]
-        self._l_qp[3:6] = lo_s[snap]
-        self._l_qp[6] = f_lo
-        self._u_qp[6] = f_hi
-        a_snap = a_s[snap]
-        # f_T* usually sits at an end of the thrust interval when that is
-        # what regulates it: start the objective's f_ref there.
-        f_ref = max(min(max(float(u0[0]), f_lo), f_hi),
-                    self.config.thrust_floor_n)
-        cmd, converged, iters, message = self._solve(self._qp, a_snap, u0,
-                                                     f_ref)
-        if cmd is not None:
-            g = self._rows_at(c, a, cmd)
-            verified = self._violation(g) <= self.config.row_tolerance
-        else:
-            verified = False
-        rescued = False
-        if not verified and self._rescue is not None:
-            # OSQP stopped short, or its answer fails the check: the exact
-            # solver decides between a verified command and a relaxation.
-            cmd_r, converged, it_r, msg_r = self._solve(self._rescue, a_snap,
-                                                        u0, f_ref)
-            iters += it_r
-            message = f'{message}; exact rescue: {msg_r}'
-            if cmd_r is not None:
-                rescued = True
-                cmd = cmd_r
-                g = self._rows_at(c, a, cmd)
-                verified = self._violation(g) <= self.config.row_tolerance
+        att = self._attempt(c, a, a_s, u0, buf)
+        cmd, g, verified, converged, iters, message, rescued = att
+        if not verified and buf > 0.0:
+            # The buffered rows could not be met; the true ones may still be
+            # (the buffer only guards against sampling and solver error).
+            att0 = self._attempt(c, a, a_s, u0, 0.0)
+            iters += att0[4]
+            if att0[0] is not None and (
+                    cmd is None or att0[2]
+                    or self._violation(att0[1]) < self._violation(g)):
+                cmd, g, verified, converged, _, message, rescued = att0
         if cmd is not None and verified:
             status = FilterStatus.ACTIVE
         elif cmd is not None and converged:
@@ -458,33 +443,94 @@ class SafetyFilter:
         self._last_command = cmd
         return self._result(x, cmd, status, g, t0, iters, message, rescued)
 
-    def _solve(self, backend, a_snap, u0, f_ref):
-        """Solve the QP on ``backend``, re-solving for the objective's f_ref.
+    def _attempt(self, c, a, a_s, u0, buf):
+        """
+        Solve for rows tightened by ``buf`` (m); verify on the true rows.
 
-        Returns (command or None, converged, iterations, message). An
-        unconverged iterate is returned for the caller to verify.
+        Returns (cmd or None, rows at cmd, verified, converged, iterations,
+        message, rescued).
+        """
+        scale = self._inv_scale
+        lo_s = (self.model.row_lower - c) * scale + buf
+        hi_s = (self.model.row_upper - c) * scale - buf
+        thr = self._THRUST_ROWS
+        f_lo, f_hi = self._thrust_interval(a_s[thr, 0], lo_s[thr], hi_s[thr])
+        snap = self._SNAP_ROWS
+        self._u_qp[0:3] = hi_s[snap]
+        self._l_qp[3:6] = lo_s[snap]
+        self._l_qp[6] = f_lo
+        self._u_qp[6] = f_hi
+        self._f_interval = (f_lo, f_hi)
+        a_snap = a_s[snap]
+        # f_T* usually sits at an end of the thrust interval when that is
+        # what regulates it: start the objective's f_ref there.
+        f_ref = max(min(max(float(u0[0]), f_lo), f_hi),
+                    self.config.thrust_floor_n)
+        tol = self.config.row_tolerance
+        cmd, converged, iters, message = self._solve(self._qp, a_snap, u0,
+                                                     f_ref)
+        g = None
+        verified = False
+        if cmd is not None:
+            g = self._rows_at(c, a, cmd)
+            verified = self._violation(g) <= tol
+        rescued = False
+        if not (verified and converged) and self._rescue is not None:
+            # OSQP stopped short, or its answer fails the check: the exact
+            # solver decides between a verified command and a relaxation.
+            # (Without a rescue a verified iterate is still a safe answer.)
+            cmd_r, conv_r, it_r, msg_r = self._solve(self._rescue, a_snap,
+                                                     u0, f_ref)
+            iters += it_r
+            message = f'{message}; exact rescue: {msg_r}'
+            if cmd_r is not None:
+                rescued = True
+                cmd, converged = cmd_r, conv_r
+                g = self._rows_at(c, a, cmd)
+                verified = self._violation(g) <= tol
+        return cmd, g, verified, converged, iters, message, rescued
+
+    def _solve(self, backend, a_snap, u0, f_ref):
+        """
+        Solve the QP on ``backend``, re-solving to make the objective exact.
+
+        Each re-solve moves f_ref to the last f_T* and adds the first-order
+        term the surrogate lacks (the true torque ``v f_ref / f_T`` depends
+        on f_T); at a fixed point the answer is a KKT point of the true
+        objective. Returns (command or None, converged, iterations,
+        message); an unconverged iterate is returned for the caller to
+        verify.
         """
         iters = 0
         cmd = None
+        lo, hi = self._limits
+        tau = (min(max(float(u0[1]), lo[1]), hi[1]),
+               min(max(float(u0[2]), lo[2]), hi[2]))
         for _ in range(1 + self.config.objective_refinements):
-            self._fill(a_snap, u0, f_ref)
+            self._fill(a_snap, u0, f_ref, tau)
             sol = backend.solve(self._p_qp, self._q_qp, self._a_qp,
                                 self._l_qp, self._u_qp)
             iters += sol.iterations
             if sol.x is None:
                 return None, False, iters, sol.message
+            prev = cmd
             cmd = self._recover(sol.x, u0, f_ref)
             if sol.status is not QPStatus.SOLVED:
                 return cmd, False, iters, sol.message
+            if prev is not None and abs(cmd[0] - prev[0]) <= 1e-4 * f_ref \
+                    and np.abs(cmd[1:3] - prev[1:3]).max() <= 1e-4:
+                break
             new_ref = max(float(cmd[0]), self.config.thrust_floor_n)
-            if abs(new_ref - f_ref) <= 1e-2 * f_ref:
+            if prev is None and abs(new_ref - f_ref) <= 1e-4 * f_ref:
                 break
             f_ref = new_ref
+            tau = (float(cmd[1]), float(cmd[2]))
         return cmd, True, iters, sol.message
 
     # -- helpers ---------------------------------------------------------
     def _thrust_interval(self, a_f, lo, hi):
-        """Thrust interval (N) meeting, or least violating, 1-D rows.
+        """
+        Thrust interval (N) meeting, or least violating, 1-D rows.
 
         Rows ``lo_i <= a_i f <= hi_i`` (scaled, m). Returns the interval of
         f in [f_min, f_max] where all hold; if there is none, the interval
@@ -520,20 +566,25 @@ class SafetyFilter:
         at = [f for v, f in scored if v <= best + 1e-12 * max(1.0, best)]
         return min(at), max(at)
 
-    def _fill(self, a_snap, u0, f_ref):
-        """Write the QP data that depend on f_ref (N).
+    def _fill(self, a_snap, u0, f_ref, tau):
+        """
+        Write the QP data that depend on f_ref (N) and the torque guess.
 
         The solver's variables are ``(f_T, v_x, v_y, sigma)`` with
         ``v = w / f_ref`` (N m, a torque): ``W (v - tau0)^2`` is the torque
         term of the objective exactly at ``f_T = f_ref``, and the columns of
-        A are of similar size.
+        A are of similar size. ``tau`` (2,) is the current torque guess: the
+        true torque cost changes with f_T at fixed w by
+        ``-2 W (tau - tau0) tau / f_ref`` per N, added to q[0].
         """
         w0, w1, w2 = self._wt[:3]
         p, q, a_qp = self._p_qp, self._q_qp, self._a_qp
         p[0] = 2.0 * w0
         p[1] = 2.0 * w1
         p[2] = 2.0 * w2
-        q[0] = -2.0 * w0 * u0[0]
+        tx, ty = tau
+        q[0] = -2.0 * w0 * u0[0] - 2.0 * (w1 * (tx - u0[1]) * tx
+                                          + w2 * (ty - u0[2]) * ty) / f_ref
         q[1] = -2.0 * w1 * u0[1]
         q[2] = -2.0 * w2 * u0[2]
         a_qp[0:3, 0] = a_snap[:, 0]
@@ -549,7 +600,10 @@ class SafetyFilter:
     def _recover(self, z, u0, f_ref):
         """Command (4,) in the input box from a solution (f_T, v_x, v_y)."""
         lo, hi = self._limits
-        f = min(max(float(z[0]), lo[0]), hi[0])
+        # The thrust interval is a bound on f_T alone: clipping to it makes
+        # the order-2 and order-3 rows exact whatever the solver tolerance.
+        f_lo, f_hi = self._f_interval
+        f = min(max(float(z[0]), f_lo, lo[0]), f_hi, hi[0])
         if f > 1e-9:
             k = f_ref / f
             tx, ty = float(z[1]) * k, float(z[2]) * k
@@ -589,8 +643,11 @@ class SafetyFilter:
     def _result(self, x, cmd, status, g, t0, iters, message, rescued=False):
         d = np.maximum(self.model.row_lower - g, g - self.model.row_upper)
         max_res = max(float(d.max()), 0.0)
-        guarantee = status is FilterStatus.PASS_THROUGH or \
-            status is FilterStatus.ACTIVE
+        if status is FilterStatus.FALLBACK:
+            # a fallback command is checked like any other
+            guarantee = max_res <= self.config.row_tolerance
+        else:
+            guarantee = status is not FilterStatus.RELAXED
         slack = 0.0 if guarantee else max(float((d * self._inv_scale).max()),
                                           0.0)
         return FilterResult(cmd, status, guarantee, slack, max_res,

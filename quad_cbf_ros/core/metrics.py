@@ -11,7 +11,8 @@ ACT_TOLERANCE = 1e-9
 
 
 def count_rolls(quaternions):
-    """Completed full rotations about a body axis, from an attitude sequence.
+    """
+    Completed full rotations about a body axis, from an attitude sequence.
 
     The body-frame rotation between consecutive attitudes,
     ``log(q_k^-1 q_k+1)``, is summed per body axis; the result is the
@@ -36,7 +37,8 @@ def tilt_deg(quaternions):
 
 
 def compute_metrics(log, box, dt_s, wall_time_s=None):
-    """Metrics dict (JSON-ready) of a RunLog against a SafeBox.
+    """
+    Metrics dict (JSON-ready) of a RunLog against a SafeBox.
 
     ``dt_s`` is the control period; ``wall_time_s`` the run's wall time.
     """

@@ -1,4 +1,5 @@
-"""Small dense QP backends behind one interface.
+"""
+Small dense QP backends behind one interface.
 
 Every backend solves::
 
@@ -9,10 +10,11 @@ for a fixed size and a fixed sparsity pattern of A, set up once and updated
 in place on each call. A solve never raises for a numerical failure: the
 outcome is a :class:`QPSolution` whose ``status`` says what happened.
 
-* :class:`OsqpBackend` (default): OSQP 1.x, warm-started, eps 1e-4 (ten
-  times tighter than the default) with solution polishing. Its answers are
-  not trusted as such: the filter aims 1 mm inside every row and verifies
-  each answer on the true rows (see :mod:`quad_cbf_ros.core.filter`).
+* :class:`OsqpBackend` (default): OSQP 1.x, warm-started, eps 1e-6 (the
+  default is 1e-3) with solution polishing and at most 500 iterations. Its
+  answers are not trusted as such: the filter aims 1 mm inside every row,
+  verifies each answer on the true rows, and hands the QP to DAQP when OSQP
+  stops short (see :mod:`quad_cbf_ros.core.filter`).
 * :class:`DaqpBackend`: DAQP, a dual active-set method that returns exact
   (machine-precision) solutions of small dense QPs; optional, used when the
   ``daqp`` module is installed and the filter is configured with
@@ -40,7 +42,8 @@ class QPStatus(enum.Enum):
 
 @dataclass(frozen=True)
 class QPSolution:
-    """Result of one QP solve.
+    """
+    Result of one QP solve.
 
     Attributes
     ----------
@@ -69,9 +72,9 @@ class OsqpBackend:
     name = 'osqp'
 
     #: Settings chosen for the filter: see the module docstring.
-    SETTINGS = dict(eps_abs=1e-4, eps_rel=1e-4, polishing=True,
-                    polish_refine_iter=5, max_iter=500, verbose=False,
-                    warm_starting=True, check_termination=5)
+    SETTINGS = {'eps_abs': 1e-6, 'eps_rel': 1e-6, 'polishing': True,
+                'polish_refine_iter': 5, 'max_iter': 500, 'verbose': False,
+                'warm_starting': True, 'check_termination': 5}
 
     def __init__(self, n, mask, **settings):
         """Set up for n variables and a boolean (m, n) pattern of A."""
@@ -105,7 +108,8 @@ class OsqpBackend:
                             status.OSQP_PRIMAL_INFEASIBLE_INACCURATE)
 
     def solve(self, p_diag, q, a, lower, upper):
-        """Solve with new data; a is dense (m, n) and must fit the pattern.
+        """
+        Solve with new data; a is dense (m, n) and must fit the pattern.
 
         The bounds must already lie in [-INF, INF].
         """

@@ -1,4 +1,5 @@
-"""Quaternion and rotation helpers.
+"""
+Quaternion and rotation helpers.
 
 Conventions used throughout the package:
 
@@ -17,7 +18,8 @@ import numpy as np
 
 
 def normalize_quaternion(q):
-    """Return ``q / |q|`` as a float array of shape (4,).
+    """
+    Return ``q / |q|`` as a float array of shape (4,).
 
     Raise ``ValueError`` for a zero or non-finite quaternion.
     """
@@ -59,7 +61,7 @@ def quaternion_conjugate(q):
 
 
 def quaternion_from_euler(roll, pitch, yaw):
-    """Unit quaternion (x, y, z, w) of Z-Y-X Euler angles in rad."""
+    """Return the unit quaternion (x, y, z, w) of Z-Y-X Euler angles (rad)."""
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
     cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
     cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
@@ -72,7 +74,8 @@ def quaternion_from_euler(roll, pitch, yaw):
 
 
 def euler_from_quaternion(q):
-    """Z-Y-X Euler angles (roll, pitch, yaw) in rad of a unit quaternion.
+    """
+    Z-Y-X Euler angles (roll, pitch, yaw) in rad of a unit quaternion.
 
     Pitch is in [-pi/2, pi/2]; roll and yaw in (-pi, pi].
     """
@@ -85,7 +88,7 @@ def euler_from_quaternion(q):
 
 
 def quaternion_from_rotvec(rotvec):
-    """Unit quaternion (x, y, z, w) of a rotation vector (axis * angle, rad)."""
+    """Return the unit quaternion (x, y, z, w) of a rotation vector (rad)."""
     rv = np.asarray(rotvec, dtype=float)
     angle = float(np.linalg.norm(rv))
     if angle < 1e-12:
@@ -109,7 +112,7 @@ def rotvec_from_quaternion(q):
 
 
 def skew(v):
-    """Skew-symmetric matrix (3, 3) with ``skew(a) @ b == cross(a, b)``."""
+    """Return the cross-product matrix S (3, 3) of v, with S @ b = v x b."""
     return np.array([[0.0, -v[2], v[1]],
                      [v[2], 0.0, -v[0]],
                      [-v[1], v[0], 0.0]])

@@ -1,4 +1,5 @@
-"""The per-step log of a scenario run, and its CSV form.
+"""
+The per-step log of a scenario run, and its CSV form.
 
 One row per control step; the state is the one the filter used for that
 row's command. Columns (SI units, world frame z up, body rates in body)::
@@ -7,8 +8,8 @@ row's command. Columns (SI units, world frame z up, body rates in body)::
     f_nom,tx_nom,ty_nom,tz_nom,f_safe,tx_safe,ty_safe,tz_safe,slack,status
 """
 
-from dataclasses import dataclass
 import csv
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,7 +19,8 @@ CSV_HEADER = ('t,x,y,z,vx,vy,vz,qx,qy,qz,qw,p,q,r,f_nom,tx_nom,ty_nom,tz_nom,'
 
 @dataclass
 class RunLog:
-    """Arrays of a run; N rows.
+    """
+    Arrays of a run; N rows.
 
     Attributes
     ----------
@@ -40,12 +42,12 @@ class RunLog:
     filter_time_s: np.ndarray
 
     def __len__(self):
-        """Number of rows."""
+        """Return the number of rows."""
         return len(self.t)
 
     @classmethod
     def empty(cls):
-        """A log with no rows."""
+        """Return a log with no rows."""
         return cls(np.zeros(0), np.zeros((0, 13)), np.zeros((0, 4)),
                    np.zeros((0, 4)), np.zeros(0), np.zeros(0, dtype=object),
                    np.zeros(0))

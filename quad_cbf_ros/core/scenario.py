@@ -1,4 +1,5 @@
-"""Scenario definitions: a vehicle, a start, a box, a filter and a nominal.
+"""
+Scenario definitions: a vehicle, a start, a box, a filter and a nominal.
 
 A scenario is a YAML file with one top-level key ``scenario``; every field
 is optional and falls back to the dataclass defaults of the core (the one
@@ -38,7 +39,8 @@ BUILTIN_SCENARIOS = ('spiral', 'barrel_roll', 'barrel_roll_paper')
 
 
 def config_dir():
-    """Directory holding the package's YAML files.
+    """
+    Directory holding the package's YAML files.
 
     Looked up, in order: ``$QUAD_CBF_ROS_CONFIG``; the source tree next to
     this package; the ament index (``share/quad_cbf_ros/config``); the
@@ -73,7 +75,8 @@ def _check_keys(path, data, allowed):
 
 
 def _build(cls, path, data, rename=None, label=None):
-    """Build dataclass ``cls`` from a mapping, rejecting unknown keys.
+    """
+    Build dataclass ``cls`` from a mapping, rejecting unknown keys.
 
     ``label`` is the key the mapping sits under when the dataclass's own
     messages already start with it.
@@ -95,7 +98,8 @@ def _build(cls, path, data, rename=None, label=None):
 
 @dataclass(frozen=True)
 class NominalSpec:
-    """Which nominal controller a scenario uses, and its settings.
+    """
+    Which nominal controller a scenario uses, and its settings.
 
     ``kind`` is 'pd_tracker' (the paper's cascaded PD tracking a spiral) or
     'constant' (a fixed command, e.g. the barrel roll).
@@ -124,7 +128,7 @@ class Scenario:
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     initial_state: State = field(default_factory=lambda: State(
         position_m=(0.0, 0.0, 3.0)))
-    filter: FilterConfig = field(default_factory=FilterConfig)
+    filter_config: FilterConfig = field(default_factory=FilterConfig)
     nominal: NominalSpec = field(default_factory=NominalSpec)
 
     def __post_init__(self):
@@ -148,7 +152,7 @@ class Scenario:
 
     @property
     def steps(self):
-        """Number of control steps in ``duration_s``."""
+        """Return the number of control steps in ``duration_s``."""
         return int(math.floor(self.duration_s * self.control_rate_hz + 1e-9))
 
     def with_overrides(self, duration_s=None, control_rate_hz=None):
@@ -186,7 +190,7 @@ FILTER_KEYS = ('safe_box', 'gains', 'weights', 'slack_penalty', 'margin_m',
 
 
 def filter_config_from_dict(data, vehicle, path='filter'):
-    """FilterConfig from a mapping (keys of FILTER_KEYS) and a vehicle."""
+    """Build a FilterConfig from a mapping (keys of FILTER_KEYS) and a vehicle."""
     data = {} if data is None else dict(data)
     _check_keys(path, data, FILTER_KEYS)
     box = data.pop('safe_box', None)
@@ -230,7 +234,7 @@ def scenario_from_dict(data, source='<dict>'):
         raise ValueError(f'scenario.nominal.{exc}') from None
     kw = {k: sc[k] for k in ('name', 'duration_s', 'control_rate_hz',
                              'physics_rate_hz') if k in sc}
-    return Scenario(vehicle=vehicle, initial_state=state, filter=fcfg,
+    return Scenario(vehicle=vehicle, initial_state=state, filter_config=fcfg,
                     nominal=spec, **kw)
 
 

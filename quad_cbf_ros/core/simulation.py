@@ -1,4 +1,5 @@
-"""Offline (ROS-free) simulation of a scenario: RK4 physics, ZOH control.
+"""
+Offline (ROS-free) simulation of a scenario: RK4 physics, ZOH control.
 
 Each control step k at ``t_k = k / control_rate``: the nominal controller
 and the filter see the state x_k, the safe command is held for
@@ -15,19 +16,21 @@ from .runlog import RunLog
 
 
 def run_offline(scenario, progress=None, safety_filter=None):
-    """Simulate ``scenario`` (core.scenario.Scenario); return a RunLog.
+    """
+    Simulate ``scenario`` (core.scenario.Scenario); return a RunLog.
 
     Parameters
     ----------
     scenario : Scenario
+        What to simulate.
     progress : callable(sim_time_s, duration_s) or None
         Called about 100 times over the run.
     safety_filter : SafetyFilter or None
-        Filter to use (default: built from ``scenario.filter``).
+        Filter to use (default: built from ``scenario.filter_config``).
 
     """
     veh = scenario.vehicle
-    filt = safety_filter or SafetyFilter(scenario.filter)
+    filt = safety_filter or SafetyFilter(scenario.filter_config)
     nominal = scenario.nominal.build(veh)
     n = scenario.steps
     dt_c = 1.0 / scenario.control_rate_hz
@@ -44,7 +47,7 @@ def run_offline(scenario, progress=None, safety_filter=None):
     every = max(1, n // 100)
     for k in range(n):
         u0 = nominal(t[k], x)
-        res = filt.filter(x, u0)
+        res = filt.step(x, u0)
         states[k] = x
         u_nom[k] = u0
         u_safe[k] = res.command

@@ -1,4 +1,5 @@
-"""Vehicle parameters of a quadrotor and the rotor mixer of eq. (3).
+"""
+Vehicle parameters of a quadrotor and the rotor mixer of eq. (3).
 
 The defaults are the IF750A of the paper's Table I. The table gives mass,
 inertia and the input box; the mixer needs three more numbers, derived here
@@ -58,7 +59,8 @@ def _scalar(name, value):
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Rigid-body and actuator parameters of a quadrotor (SI units).
+    """
+    Rigid-body and actuator parameters of a quadrotor (SI units).
 
     Attributes
     ----------
@@ -127,7 +129,7 @@ class VehicleParams:
 
     @property
     def hover_thrust_n(self):
-        """Collective thrust m G that balances gravity, in N."""
+        """Return the collective thrust m G that balances gravity, in N."""
         return self.mass_kg * self.gravity_mps2
 
     def clip(self, u):
@@ -155,5 +157,5 @@ def rotor_speeds_squared(u, vehicle=IF750A):
 
 
 def wrench_from_rotor_speeds_squared(omega_sq, vehicle=IF750A):
-    """Collective thrust and body torques u (4,) of squared rotor speeds."""
+    """Return the thrust and body torques u (4,) of squared rotor speeds."""
     return vehicle.mixer_matrix() @ np.asarray(omega_sq, dtype=float)
