@@ -1,0 +1,84 @@
+"""The paper's two simulations on the offline (RK4) backend."""
+
+import numpy as np
+import pytest
+from quad_cbf_ros.core.metrics import compute_metrics, count_rolls
+from quad_cbf_ros.core.rotation import quaternion_from_rotvec
+from quad_cbf_ros.core.scenario import load_scenario, scenario_from_dict
+from quad_cbf_ros.core.simulation import run_offline
+import yaml
+
+
+@pytest.fixture(scope='module')
+def spiral():
+    sc = load_scenario('spiral')
+    log = run_offline(sc)
+    return sc, log, compute_metrics(log, sc.filter_config.box, 1 / sc.control_rate_hz)
+
+
+def test_spiral_stays_inside_and_acts_when_the_paper_says(spiral):
+    sc, log, m = spiral
+    assert len(log) == 16000
+    assert m['max_violation_m'] <= 1e-3
+    # paper: the CBF regulates the nominal input from about 45 s
+    assert 35.0 <= m['first_active_s'] <= 50.0
+    assert m['fallback_steps'] == 0
+    # before it acts, the tracker runs unmodified
+    early = log.t < m['first_active_s']
+    assert np.array_equal(log.u_safe[early], log.u_nom[early])
+
+
+def test_spiral_thrust_is_regulated_near_the_ceiling(spiral):
+    sc, log, m = spiral
+    late = log.t > 60.0
+    z = log.state[late, 2]
+    assert z.max() <= 6.0 + 1e-3 and z.min() > 5.9
+    # the tracker asks for more and more thrust to climb; the filter holds
+    # the vehicle at the ceiling near hover thrust
+    assert np.mean(log.u_nom[late, 0]) > sc.vehicle.hover_thrust_n + 1.0
+    assert abs(np.mean(log.u_safe[late, 0]) - sc.vehicle.hover_thrust_n) < 0.2
+
+
+def test_barrel_roll_paper_settings_stay_inside():
+    sc = load_scenario('barrel_roll_paper')
+    log = run_offline(sc)
+    m = compute_metrics(log, sc.filter_config.box, 1 / sc.control_rate_hz)
+    assert sc.duration_s == 20.0 and len(log) == 4000
+    assert m['max_violation_m'] <= 1e-3
+    assert m['fallback_steps'] == 0
+
+
+def test_roll_counter_counts_full_turns_about_any_axis():
+    for axis in (np.array([1.0, 0, 0]), np.array([0, 0.6, 0.8])):
+        angles = np.linspace(0.0, 2.5 * 2 * np.pi, 400)
+        q = [quaternion_from_rotvec(axis * a) for a in angles]
+        assert count_rolls(q) == 2
+    q = [quaternion_from_rotvec([0.0, a, 0.0])
+         for a in np.linspace(0.0, -3.2 * np.pi, 300)]
+    assert count_rolls(q) == 1
+    wobble = [quaternion_from_rotvec([0.3 * np.sin(a), 0, 0])
+              for a in np.linspace(0, 40, 800)]
+    assert count_rolls(wobble) == 0
+
+
+def test_scenario_errors_name_the_key(tmp_path):
+    base = yaml.safe_load(open(load_scenario.__globals__['scenario_path'](
+        'spiral'), encoding='utf-8'))
+    cases = [
+        (('vehicle', 'mass_kg'), -1.0, 'scenario.vehicle.mass_kg'),
+        (('filter', 'safe_box', 'min'), [2.0, -1.0, 2.0],
+         'scenario.filter.safe_box'),
+        (('filter', 'gains', 'p_z'), [1, 2, 3], 'scenario.filter.gains.p_z'),
+        (('filter', 'wieghts'), [1, 1, 1, 1], 'wieghts'),
+        (('nominal', 'type'), 'lqr', 'scenario.nominal.type'),
+        (('initial_state', 'position_m'), [0, 0], 'scenario.initial_state'),
+        (('control_rate_hz',), 300.0, 'physics_rate_hz'),
+    ]
+    for keys, value, needle in cases:
+        data = yaml.safe_load(yaml.safe_dump(base))
+        node = data['scenario']
+        for k in keys[:-1]:
+            node = node[k]
+        node[keys[-1]] = value
+        with pytest.raises(ValueError, match=needle.replace('.', r'\.')):
+            scenario_from_dict(data)
