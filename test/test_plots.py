@@ -1,0 +1,155 @@
+"""Figures of a run log: files written, valid PNGs, errors on empty logs."""
+
+import math
+import os
+
+import matplotlib
+matplotlib.use('Agg')
+import matplotlib.image as mpimg  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from quad_cbf_ros import plots  # noqa: E402
+from quad_cbf_ros.core.barriers import SafeBox  # noqa: E402
+from quad_cbf_ros.core.rotation import (  # noqa: E402
+    euler_from_quaternion, quaternion_from_euler)
+from quad_cbf_ros.core.runlog import RunLog  # noqa: E402
+from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
+from quad_cbf_ros.core.simulation import run_offline  # noqa: E402
+
+PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+
+
+@pytest.fixture(scope='module')
+def barrel():
+    scenario = load_scenario('barrel_roll').with_overrides(duration_s=1.0)
+    return scenario, run_offline(scenario)
+
+
+def _synthetic_roll(n=400, rate_hz=200.0):
+    """Two complete rolls about x while circling in the y-z plane."""
+    t = np.arange(n) / rate_hz
+    roll = 2.0 * math.pi * t / (0.5 * t[-1])
+    state = np.zeros((n, 13))
+    state[:, 1] = 1.5 * np.sin(roll)
+    state[:, 2] = 8.0 + 1.5 * (1.0 - np.cos(roll))
+    state[:, 6:10] = [quaternion_from_euler(r, 0.1, 0.0) for r in roll]
+    u_nom = np.tile([19.67, 5.13, 0.0, 0.0], (n, 1))
+    u_safe = u_nom.copy()
+    u_safe[:, 1] = 5.13 * np.cos(roll)
+    status = np.array(['active'] * n, dtype=object)
+    status[50:100] = 'relaxed'
+    status[200] = 'fallback'
+    return RunLog(t, state, u_nom, u_safe, np.zeros(n), status,
+                  np.full(n, np.nan))
+
+
+def _assert_png(path):
+    assert os.path.isfile(path), path
+    with open(path, 'rb') as fh:
+        assert fh.read(8) == PNG_SIGNATURE, f'{path} is not a PNG'
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100, \
+        f'{path}: unexpected image shape {img.shape}'
+
+
+def test_write_figures_on_an_offline_run(barrel, tmp_path):
+    scenario, log = barrel
+    out = tmp_path / 'figs'
+    paths = plots.write_figures(log, scenario.filter_config.box, out,
+                                scenario.name, limits=scenario.vehicle)
+    assert [os.path.basename(p) for p in paths] == list(plots.FIGURE_FILES)
+    assert [os.path.basename(p) for p in paths] == [
+        'trajectory_3d.png', 'positions.png', 'inputs.png', 'euler.png',
+        'attitude_strip.png']
+    for path in paths:
+        assert os.path.dirname(path) == str(out)
+        _assert_png(path)
+    assert plt.get_fignums() == [], 'a figure was left open'
+
+
+def test_write_figures_synthetic_roll_with_shaded_statuses(tmp_path):
+    log = _synthetic_roll()
+    box = SafeBox((-4.0, -4.0, 2.0), (4.0, 4.0, 13.0))
+    limits = ((0.0, -5.13, -5.13, -0.024), (39.0, 5.13, 5.13, 0.024))
+    paths = plots.write_figures(log, box, str(tmp_path), 'synthetic',
+                                limits=limits)
+    assert len(paths) == 5
+    for path in paths:
+        _assert_png(path)
+
+
+def test_each_plot_function_returns_its_path(barrel, tmp_path):
+    scenario, log = barrel
+    box = scenario.filter_config.box
+    calls = [
+        (plots.plot_trajectory_3d, (log, box)),
+        (plots.plot_positions, (log, box)),
+        (plots.plot_inputs, (log,)),
+        (plots.plot_euler, (log,)),
+        (plots.plot_attitude_strip, (log, box)),
+    ]
+    for func, args in calls:
+        path = str(tmp_path / 'sub' / f'{func.__name__}.png')
+        assert func(*args, path) == path
+        _assert_png(path)
+    strip = str(tmp_path / 'strip3.png')
+    assert plots.plot_attitude_strip(log, box, strip, n_snapshots=3) == strip
+    _assert_png(strip)
+
+
+def test_empty_log_raises_and_writes_nothing(tmp_path):
+    box = SafeBox()
+    out = tmp_path / 'empty'
+    with pytest.raises(ValueError, match='empty'):
+        plots.write_figures(RunLog.empty(), box, out, 'empty')
+    assert not out.exists() or not list(out.iterdir())
+    path = str(tmp_path / 'x.png')
+    for func, args in ((plots.plot_trajectory_3d, (box,)),
+                       (plots.plot_positions, (box,)),
+                       (plots.plot_inputs, ()),
+                       (plots.plot_euler, ()),
+                       (plots.plot_attitude_strip, (box,))):
+        with pytest.raises(ValueError, match='run log is empty'):
+            func(RunLog.empty(), *args, path)
+    assert not os.path.exists(path)
+
+
+def test_bad_arguments_raise_value_error(barrel, tmp_path):
+    scenario, log = barrel
+    path = str(tmp_path / 'x.png')
+    with pytest.raises(ValueError, match='box'):
+        plots.plot_positions(log, object(), path)
+    with pytest.raises(ValueError, match='limits'):
+        plots.plot_inputs(log, path, limits=(1.0, 2.0))
+    with pytest.raises(ValueError, match='n_snapshots'):
+        plots.plot_attitude_strip(log, scenario.filter_config.box, path,
+                                  n_snapshots=0)
+
+
+def test_euler_angles_match_core_and_unwrap_a_complete_roll():
+    log = _synthetic_roll()
+    ang = plots.euler_angles(log.state[:, 6:10])
+    wrapped = np.array([euler_from_quaternion(q) for q in log.state[:, 6:10]])
+    # same angles as the core, modulo 2 pi
+    diff = np.angle(np.exp(1j * (ang - wrapped)))
+    assert np.max(np.abs(diff)) < 1e-9
+    # two complete rolls: roll climbs continuously to 720 deg
+    steps = np.abs(np.diff(np.degrees(ang[:, 0])))
+    assert steps.max() < 5.0
+    assert np.degrees(ang[-1, 0]) == pytest.approx(720.0, abs=1.0)
+    assert np.allclose(ang[:, 1], 0.1)
+
+
+def test_status_spans_merge_runs_and_keep_single_rows():
+    t = np.arange(10) * 0.1
+    status = np.array(['active', 'relaxed', 'relaxed', 'active', 'active',
+                       'active', 'relaxed', 'active', 'fallback',
+                       'fallback'], dtype=object)
+    relaxed = plots.status_spans(t, status, 'relaxed')
+    assert [(round(a, 9), round(w, 9)) for a, w in relaxed] == [
+        (0.1, 0.2), (0.6, 0.1)]
+    fallback = plots.status_spans(t, status, 'fallback')
+    assert [(round(a, 9), round(w, 9)) for a, w in fallback] == [(0.8, 0.2)]
+    assert plots.status_spans(t, status, 'pass_through') == []
