@@ -1,0 +1,138 @@
+"""
+``quad_cbf_run``: run a scenario end to end and write log, metrics, figures.
+
+Examples::
+
+    quad_cbf_run --scenario spiral --out out/spiral
+    quad_cbf_run --config my_scenario.yaml --duration 10 --out out/mine
+
+Writes into ``--out``: ``log.csv`` (one row per control step),
+``metrics.json`` and the paper's figures as PNG.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+BACKENDS = ('offline',)
+
+
+def build_parser():
+    """Return the argparse parser of quad_cbf_run."""
+    p = argparse.ArgumentParser(
+        prog='quad_cbf_run',
+        description='Run a quadrotor CBF scenario and write log.csv, '
+                    'metrics.json and figures.')
+    src = p.add_mutually_exclusive_group()
+    src.add_argument('--scenario', default=None,
+                     help='built-in scenario: spiral, barrel_roll, '
+                          'barrel_roll_paper (default: spiral)')
+    src.add_argument('--config', default=None, metavar='FILE',
+                     help='scenario YAML file')
+    p.add_argument('--backend', choices=BACKENDS, default=BACKENDS[0],
+                   help='offline: ROS-free RK4 simulation in this process')
+    p.add_argument('--duration', type=float, default=None, metavar='S',
+                   help="simulated seconds (default: the scenario's)")
+    p.add_argument('--control-rate', type=float, default=None, metavar='HZ',
+                   help="control rate in Hz (default: the scenario's)")
+    p.add_argument('--out', default=None, metavar='DIR',
+                   help='output directory (default: out/<scenario name>)')
+    p.add_argument('--no-plots', action='store_true',
+                   help='skip the figures')
+    p.add_argument('--quiet', action='store_true', help='no progress bar')
+    return p
+
+
+class ProgressBar:
+    """A progress bar on stderr, in simulated time."""
+
+    def __init__(self, label, enabled=True, stream=None):
+        """Show progress for ``label`` unless disabled."""
+        self.label = label
+        self.enabled = enabled
+        self.stream = stream or sys.stderr
+        self._tty = hasattr(self.stream, 'isatty') and self.stream.isatty()
+        self._last_decile = -1
+        self._t0 = time.perf_counter()
+
+    def __call__(self, sim_s, total_s):
+        """Update to ``sim_s`` of ``total_s`` simulated seconds."""
+        if not self.enabled or total_s <= 0:
+            return
+        frac = min(1.0, sim_s / total_s)
+        wall = time.perf_counter() - self._t0
+        text = (f'{self.label}: [{"#" * int(frac * 30):<30}] '
+                f'{sim_s:6.1f}/{total_s:.1f} s sim, {wall:5.1f} s wall')
+        if self._tty:
+            self.stream.write('\r' + text)
+            if frac >= 1.0:
+                self.stream.write('\n')
+            self.stream.flush()
+        else:
+            decile = int(frac * 10)
+            if decile != self._last_decile:
+                self._last_decile = decile
+                self.stream.write(text + '\n')
+                self.stream.flush()
+
+
+def write_outputs(log, scenario, out_dir, wall_time_s, plots=True, extra=None):
+    """Write log.csv, metrics.json and figures; return the metrics dict."""
+    from .core.metrics import compute_metrics
+    os.makedirs(out_dir, exist_ok=True)
+    log.write_csv(os.path.join(out_dir, 'log.csv'))
+    metrics = compute_metrics(log, scenario.filter_config.box,
+                              1.0 / scenario.control_rate_hz, wall_time_s)
+    metrics['scenario'] = scenario.name
+    if extra:
+        metrics.update(extra)
+    with open(os.path.join(out_dir, 'metrics.json'), 'w',
+              encoding='utf-8') as fh:
+        json.dump(metrics, fh, indent=2, sort_keys=True)
+        fh.write('\n')
+    if plots and len(log):
+        from .plots import write_figures
+        veh = scenario.vehicle
+        write_figures(log, scenario.filter_config.box, out_dir, scenario.name,
+                      limits=(veh.u_min, veh.u_max))
+    return metrics
+
+
+def summary_line(metrics):
+    """One human line of the key metrics."""
+    first = metrics.get('first_active_s')
+    first = 'never' if first is None else f'{first:.2f} s'
+    return (f"{metrics['scenario']}: max violation "
+            f"{metrics['max_violation_m'] * 1e3:.3f} mm, min margin "
+            f"{metrics['min_margin_m'] * 1e3:.1f} mm, first active {first}, "
+            f"relaxed {metrics['relaxed_steps']}, fallback "
+            f"{metrics['fallback_steps']}, rolls {metrics['rolls']}, "
+            f"max tilt {metrics['max_tilt_deg']:.1f} deg, RTF "
+            f"{metrics['real_time_factor']:.1f}")
+
+
+def main(argv=None):
+    """Entry point of quad_cbf_run; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    from .core.scenario import load_scenario
+    try:
+        scenario = load_scenario(args.config or args.scenario or 'spiral')
+        scenario = scenario.with_overrides(args.duration, args.control_rate)
+    except ValueError as exc:
+        print(f'quad_cbf_run: {exc}', file=sys.stderr)
+        return 2
+    out = args.out or os.path.join('out', scenario.name)
+    bar = ProgressBar(scenario.name, enabled=not args.quiet)
+    from .core.simulation import timed_run_offline
+    log, wall = timed_run_offline(scenario, progress=bar)
+    metrics = write_outputs(log, scenario, out, wall, plots=not args.no_plots,
+                            extra={'backend': args.backend})
+    print(summary_line(metrics))
+    print(f'wrote {out}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
