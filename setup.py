@@ -32,6 +32,10 @@ setup(
     entry_points={
         'console_scripts': [
             'quad_cbf_run = quad_cbf_ros.run:main',
+            'cbf_filter = quad_cbf_ros.nodes.cbf_filter_node:main',
+            'quad_sim = quad_cbf_ros.nodes.quad_sim_node:main',
+            'pd_tracker = quad_cbf_ros.nodes.nominal_nodes:main_pd_tracker',
+            'barrel_roll = quad_cbf_ros.nodes.nominal_nodes:main_barrel_roll',
         ],
     },
 )

@@ -16,7 +16,7 @@ import os
 import sys
 import time
 
-BACKENDS = ('offline',)
+BACKENDS = ('ros', 'offline')
 
 
 def build_parser():
@@ -32,7 +32,18 @@ def build_parser():
     src.add_argument('--config', default=None, metavar='FILE',
                      help='scenario YAML file')
     p.add_argument('--backend', choices=BACKENDS, default=BACKENDS[0],
-                   help='offline: ROS-free RK4 simulation in this process')
+                   help='ros (default): quad_sim (PyBullet, lockstep), the '
+                        'nominal node and cbf_filter as separate processes; '
+                        'offline: ROS-free RK4 simulation in this process')
+    rec = p.add_mutually_exclusive_group()
+    rec.add_argument('--record', nargs='+', metavar='TOPIC', default=None,
+                     help='topics to record into DIR/bag (ROS backend; default: '
+                          'odom wrench_nominal wrench_safe cbf_status '
+                          '/diagnostics /clock)')
+    rec.add_argument('--no-record', action='store_true',
+                     help='do not record a bag')
+    p.add_argument('--namespace', default='',
+                   help='run the graph in this ROS namespace (ROS backend)')
     p.add_argument('--duration', type=float, default=None, metavar='S',
                    help="simulated seconds (default: the scenario's)")
     p.add_argument('--control-rate', type=float, default=None, metavar='HZ',
@@ -104,7 +115,7 @@ def summary_line(metrics):
     """One human line of the key metrics."""
     first = metrics.get('first_active_s')
     first = 'never' if first is None else f'{first:.2f} s'
-    return (f"{metrics['scenario']}: max violation "
+    return (f"{metrics['scenario']} [{metrics.get('backend')}]: max violation "
             f"{metrics['max_violation_m'] * 1e3:.3f} mm, min margin "
             f"{metrics['min_margin_m'] * 1e3:.1f} mm, first active {first}, "
             f"relaxed {metrics['relaxed_steps']}, fallback "
@@ -124,14 +135,30 @@ def main(argv=None):
         print(f'quad_cbf_run: {exc}', file=sys.stderr)
         return 2
     out = args.out or os.path.join('out', scenario.name)
-    bar = ProgressBar(scenario.name, enabled=not args.quiet)
-    from .core.simulation import timed_run_offline
-    log, wall = timed_run_offline(scenario, progress=bar)
-    metrics = write_outputs(log, scenario, out, wall, plots=not args.no_plots,
-                            extra={'backend': args.backend})
-    print(summary_line(metrics))
+    os.makedirs(out, exist_ok=True)
+    bar = ProgressBar(f'{scenario.name} ({args.backend})', enabled=not args.quiet)
+    code = 0
+    if args.backend == 'offline':
+        from .core.simulation import timed_run_offline
+        log, wall = timed_run_offline(scenario, progress=bar)
+        extra = {}
+    else:
+        from .orchestrator import DEFAULT_RECORD, run_ros, RunFailed
+        record = () if args.no_record else (args.record or DEFAULT_RECORD)
+        try:
+            log, wall, extra = run_ros(scenario, out, record=record,
+                                       namespace=args.namespace, progress=bar)
+        except RunFailed as exc:
+            print(f'\nquad_cbf_run: {exc}', file=sys.stderr)
+            log, wall, extra = exc.log, exc.wall, dict(exc.extra, failure=str(exc))
+            code = 1
+    extra['backend'] = args.backend
+    metrics = write_outputs(log, scenario, out, wall, plots=not args.no_plots and code == 0,
+                            extra=extra)
+    if len(log):
+        print(summary_line(metrics))
     print(f'wrote {out}')
-    return 0
+    return code
 
 
 if __name__ == '__main__':

@@ -1,0 +1,412 @@
+"""
+``cbf_filter``: the CBF safety filter as a ROS 2 node.
+
+Subscribes ``odom`` (nav_msgs/Odometry) and ``wrench_nominal``
+(geometry_msgs/WrenchStamped), publishes ``wrench_safe`` (same type, the
+stamp and frame of the nominal it answers), ``cbf_status`` (one
+diagnostic_msgs/DiagnosticArray per command: status, slack, solve time) and
+``/diagnostics`` at ``diagnostics_period_s``. All names are relative except
+``/diagnostics``, so a namespace or a remap moves the node.
+
+Run beside any controller::
+
+    ros2 run quad_cbf_ros cbf_filter --ros-args --params-file config/cbf_filter.yaml
+
+Parameters (see config/cbf_filter.yaml; defaults come from the core's
+dataclasses) are validated at start (the node refuses to start, naming the
+parameter) and on every runtime set (rejected with the reason; the old
+value stays). A valid new box or gain set takes effect on the next command.
+"""
+
+from collections import deque
+import time
+
+import numpy as np
+
+from .common import (as_bool, as_float, as_floats, as_list, as_str,
+                     COMMAND_QOS, command_to_wrench, declare_all, InputRejected,
+                     ODOM_QOS, odometry_to_state, ParameterError, run_node,
+                     stamp_to_ns, wrench_to_command, write_stats)
+from ..core.barriers import BarrierGains, SafeBox
+from ..core.filter import FilterConfig, FilterStatus, SafetyFilter
+from ..core.vehicle import VehicleParams
+
+NODE_NAME = 'cbf_filter'
+_F = FilterConfig()
+_V = VehicleParams()
+
+#: name -> (default, description); the one list of this node's parameters
+PARAMETERS = {
+    'safe_box.min': (as_list(_F.box.min_m), 'Safe box lower corner, m, world frame [x, y, z].'),
+    'safe_box.max': (as_list(_F.box.max_m), 'Safe box upper corner, m, world frame [x, y, z].'),
+    'gains.p_xy': (as_list(_F.gains.p_xy), 'ECBF gains p1..p4 of the x and y axes (> 0).'),
+    'gains.p_z': (as_list(_F.gains.p_z), 'ECBF gains p1..p4 of the z axis (> 0).'),
+    'vehicle.mass': (_V.mass_kg, 'Vehicle mass, kg (> 0).'),
+    'vehicle.inertia': (as_list(_V.inertia_kgm2),
+                        'Diagonal of the body inertia, kg m^2 (> 0).'),
+    'limits.u_min': (as_list(_V.u_min), 'Input lower bounds [f_T N, tau_x, tau_y, tau_z N m].'),
+    'limits.u_max': (as_list(_V.u_max), 'Input upper bounds [f_T N, tau_x, tau_y, tau_z N m].'),
+    'weights': (as_list(_F.weights), 'QP weights of (f_T, tau_x, tau_y, tau_z) (> 0).'),
+    'slack_penalty': (_F.slack_penalty, 'Cost of relaxing a row, per m of slack (> 0).'),
+    'margin_m': (_F.margin_m, 'Shrink the safe box by this on every face, m (>= 0).'),
+    'buffer_m': (_F.buffer_m, 'The QP aims this far inside each row, m (>= 0).'),
+    'solver': (_F.solver, "QP solver: 'osqp' (default) or 'daqp'."),
+    'state_timeout_s': (0.1, 'Odometry older than this (node clock, s) is stale (> 0).'),
+    'odom_match_timeout_s': (0.05, 'Wall time to wait for the odometry a command is '
+                                   'stamped for before using the newest one, s (>= 0).'),
+    'world_frame': ('world', "Expected odom header.frame_id; '' accepts any."),
+    'body_frame': ('base_link', 'Expected odom child_frame_id and command frame_id; '
+                                "'' accepts any."),
+    'enabled': (True, 'false: publish the (validated, clipped) nominal unfiltered.'),
+    'diagnostics_period_s': (1.0, 'Period of /diagnostics, wall-clock s (> 0).'),
+}
+
+#: DiagnosticStatus level of each per-step status
+_LEVEL = {'pass_through': b'\x00', 'active': b'\x00', 'disabled': b'\x01',
+          'relaxed': b'\x01', 'fallback': b'\x02', 'stale': b'\x02'}
+
+_CORE_NAMES = {'mass_kg': 'vehicle.mass', 'inertia_kgm2': 'vehicle.inertia',
+               'u_min': 'limits.u_min', 'u_max': 'limits.u_max'}
+
+
+def _core_error(exc):
+    """Translate a core ValueError into the ROS parameter names."""
+    text = str(exc)
+    for core, ros in _CORE_NAMES.items():
+        if text.startswith(core):
+            text = ros + text[len(core):]
+            break
+    return ParameterError(f'parameter {text}')
+
+
+def settings_from_parameters(values):
+    """
+    Validate parameter values; return (FilterConfig, node settings dict).
+
+    Raises
+    ------
+    ParameterError
+        Naming the parameter, what was expected and what arrived.
+
+    """
+    v = values
+    try:
+        vehicle = VehicleParams(
+            mass_kg=as_float('vehicle.mass', v['vehicle.mass']),
+            inertia_kgm2=as_floats('vehicle.inertia', v['vehicle.inertia'], 3),
+            u_min=as_floats('limits.u_min', v['limits.u_min'], 4),
+            u_max=as_floats('limits.u_max', v['limits.u_max'], 4))
+        box = SafeBox(as_floats('safe_box.min', v['safe_box.min'], 3),
+                      as_floats('safe_box.max', v['safe_box.max'], 3))
+        gains = BarrierGains(as_floats('gains.p_xy', v['gains.p_xy'], 4),
+                             as_floats('gains.p_z', v['gains.p_z'], 4))
+        cfg = FilterConfig(
+            box=box, gains=gains, vehicle=vehicle,
+            weights=as_floats('weights', v['weights'], 4),
+            slack_penalty=as_float('slack_penalty', v['slack_penalty']),
+            margin_m=as_float('margin_m', v['margin_m']),
+            buffer_m=as_float('buffer_m', v['buffer_m']),
+            solver=as_str('solver', v['solver']))
+    except ParameterError:
+        raise
+    except ValueError as exc:
+        raise _core_error(exc) from None
+    node = {
+        'state_timeout_s': as_float('state_timeout_s', v['state_timeout_s']),
+        'odom_match_timeout_s': as_float('odom_match_timeout_s',
+                                         v['odom_match_timeout_s']),
+        'world_frame': as_str('world_frame', v['world_frame']),
+        'body_frame': as_str('body_frame', v['body_frame']),
+        'enabled': as_bool('enabled', v['enabled']),
+        'diagnostics_period_s': as_float('diagnostics_period_s',
+                                         v['diagnostics_period_s']),
+    }
+    for name in ('state_timeout_s', 'diagnostics_period_s'):
+        if node[name] <= 0.0:
+            raise ParameterError(f'parameter {name}: expected a value > 0, '
+                                 f'got {node[name]!r}')
+    if node['odom_match_timeout_s'] < 0.0:
+        raise ParameterError('parameter odom_match_timeout_s: expected a value '
+                             f">= 0, got {node['odom_match_timeout_s']!r}")
+    return cfg, node
+
+
+def make_node(**node_kwargs):
+    """Build the cbf_filter node (rclpy must be initialised)."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from geometry_msgs.msg import WrenchStamped
+    from nav_msgs.msg import Odometry
+    from rcl_interfaces.msg import SetParametersResult
+    from rclpy.clock import Clock, ClockType
+    from rclpy.node import Node
+
+    class CbfFilterNode(Node):
+        """The filter node (see the module docstring)."""
+
+        def __init__(self):
+            super().__init__(NODE_NAME, **node_kwargs)
+            self._values = declare_all(self, PARAMETERS)
+            cfg, self._settings = settings_from_parameters(self._values)
+            self._filter = SafetyFilter(cfg)
+            self._msgs = (WrenchStamped, DiagnosticArray, DiagnosticStatus,
+                          KeyValue)
+            # per-step messages are reused; only their fields change
+            self._out = WrenchStamped()
+            self._status_msg = DiagnosticArray()
+            step = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: step')
+            step.values = [KeyValue(key='slack_m'), KeyValue(key='solve_time_us')]
+            self._status_msg.status = [step]
+            self._odom_buf = deque(maxlen=32)        # (stamp_ns, x, t_recv)
+            self._last_odom_stamp = None
+            self._last_cmd_stamp = None
+            self._pending = None                     # (msg, wall time)
+            self._last_safe = self._filter.hover_command()
+            self.counts = {'commands': 0, 'published': 0, 'pass_through': 0,
+                           'active': 0, 'relaxed': 0, 'fallback': 0, 'stale': 0,
+                           'disabled': 0, 'rejected_odom': 0,
+                           'rejected_command': 0, 'unmatched': 0,
+                           'param_rejected': 0, 'rescued': 0}
+            self._times = deque(maxlen=2000)
+            self._diag_count = 0
+            self._last = None                        # last FilterResult
+            self._warned = {}
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            self._pub = self.create_publisher(WrenchStamped, 'wrench_safe',
+                                              COMMAND_QOS)
+            self._status_pub = self.create_publisher(DiagnosticArray,
+                                                     'cbf_status', COMMAND_QOS)
+            self._diag_pub = self.create_publisher(DiagnosticArray,
+                                                   '/diagnostics', 10)
+            self.create_subscription(Odometry, 'odom', self._on_odom, ODOM_QOS)
+            self.create_subscription(WrenchStamped, 'wrench_nominal',
+                                     self._on_nominal, COMMAND_QOS)
+            wall = Clock(clock_type=ClockType.STEADY_TIME)
+            self._diag_timer = self.create_timer(
+                self._settings['diagnostics_period_s'], self._publish_diagnostics,
+                clock=wall)
+            self._match_timer = self.create_timer(0.005, self._flush_pending,
+                                                  clock=wall)
+            self.get_logger().info(
+                f'filtering with box {list(cfg.box.min_m)}..{list(cfg.box.max_m)}, '
+                f'solver {cfg.solver}, enabled {self._settings["enabled"]}')
+
+        # -- parameters -------------------------------------------------
+        def _on_set_parameters(self, params):
+            new = dict(self._values)
+            for p in params:
+                if p.name == 'use_sim_time':
+                    continue
+                if p.name not in PARAMETERS:
+                    self.counts['param_rejected'] += 1
+                    return SetParametersResult(
+                        successful=False, reason=f'unknown parameter {p.name}')
+                new[p.name] = p.value
+            try:
+                cfg, settings = settings_from_parameters(new)
+            except ParameterError as exc:
+                self.counts['param_rejected'] += 1
+                self.get_logger().warning(f'rejected parameter change: {exc}')
+                return SetParametersResult(successful=False, reason=str(exc))
+            self._values = new
+            if cfg != self._filter.config:
+                self._filter = SafetyFilter(cfg)
+                self.get_logger().info('new filter configuration in force')
+            if settings['diagnostics_period_s'] != self._settings['diagnostics_period_s']:
+                self._diag_timer.timer_period_ns = int(
+                    settings['diagnostics_period_s'] * 1e9)
+            self._settings = settings
+            return SetParametersResult(successful=True)
+
+        # -- inputs -----------------------------------------------------
+        def _warn(self, key, text):
+            """Log a warning at most once per second per kind."""
+            now = time.monotonic()
+            if now - self._warned.get(key, -1e9) >= 1.0:
+                self._warned[key] = now
+                self.get_logger().warning(text)
+
+        def _check_frame(self, got, expected, what):
+            if expected and got != expected:
+                raise InputRejected(f'{what} is {got!r}, expected {expected!r}')
+
+        def _on_odom(self, msg):
+            try:
+                self._check_frame(msg.header.frame_id,
+                                  self._settings['world_frame'],
+                                  'odometry header.frame_id')
+                self._check_frame(msg.child_frame_id, self._settings['body_frame'],
+                                  'odometry child_frame_id')
+                stamp = stamp_to_ns(msg.header.stamp)
+                if self._last_odom_stamp is not None and stamp < self._last_odom_stamp:
+                    raise InputRejected(
+                        f'odometry stamp went backwards ({stamp} ns < '
+                        f'{self._last_odom_stamp} ns)')
+                x = odometry_to_state(msg)
+            except InputRejected as exc:
+                self.counts['rejected_odom'] += 1
+                self._warn('odom', f'rejected odometry: {exc}; keeping the last '
+                                   'valid state')
+                return
+            self._last_odom_stamp = stamp
+            self._odom_buf.append((stamp, x, self.get_clock().now().nanoseconds))
+            if self._pending is not None and stamp >= self._pending[2]:
+                pending, self._pending = self._pending, None
+                self._process(*pending[:3])
+
+        def _on_nominal(self, msg):
+            try:
+                self._check_frame(msg.header.frame_id, self._settings['body_frame'],
+                                  'command header.frame_id')
+                stamp = stamp_to_ns(msg.header.stamp)
+                if self._last_cmd_stamp is not None and stamp < self._last_cmd_stamp:
+                    raise InputRejected(
+                        f'command stamp went backwards ({stamp} ns < '
+                        f'{self._last_cmd_stamp} ns)')
+                u0 = wrench_to_command(msg)
+            except InputRejected as exc:
+                self.counts['rejected_command'] += 1
+                self._warn('cmd', f'rejected nominal command: {exc}')
+                return
+            self._last_cmd_stamp = stamp
+            if self._pending is not None:             # superseded: answer it now
+                self._process(*self._pending[:3])
+                self._pending = None
+            newest = self._odom_buf[-1][0] if self._odom_buf else None
+            if (newest is not None and newest < stamp
+                    and self._settings['odom_match_timeout_s'] > 0.0):
+                # its state is on the way
+                self._pending = (msg, u0, stamp, time.monotonic())
+                return
+            self._process(msg, u0, stamp)
+
+        def _flush_pending(self):
+            if self._pending is None:
+                return
+            if time.monotonic() - self._pending[3] >= self._settings['odom_match_timeout_s']:
+                pending, self._pending = self._pending, None
+                self._process(*pending[:3])
+
+        # -- the step ---------------------------------------------------
+        def _state_for(self, stamp):
+            """Return (x, matched, age_ns) for a command stamp, or None."""
+            if not self._odom_buf:
+                return None
+            now = self.get_clock().now().nanoseconds
+            for s, x, t_recv in reversed(self._odom_buf):
+                if s == stamp:
+                    return x, True, now - t_recv
+            s, x, t_recv = self._odom_buf[-1]
+            return x, False, now - t_recv
+
+        def _process(self, msg, u0, stamp):
+            self.counts['commands'] += 1
+            found = self._state_for(stamp)
+            filt = self._filter
+            result = None
+            if found is None or found[2] > self._settings['state_timeout_s'] * 1e9:
+                self.counts['stale'] += 1
+                self._warn('stale', 'no fresh odometry (older than '
+                           f"{self._settings['state_timeout_s']} s): publishing the "
+                           'fallback (hover thrust, zero torque)')
+                cmd = filt.hover_command()
+                status = 'stale'
+            elif not self._settings['enabled']:
+                self.counts['disabled'] += 1
+                cmd = filt.config.vehicle.clip(u0)
+                status = 'disabled'
+            else:
+                x, matched, _ = found
+                if not matched:
+                    self.counts['unmatched'] += 1
+                result = filt.step(x, u0)
+                self._times.append(result.solve_time_s)
+                cmd = result.command
+                status = result.status.value
+                self.counts[status] += 1
+                self.counts['rescued'] += int(result.rescued)
+                self._last = result
+                if result.status in (FilterStatus.RELAXED, FilterStatus.FALLBACK):
+                    self._warn(status, f'filter {status}: slack {result.slack_m:.3g} m, '
+                                       f'the CBF guarantee is off for this step')
+            if not np.all(np.isfinite(cmd)):        # cannot happen; never publish NaN
+                cmd = filt.hover_command()
+                status = 'fallback'
+            self._last_safe = cmd
+            out = self._out
+            out.header = msg.header
+            command_to_wrench(cmd, out)
+            self._pub.publish(out)
+            self.counts['published'] += 1
+            self._publish_status(msg.header, status, result)
+
+        def _publish_status(self, header, status, result):
+            arr = self._status_msg
+            arr.header = header
+            st = arr.status[0]
+            st.message = status
+            st.level = _LEVEL[status]
+            slack = result.slack_m if result is not None else float('nan')
+            solve = result.solve_time_s * 1e6 if result is not None else float('nan')
+            st.values[0].value = repr(float(slack))
+            st.values[1].value = f'{solve:.1f}'
+            self._status_pub.publish(arr)
+
+        def close(self):
+            """Write the publish counts if the orchestrator asked for them."""
+            write_stats(self, {self._pub.topic_name: self.counts['published'],
+                               self._status_pub.topic_name: self.counts['published'],
+                               self._diag_pub.topic_name: self._diag_count})
+
+        # -- diagnostics ------------------------------------------------
+        def _publish_diagnostics(self):
+            DiagnosticArray, DiagnosticStatus, KeyValue = self._msgs[1:]
+            c = self.counts
+            res = self._last
+            times = np.array(self._times) * 1e6 if self._times else None
+            if c['fallback'] or c['stale']:
+                level, text = 2, 'fallback or stale-state commands published'
+            elif c['relaxed']:
+                level, text = 1, 'relaxed steps: guarantee was off at times'
+            elif c['commands'] == 0:
+                level, text = 1, 'no commands yet'
+            else:
+                level, text = 0, 'filtering'
+            if not self._settings['enabled']:
+                level, text = 1, 'disabled: passing nominal commands through'
+            st = DiagnosticStatus()
+            st.name = f'{self.get_fully_qualified_name()}: safety filter'
+            st.hardware_id = self.get_namespace()
+            st.level = bytes([level])
+            st.message = text
+            kv = [('status', res.status.value if res else 'none'),
+                  ('active_faces', ' '.join(res.active_faces) if res else ''),
+                  ('min_barrier', f'{res.min_barrier:.6g}' if res else 'nan'),
+                  ('slack_m', f'{res.slack_m:.6g}' if res else 'nan'),
+                  ('solve_time_median_us',
+                   f'{np.median(times):.1f}' if times is not None else 'nan'),
+                  ('solve_time_p99_us',
+                   f'{np.percentile(times, 99):.1f}' if times is not None else 'nan'),
+                  ('solve_time_max_us',
+                   f'{times.max():.1f}' if times is not None else 'nan')]
+            kv += [(f'count_{k}', str(v)) for k, v in c.items()]
+            st.values = [KeyValue(key=k, value=v) for k, v in kv]
+            arr = DiagnosticArray()
+            arr.header.stamp = self.get_clock().now().to_msg()
+            arr.status = [st]
+            self._diag_pub.publish(arr)
+            self._diag_count += 1
+
+    return CbfFilterNode()
+
+
+make_node.node_name = NODE_NAME
+
+
+def main(args=None):
+    """Run the cbf_filter node (console script entry point)."""
+    import sys
+    return sys.exit(run_node(make_node, args))
+
+
+if __name__ == '__main__':
+    main()

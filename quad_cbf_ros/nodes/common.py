@@ -1,0 +1,318 @@
+"""
+Shared pieces of the ROS 2 node adapters: QoS, conversions, parameters.
+
+Everything here is thin: messages are converted to the core's plain numpy
+types and back, and parameters are validated by building the core's frozen
+dataclasses. rclpy is imported here and in the node modules only.
+
+QoS (chosen on purpose):
+
+* Commands (``wrench_nominal``, ``wrench_safe``) and the per-step status:
+  reliable, keep-last 10, volatile. A command must not be dropped silently
+  (the lockstep simulator waits for it), but a deep queue of old commands is
+  worthless to a vehicle, so the history is shallow.
+* Odometry: reliable, keep-last 10. The filter only ever uses the newest
+  state (or the one whose stamp matches the command), so a deeper queue
+  adds nothing; reliable rather than best-effort because in lockstep every
+  tick's state must arrive, and on one host the cost is negligible. Users
+  with a lossy best-effort estimator can set the publisher to best effort:
+  a reliable subscription does not match it, so ``odom_reliability``
+  selects the subscription's policy.
+* ``/clock``: reliable, keep-last 10 (what rclpy's time source subscribes
+  with), ``/diagnostics``: reliable, keep-last 10.
+"""
+
+import json
+import math
+import os
+
+import numpy as np
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
+                       ReliabilityPolicy)
+
+from ..core.rotation import rotation_matrix
+
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+#: |norm(q) - 1| above this rejects an odometry quaternion as non-unit
+QUATERNION_NORM_TOLERANCE = 1e-3
+#: |force.x|, |force.y| above this (N) rejects a nominal command
+LATERAL_FORCE_TOLERANCE_N = 1e-6
+
+
+def stamp_to_ns(stamp):
+    """Return a builtin_interfaces/Time as integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns, stamp):
+    """Write integer nanoseconds ``ns`` into the Time message ``stamp``."""
+    stamp.sec = int(ns // 1_000_000_000)
+    stamp.nanosec = int(ns % 1_000_000_000)
+    return stamp
+
+
+class InputRejected(ValueError):
+    """A message failed validation; the text says why."""
+
+
+def odometry_to_state(msg):
+    """
+    Convert nav_msgs/Odometry (REP 105) to the core's flat state (13,).
+
+    The pose is in ``header.frame_id`` (world, z up); the twist is in
+    ``child_frame_id`` (body). The body linear velocity is rotated into the
+    world frame; the body angular velocity is the body rates (p, q, r).
+
+    Raises
+    ------
+    InputRejected
+        Non-finite values or a quaternion whose norm is not 1 (within
+        QUATERNION_NORM_TOLERANCE).
+
+    """
+    p = msg.pose.pose.position
+    o = msg.pose.pose.orientation
+    lv = msg.twist.twist.linear
+    av = msg.twist.twist.angular
+    vals = (p.x, p.y, p.z, o.x, o.y, o.z, o.w, lv.x, lv.y, lv.z,
+            av.x, av.y, av.z)
+    if not all(math.isfinite(v) for v in vals):
+        raise InputRejected('odometry has a NaN or Inf value')
+    q = np.array((o.x, o.y, o.z, o.w))
+    n = float(np.linalg.norm(q))
+    if abs(n - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise InputRejected(f'odometry quaternion has norm {n:.6g}, not 1')
+    q /= n
+    v_world = rotation_matrix(q) @ np.array((lv.x, lv.y, lv.z))
+    return np.array((p.x, p.y, p.z, v_world[0], v_world[1], v_world[2],
+                     q[0], q[1], q[2], q[3], av.x, av.y, av.z))
+
+
+def state_to_odometry(x, msg):
+    """Fill nav_msgs/Odometry ``msg`` from a flat state (REP 105 frames)."""
+    R = rotation_matrix(x[6:10])
+    v_body = R.T @ x[3:6]
+    pose = msg.pose.pose
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in x[0:3])
+    o = pose.orientation
+    o.x, o.y, o.z, o.w = (float(v) for v in x[6:10])
+    tw = msg.twist.twist
+    tw.linear.x, tw.linear.y, tw.linear.z = (float(v) for v in v_body)
+    tw.angular.x, tw.angular.y, tw.angular.z = (float(v) for v in x[10:13])
+    return msg
+
+
+def wrench_to_command(msg):
+    """
+    Convert geometry_msgs/WrenchStamped (body frame) to u = [f_T, tau] (4,).
+
+    ``force.z`` is the collective thrust f_T (N); ``force.x`` and ``force.y``
+    must be zero (a quadrotor cannot push sideways); ``torque`` is in N m.
+
+    Raises
+    ------
+    InputRejected
+        Non-finite values or a lateral force.
+
+    """
+    f = msg.wrench.force
+    t = msg.wrench.torque
+    vals = (f.x, f.y, f.z, t.x, t.y, t.z)
+    if not all(math.isfinite(v) for v in vals):
+        raise InputRejected('wrench has a NaN or Inf value')
+    if abs(f.x) > LATERAL_FORCE_TOLERANCE_N or abs(f.y) > LATERAL_FORCE_TOLERANCE_N:
+        raise InputRejected(f'wrench has a lateral force ({f.x:.6g}, {f.y:.6g}) N; '
+                            'force.x and force.y must be 0')
+    return np.array((f.z, t.x, t.y, t.z))
+
+
+def command_to_wrench(u, msg):
+    """Fill geometry_msgs/WrenchStamped ``msg`` from u = [f_T, tau] (4,)."""
+    w = msg.wrench
+    w.force.x = 0.0
+    w.force.y = 0.0
+    w.force.z = float(u[0])
+    w.torque.x, w.torque.y, w.torque.z = float(u[1]), float(u[2]), float(u[3])
+    return msg
+
+
+# -- parameters -----------------------------------------------------------
+
+class ParameterError(ValueError):
+    """A node parameter is invalid; the text names it."""
+
+
+def _expect(name, expected, value):
+    return ParameterError(f'parameter {name}: expected {expected}, got {value!r}')
+
+
+def as_float(name, value):
+    """Check a parameter holds a finite number (int accepted); return float."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _expect(name, 'a number', value)
+    out = float(value)
+    if not math.isfinite(out):
+        raise _expect(name, 'a finite number', value)
+    return out
+
+
+def as_floats(name, value, length):
+    """Check a parameter holds ``length`` finite numbers; return a tuple."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, '__len__'):
+        raise _expect(name, f'a list of {length} numbers', value)
+    vals = list(value)
+    if len(vals) != length:
+        raise _expect(name, f'a list of {length} numbers', vals)
+    return tuple(as_float(f'{name}[{i}]', v) for i, v in enumerate(vals))
+
+
+def as_bool(name, value):
+    """Check a parameter holds a boolean."""
+    if not isinstance(value, bool):
+        raise _expect(name, 'true or false', value)
+    return value
+
+
+def as_str(name, value):
+    """Check a parameter holds a string."""
+    if not isinstance(value, str):
+        raise _expect(name, 'a string', value)
+    return value
+
+
+def as_int(name, value):
+    """Check a parameter holds an integer."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _expect(name, 'an integer', value)
+    return value
+
+
+def declare_all(node, spec):
+    """
+    Declare every parameter of ``spec`` and refuse unknown overrides.
+
+    ``spec`` maps name -> (default, description). Parameters are declared
+    with dynamic typing so a wrong type reaches our validation (which names
+    it) rather than failing inside rclpy. Returns {name: value}.
+
+    Raises
+    ------
+    ParameterError
+        A parameter file or command line set a name that is not in spec.
+
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+    overrides = getattr(node, '_parameter_overrides', {}) or {}
+    unknown = sorted(n for n in overrides
+                     if n not in spec and n != 'use_sim_time')
+    if unknown:
+        raise ParameterError(
+            f'unknown parameter(s) {unknown} for node {node.get_name()}; '
+            f'known: {sorted(spec)}')
+    values = {}
+    for name, (default, description) in spec.items():
+        desc = ParameterDescriptor(description=description, dynamic_typing=True)
+        values[name] = node.declare_parameter(name, default, desc).value
+    return values
+
+
+def as_list(value):
+    """Return tuples and arrays as lists, for ROS parameter defaults."""
+    if isinstance(value, (tuple, list, np.ndarray)):
+        return [float(v) for v in value]
+    return value
+
+
+def write_stats(node, published):
+    """Write {'published': {...}, 'counts': {...}} to $QUAD_CBF_STATS_FILE."""
+    path = os.environ.get('QUAD_CBF_STATS_FILE')
+    if not path:
+        return
+    try:
+        with open(path, 'w', encoding='utf-8') as fh:
+            json.dump({'node': node.get_fully_qualified_name(),
+                       'published': published, 'counts': node.counts}, fh,
+                      indent=2, sort_keys=True)
+    except OSError as exc:
+        node.get_logger().error(f'cannot write stats to {path}: {exc}')
+
+
+def make_executor(context=None):
+    """
+    Return the executor the nodes spin with.
+
+    ``rclpy.experimental.EventsExecutor`` when available (a C++ event queue:
+    the lockstep round trip costs about a third less CPU than with the
+    SingleThreadedExecutor), else the SingleThreadedExecutor. The
+    MultiThreadedExecutor is never used: on two cores its thread hand-offs
+    cost 150-300 ms per round trip. ``QUAD_CBF_EXECUTOR=single`` forces the
+    SingleThreadedExecutor. Always driven with ``spin_once`` from the main
+    thread (the EventsExecutor's ``spin()`` from another thread is known to
+    deliver nothing and ignore SIGTERM).
+    """
+    from rclpy.executors import SingleThreadedExecutor
+    if os.environ.get('QUAD_CBF_EXECUTOR', 'events') != 'single':
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor(context=context)
+        except ImportError:
+            pass
+    return SingleThreadedExecutor(context=context)
+
+
+def spin_until_shutdown(executor, context=None):
+    """Spin with ``spin_once`` until the context shuts down."""
+    import rclpy
+    while rclpy.ok(context=context):
+        executor.spin_once(timeout_sec=0.1)
+
+
+def run_node(make_node, args=None, executor_factory=None):
+    """
+    Run a node with the Jazzy boilerplate and return the exit code.
+
+    ``make_node()`` builds the node after ``rclpy.init``; a ParameterError
+    raised there is reported in one line and gives exit code 2. A node with
+    a ``spin(executor)`` method drives its own loop (the lockstep
+    simulator); others are spun until shutdown. ``close()`` runs on the way
+    out, whatever happened.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = make_node()
+        executor = (executor_factory or make_executor)()
+        executor.add_node(node)
+        spin = getattr(node, 'spin', None)
+        if spin is not None:
+            spin(executor)
+        else:
+            spin_until_shutdown(executor)
+    except ParameterError as exc:
+        # one clear line, then exit: a node must not run on bad parameters
+        rclpy.logging.get_logger(getattr(make_node, 'node_name', 'quad_cbf_ros')
+                                 ).fatal(f'refusing to start: {exc}')
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            code = code or getattr(node, 'exit_code', 0)
+            close = getattr(node, 'close', None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

@@ -1,0 +1,148 @@
+"""
+The paper's two nominal controllers as ROS 2 nodes.
+
+* ``pd_tracker``: the cascaded PD tracker of the spiral (Section IV-A).
+* ``barrel_roll``: the constant barrel-roll command (Section IV-B).
+
+Both answer every ``odom`` message with one ``wrench_nominal`` carrying that
+message's stamp (so the filter and a lockstep simulator can pair them), in
+the body frame given by ``body_frame``. Time for the reference is the odom
+stamp in seconds (simulation time starts at 0).
+"""
+
+from .common import (as_float, as_floats, as_list, as_str, COMMAND_QOS,
+                     command_to_wrench, declare_all, InputRejected, ODOM_QOS,
+                     odometry_to_state, ParameterError, run_node, stamp_to_ns,
+                     write_stats)
+from ..core.controllers import (BARREL_ROLL_COMMAND, ConstantCommand, PDGains,
+                                PDTracker, SpiralReference)
+from ..core.vehicle import VehicleParams
+
+_V = VehicleParams()
+_R = SpiralReference()
+_G = PDGains()
+
+VEHICLE_PARAMETERS = {
+    'vehicle.mass': (_V.mass_kg, 'Vehicle mass, kg.'),
+    'vehicle.inertia': (as_list(_V.inertia_kgm2), 'Body inertia diagonal, kg m^2.'),
+    'limits.u_min': (as_list(_V.u_min), 'Output lower bounds [f_T, tau_x, tau_y, tau_z].'),
+    'limits.u_max': (as_list(_V.u_max), 'Output upper bounds [f_T, tau_x, tau_y, tau_z].'),
+    'body_frame': ('base_link', 'frame_id of the published command.'),
+}
+PD_PARAMETERS = dict(VEHICLE_PARAMETERS, **{
+    'reference.radial_rate_mps': (_R.radial_rate_mps, 'Spiral radius growth a, m/s.'),
+    'reference.angular_rate_rps': (_R.angular_rate_rps, 'Spiral angular rate w, rad/s.'),
+    'reference.z0_m': (_R.z0_m, 'Spiral start height, m.'),
+    'reference.climb_rate_mps': (_R.climb_rate_mps, 'Spiral climb rate, m/s.'),
+    'reference.yaw_rad': (_R.yaw_rad, 'Yaw reference, rad.'),
+    'gains.kp_pos': (as_list(_G.kp_pos), 'Position P gains, 1/s^2.'),
+    'gains.kd_pos': (as_list(_G.kd_pos), 'Velocity D gains, 1/s.'),
+    'gains.att_freq_rps': (as_list(_G.att_freq_rps), 'Attitude loop natural frequencies, rad/s.'),
+    'gains.att_damping': (_G.att_damping, 'Attitude loop damping ratio.'),
+})
+BARREL_PARAMETERS = dict(VEHICLE_PARAMETERS, **{
+    'command': (as_list(BARREL_ROLL_COMMAND),
+                'Constant command [f_T N, tau_x, tau_y, tau_z N m].'),
+})
+
+
+def vehicle_from_parameters(v):
+    """Build VehicleParams from the vehicle.* and limits.* parameters."""
+    try:
+        return VehicleParams(
+            mass_kg=as_float('vehicle.mass', v['vehicle.mass']),
+            inertia_kgm2=as_floats('vehicle.inertia', v['vehicle.inertia'], 3),
+            u_min=as_floats('limits.u_min', v['limits.u_min'], 4),
+            u_max=as_floats('limits.u_max', v['limits.u_max'], 4))
+    except ParameterError:
+        raise
+    except ValueError as exc:
+        raise ParameterError(f'parameter {exc}') from None
+
+
+def pd_controller_from_parameters(v):
+    """Build the PDTracker from parameter values (raises ParameterError)."""
+    veh = vehicle_from_parameters(v)
+    try:
+        ref = SpiralReference(*(as_float(f'reference.{k}', v[f'reference.{k}'])
+                                for k in ('radial_rate_mps', 'angular_rate_rps',
+                                          'z0_m', 'climb_rate_mps', 'yaw_rad')))
+        gains = PDGains(as_floats('gains.kp_pos', v['gains.kp_pos'], 3),
+                        as_floats('gains.kd_pos', v['gains.kd_pos'], 3),
+                        as_floats('gains.att_freq_rps', v['gains.att_freq_rps'], 3),
+                        as_float('gains.att_damping', v['gains.att_damping']))
+    except ParameterError:
+        raise
+    except ValueError as exc:
+        raise ParameterError(f'parameter gains.{exc}') from None
+    return PDTracker(ref, gains, veh)
+
+
+def barrel_controller_from_parameters(v):
+    """Build the ConstantCommand from parameter values."""
+    veh = vehicle_from_parameters(v)
+    return ConstantCommand(as_floats('command', v['command'], 4), veh)
+
+
+def _make(name, spec, build):
+    def make_node(**node_kwargs):
+        from geometry_msgs.msg import WrenchStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.node import Node
+
+        class NominalNode(Node):
+            """Answer each odometry message with a stamped nominal command."""
+
+            def __init__(self):
+                super().__init__(name, **node_kwargs)
+                values = declare_all(self, spec)
+                self._controller = build(values)
+                self._frame = as_str('body_frame', values['body_frame'])
+                self._msg = WrenchStamped
+                self.counts = {'published': 0, 'rejected_odom': 0}
+                self._pub = self.create_publisher(WrenchStamped, 'wrench_nominal',
+                                                  COMMAND_QOS)
+                self.create_subscription(Odometry, 'odom', self._on_odom, ODOM_QOS)
+
+            def _on_odom(self, msg):
+                try:
+                    x = odometry_to_state(msg)
+                except InputRejected as exc:
+                    self.counts['rejected_odom'] += 1
+                    self.get_logger().warning(f'rejected odometry: {exc}',
+                                              throttle_duration_sec=1.0)
+                    return
+                t = stamp_to_ns(msg.header.stamp) * 1e-9
+                u = self._controller(t, x)
+                out = self._msg()
+                out.header.stamp = msg.header.stamp
+                out.header.frame_id = self._frame
+                command_to_wrench(u, out)
+                self._pub.publish(out)
+                self.counts['published'] += 1
+
+            def close(self):
+                """Write the publish counts if the orchestrator asked for them."""
+                write_stats(self, {self._pub.topic_name: self.counts['published']})
+
+        return NominalNode()
+
+    make_node.node_name = name
+    return make_node
+
+
+make_pd_tracker = _make('pd_tracker', PD_PARAMETERS, pd_controller_from_parameters)
+make_barrel_roll = _make('barrel_roll', BARREL_PARAMETERS,
+                         barrel_controller_from_parameters)
+
+
+def main_pd_tracker(args=None):
+    """Run the pd_tracker node."""
+    import sys
+    sys.exit(run_node(make_pd_tracker, args))
+
+
+def main_barrel_roll(args=None):
+    """Run the barrel_roll node."""
+    import sys
+    sys.exit(run_node(make_barrel_roll, args))

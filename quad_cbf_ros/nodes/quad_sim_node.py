@@ -1,0 +1,279 @@
+"""
+``quad_sim``: PyBullet rigid-body quadrotor publishing odometry and /clock.
+
+Publishes ``odom`` (nav_msgs/Odometry, REP 105: pose in ``world_frame``,
+twist in ``body_frame``) at ``control_rate_hz`` and ``/clock`` with the
+simulation time; applies ``wrench_safe`` (geometry_msgs/WrenchStamped, body
+frame: force.z = collective thrust, torque = body torques), clipped to the
+input limits as real actuators saturate, on every physics step.
+
+Modes
+-----
+lockstep (default for scenarios)
+    For tick k it publishes /clock = t_k and the odometry stamped t_k, then
+    waits (wall clock, ``lockstep_timeout_s``) for a ``wrench_safe`` stamped
+    t_k before stepping ``physics_rate_hz / control_rate_hz`` physics steps.
+    On a timeout it holds the last command, counts a miss and warns.
+    Deterministic: the same inputs give the same trajectory.
+free-running
+    Steps in real time (scaled by ``real_time_factor``) on a wall timer,
+    applying the newest ``wrench_safe``; for outside controllers.
+
+With ``duration_s`` > 0 the node stops after that much simulated time and
+exits with code 0.
+"""
+
+import time
+
+from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str,
+                     CLOCK_QOS, COMMAND_QOS, declare_all, InputRejected,
+                     ns_to_stamp, ODOM_QOS, ParameterError, run_node,
+                     stamp_to_ns, state_to_odometry, wrench_to_command,
+                     write_stats)
+from ..core.dynamics import State
+from ..core.vehicle import VehicleParams
+
+NODE_NAME = 'quad_sim'
+_V = VehicleParams()
+
+PARAMETERS = {
+    'vehicle.mass': (_V.mass_kg, 'Vehicle mass, kg.'),
+    'vehicle.inertia': (as_list(_V.inertia_kgm2), 'Body inertia diagonal, kg m^2.'),
+    'limits.u_min': (as_list(_V.u_min), 'Actuator lower bounds [f_T, tau_x, tau_y, tau_z].'),
+    'limits.u_max': (as_list(_V.u_max), 'Actuator upper bounds [f_T, tau_x, tau_y, tau_z].'),
+    'initial_state.position_m': ([0.0, 0.0, 3.0], 'Initial position, m, world.'),
+    'initial_state.velocity_mps': ([0.0, 0.0, 0.0], 'Initial velocity, m/s, world.'),
+    'initial_state.rpy_rad': ([0.0, 0.0, 0.0], 'Initial Z-Y-X roll, pitch, yaw, rad.'),
+    'initial_state.body_rates_rps': ([0.0, 0.0, 0.0], 'Initial body rates, rad/s.'),
+    'physics_rate_hz': (1000.0, 'Physics step rate, Hz (a multiple of control_rate_hz).'),
+    'control_rate_hz': (200.0, 'Odometry / control rate, Hz.'),
+    'lockstep': (True, 'Wait for the command of each tick before stepping.'),
+    'lockstep_timeout_s': (2.0, "Wall time to wait for a tick's command, s."),
+    'real_time_factor': (1.0, 'Free-running speed relative to real time.'),
+    'duration_s': (0.0, 'Stop after this much simulated time, s (0: never).'),
+    'start_after_subscribers': (0, 'Wait until odom has this many subscribers.'),
+    'startup_timeout_s': (30.0, 'Give up waiting for subscribers after this, s.'),
+    'initial_command': ([0.0, 0.0, 0.0, 0.0], 'Command held until the first arrives.'),
+    'world_frame': ('world', 'Odometry header.frame_id.'),
+    'body_frame': ('base_link', 'Odometry child_frame_id.'),
+}
+
+
+def settings_from_parameters(v):
+    """Validate the simulator's parameters; return a settings dict."""
+    try:
+        vehicle = VehicleParams(
+            mass_kg=as_float('vehicle.mass', v['vehicle.mass']),
+            inertia_kgm2=as_floats('vehicle.inertia', v['vehicle.inertia'], 3),
+            u_min=as_floats('limits.u_min', v['limits.u_min'], 4),
+            u_max=as_floats('limits.u_max', v['limits.u_max'], 4))
+        state = State.from_euler(
+            as_floats('initial_state.position_m', v['initial_state.position_m'], 3),
+            as_floats('initial_state.velocity_mps', v['initial_state.velocity_mps'], 3),
+            as_floats('initial_state.rpy_rad', v['initial_state.rpy_rad'], 3),
+            as_floats('initial_state.body_rates_rps',
+                      v['initial_state.body_rates_rps'], 3))
+    except ParameterError:
+        raise
+    except ValueError as exc:
+        raise ParameterError(f'parameter {exc}') from None
+    s = {'vehicle': vehicle, 'state': state}
+    for name in ('physics_rate_hz', 'control_rate_hz', 'lockstep_timeout_s',
+                 'real_time_factor', 'startup_timeout_s'):
+        s[name] = as_float(name, v[name])
+        if s[name] <= 0.0:
+            raise ParameterError(f'parameter {name}: expected a value > 0, '
+                                 f'got {s[name]!r}')
+    s['duration_s'] = as_float('duration_s', v['duration_s'])
+    if s['duration_s'] < 0.0:
+        raise ParameterError(f"parameter duration_s: expected >= 0, got {s['duration_s']!r}")
+    ratio = s['physics_rate_hz'] / s['control_rate_hz']
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ParameterError(
+            'parameter physics_rate_hz: expected an integer multiple of '
+            f"control_rate_hz ({s['control_rate_hz']!r}), got {s['physics_rate_hz']!r}")
+    s['substeps'] = int(round(ratio))
+    period_ns = 1e9 / s['control_rate_hz']
+    if abs(period_ns - round(period_ns)) > 1e-6:
+        raise ParameterError('parameter control_rate_hz: the period must be a whole '
+                             f"number of nanoseconds, got {s['control_rate_hz']!r}")
+    s['period_ns'] = int(round(period_ns))
+    s['lockstep'] = as_bool('lockstep', v['lockstep'])
+    s['start_after_subscribers'] = as_int('start_after_subscribers',
+                                          v['start_after_subscribers'])
+    s['initial_command'] = vehicle.clip(
+        as_floats('initial_command', v['initial_command'], 4))
+    s['world_frame'] = as_str('world_frame', v['world_frame'])
+    s['body_frame'] = as_str('body_frame', v['body_frame'])
+    return s
+
+
+def make_node(**node_kwargs):
+    """Build the quad_sim node (rclpy initialised; imports pybullet)."""
+    import numpy as np
+    from geometry_msgs.msg import WrenchStamped
+    from nav_msgs.msg import Odometry
+    import rclpy
+    from rclpy.node import Node
+    from rosgraph_msgs.msg import Clock
+
+    from ..sim.pybullet_sim import PyBulletQuadSim
+
+    class QuadSimNode(Node):
+        """The simulator node (see the module docstring)."""
+
+        def __init__(self):
+            super().__init__(NODE_NAME, **node_kwargs)
+            values = declare_all(self, PARAMETERS)
+            s = self._s = settings_from_parameters(values)
+            self._sim = PyBulletQuadSim(s['vehicle'], s['state'],
+                                        physics_rate_hz=s['physics_rate_hz'])
+            self._odom_pub = self.create_publisher(Odometry, 'odom', ODOM_QOS)
+            self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
+            self.create_subscription(WrenchStamped, 'wrench_safe', self._on_cmd,
+                                     COMMAND_QOS)
+            # messages are reused: only stamps and numbers change per tick
+            self._odom_msg = Odometry()
+            self._odom_msg.header.frame_id = s['world_frame']
+            self._odom_msg.child_frame_id = s['body_frame']
+            self._clock_msg = Clock()
+            self._np = np
+            self._rclpy = rclpy
+            self._k = 0
+            self._u = np.array(s['initial_command'])
+            self._latest = None                 # (stamp_ns, u) newest command
+            self.counts = {'odom': 0, 'clock': 0, 'commands': 0, 'misses': 0,
+                           'rejected_command': 0, 'clipped': 0}
+            self._last_warn = -1e9
+            self.finished = False
+            self._steps = (int(round(s['duration_s'] * s['control_rate_hz']))
+                           if s['duration_s'] > 0 else None)
+            self.get_logger().info(
+                f"{'lockstep' if s['lockstep'] else 'free-running'} at "
+                f"{s['control_rate_hz']:g} Hz control, {s['physics_rate_hz']:g} Hz "
+                f"physics, mass {s['vehicle'].mass_kg} kg")
+
+        def _on_cmd(self, msg):
+            try:
+                u = wrench_to_command(msg)
+            except InputRejected as exc:
+                self.counts['rejected_command'] += 1
+                self.get_logger().warning(f'rejected command: {exc}',
+                                          throttle_duration_sec=1.0)
+                return
+            self.counts['commands'] += 1
+            self._latest = (stamp_to_ns(msg.header.stamp), u)
+
+        def _publish(self, t_ns):
+            # odometry first: the controller and the filter start on it
+            # while /clock goes out (they stamp by the odometry, not the clock)
+            od = self._odom_msg
+            ns_to_stamp(t_ns, od.header.stamp)
+            state_to_odometry(self._sim.state(), od)
+            self._odom_pub.publish(od)
+            self.counts['odom'] += 1
+            ns_to_stamp(t_ns, self._clock_msg.clock)
+            self._clock_pub.publish(self._clock_msg)
+            self.counts['clock'] += 1
+
+        def _apply(self, u):
+            clipped = self._s['vehicle'].clip(u)
+            if not self._np.array_equal(clipped, u):
+                self.counts['clipped'] += 1
+            self._u = clipped
+            self._sim.step(clipped, self._s['substeps'])
+
+        def _wait_for_graph(self, executor):
+            need = self._s['start_after_subscribers']
+            if need <= 0:
+                return True
+            deadline = time.monotonic() + self._s['startup_timeout_s']
+            while self._rclpy.ok() and time.monotonic() < deadline:
+                subs = self.count_subscribers(self._odom_pub.topic_name)
+                pubs = self.count_publishers('wrench_safe')
+                if subs >= need and (pubs >= 1 or not self._s['lockstep']):
+                    # let the matched endpoints finish discovery both ways
+                    end = time.monotonic() + 0.5
+                    while time.monotonic() < end:
+                        executor.spin_once(timeout_sec=0.05)
+                    return True
+                executor.spin_once(timeout_sec=0.05)
+            self.get_logger().error(
+                f'gave up after {self._s["startup_timeout_s"]} s waiting for {need} '
+                f'subscriber(s) on {self._odom_pub.topic_name}')
+            return False
+
+        def spin(self, executor):
+            """Run the simulation loop (called by run_node)."""
+            if not self._wait_for_graph(executor):
+                self.exit_code = 1
+                return
+            if self._s['lockstep']:
+                self._spin_lockstep(executor)
+            else:
+                self._spin_free(executor)
+            self.finished = True
+
+        def _spin_lockstep(self, executor):
+            period = self._s['period_ns']
+            timeout = self._s['lockstep_timeout_s']
+            while self._rclpy.ok() and (self._steps is None or self._k < self._steps):
+                t_ns = self._k * period
+                self._publish(t_ns)
+                deadline = time.monotonic() + timeout
+                got = None
+                while True:
+                    if self._latest is not None and self._latest[0] == t_ns:
+                        got = self._latest[1]
+                        break
+                    left = deadline - time.monotonic()
+                    if left <= 0.0 or not self._rclpy.ok():
+                        break
+                    executor.spin_once(timeout_sec=min(left, 0.1))
+                if got is None:
+                    self.counts['misses'] += 1
+                    now = time.monotonic()
+                    if now - self._last_warn > 1.0:
+                        self._last_warn = now
+                        self.get_logger().warning(
+                            f'lockstep: no wrench_safe stamped {t_ns * 1e-9:.3f} s '
+                            f'within {timeout} s; holding the last command '
+                            f"({self.counts['misses']} misses)")
+                    got = self._u
+                self._apply(got)
+                self._k += 1
+
+        def _spin_free(self, executor):
+            period = self._s['period_ns']
+            wall_period = period * 1e-9 / self._s['real_time_factor']
+            next_t = time.monotonic()
+            while self._rclpy.ok() and (self._steps is None or self._k < self._steps):
+                self._publish(self._k * period)
+                next_t += wall_period
+                while True:
+                    left = next_t - time.monotonic()
+                    if left <= 0.0:
+                        break
+                    executor.spin_once(timeout_sec=left)
+                if self._latest is not None:
+                    self._apply(self._latest[1])
+                else:
+                    self._apply(self._u)
+                self._k += 1
+
+        def close(self):
+            """Release PyBullet and write the publish counts if asked to."""
+            write_stats(self, {self._odom_pub.topic_name: self.counts['odom'],
+                               self._clock_pub.topic_name: self.counts['clock']})
+            self._sim.close()
+
+    return QuadSimNode()
+
+
+make_node.node_name = NODE_NAME
+
+
+def main(args=None):
+    """Run the quad_sim node."""
+    import sys
+    sys.exit(run_node(make_node, args))

@@ -1,0 +1,517 @@
+"""
+The ROS backend of ``quad_cbf_run``: start the graph, run, record, stop.
+
+``run_ros(scenario, out_dir, ...)``:
+
+1. writes one parameter file per node (``DIR/params/*.yaml``) from the
+   scenario, so a run can be repeated node by node;
+2. starts ``cbf_filter``, the nominal node (``pd_tracker`` or
+   ``barrel_roll``) and ``quad_sim`` (lockstep) as separate processes,
+   resolving the executables the way ``ros2 run`` does (the ament index:
+   ``<prefix>/lib/quad_cbf_ros/<name>``), else from the active environment;
+3. records the topics into a rosbag2 (MCAP) bag in ``DIR/bag`` from an
+   in-process node with raw (serialised) subscriptions, and keeps the raw
+   messages to build ``log.csv`` from the topics afterwards;
+4. starts the simulator only when every endpoint is matched, shows progress
+   in simulation time, and stops everything (SIGINT, then SIGTERM, then
+   SIGKILL) when the simulator finishes, a node dies, or the run stalls.
+
+DDS stays on this machine: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
+``ROS_DOMAIN_ID`` of its own are set unless the user set them.
+"""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+PACKAGE = 'quad_cbf_ros'
+DEFAULT_DOMAIN_ID = '42'
+#: topics recorded by default (relative names resolve in the namespace)
+DEFAULT_RECORD = ('odom', 'wrench_nominal', 'wrench_safe', 'cbf_status',
+                  '/diagnostics', '/clock')
+TOPIC_TYPES = {
+    'odom': 'nav_msgs/msg/Odometry',
+    'wrench_nominal': 'geometry_msgs/msg/WrenchStamped',
+    'wrench_safe': 'geometry_msgs/msg/WrenchStamped',
+    'cbf_status': 'diagnostic_msgs/msg/DiagnosticArray',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+    '/clock': 'rosgraph_msgs/msg/Clock',
+}
+NODE_MODULES = {
+    'cbf_filter': ('quad_cbf_ros.nodes.cbf_filter_node', 'main'),
+    'quad_sim': ('quad_cbf_ros.nodes.quad_sim_node', 'main'),
+    'pd_tracker': ('quad_cbf_ros.nodes.nominal_nodes', 'main_pd_tracker'),
+    'barrel_roll': ('quad_cbf_ros.nodes.nominal_nodes', 'main_barrel_roll'),
+}
+
+
+class RunFailed(RuntimeError):
+    """The ROS run did not complete; the message names the culprit."""
+
+
+def ros_environment(base=None):
+    """Return a copy of the environment with DDS kept on localhost."""
+    env = dict(os.environ if base is None else base)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('ROS_DOMAIN_ID', DEFAULT_DOMAIN_ID)
+    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    env['PYTHONUNBUFFERED'] = '1'
+    # children import the same quad_cbf_ros as this process (e.g. a source
+    # tree that is not installed)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    parts = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
+    if root not in parts:
+        env['PYTHONPATH'] = os.pathsep.join([root] + parts)
+    return env
+
+
+def resolve_executable(name):
+    """
+    Return the argv prefix that starts node ``name``.
+
+    Looked up like ``ros2 run``: ``<prefix>/lib/quad_cbf_ros/<name>`` of the
+    package's ament prefix; else the same layout under ``sys.prefix``; else
+    a console script on PATH; else ``python -c`` on the entry point.
+    """
+    candidates = []
+    try:
+        from ament_index_python.packages import get_package_prefix
+        candidates.append(os.path.join(get_package_prefix(PACKAGE), 'lib',
+                                       PACKAGE, name))
+    except Exception:  # noqa: BLE001 - not on an ament install
+        pass
+    candidates.append(os.path.join(sys.prefix, 'lib', PACKAGE, name))
+    for path in candidates:
+        if os.path.isfile(path) and os.access(path, os.X_OK):
+            return [path]
+    found = shutil.which(name)
+    if found:
+        return [found]
+    module, func = NODE_MODULES[name]
+    return [sys.executable, '-c', f'import sys; from {module} import {func}; '
+            f'sys.argv[0] = {name!r}; {func}()']
+
+
+def _ros_list(values):
+    return [float(v) for v in values]
+
+
+def node_parameters(scenario):
+    """Return {node name: parameter dict} for the scenario's graph."""
+    veh = scenario.vehicle
+    cfg = scenario.filter_config
+    vehicle = {'vehicle.mass': veh.mass_kg,
+               'vehicle.inertia': _ros_list(veh.inertia_kgm2),
+               'limits.u_min': _ros_list(veh.u_min),
+               'limits.u_max': _ros_list(veh.u_max)}
+    filt = dict(vehicle, **{
+        'use_sim_time': True,
+        'safe_box.min': _ros_list(cfg.box.min_m),
+        'safe_box.max': _ros_list(cfg.box.max_m),
+        'gains.p_xy': _ros_list(cfg.gains.p_xy),
+        'gains.p_z': _ros_list(cfg.gains.p_z),
+        'weights': _ros_list(cfg.weights),
+        'slack_penalty': cfg.slack_penalty,
+        'margin_m': cfg.margin_m,
+        'buffer_m': cfg.buffer_m,
+        'solver': cfg.solver,
+    })
+    st = scenario.initial_state
+    sim = dict(vehicle, **{
+        'initial_state.position_m': _ros_list(st.position_m),
+        'initial_state.velocity_mps': _ros_list(st.velocity_mps),
+        'initial_state.rpy_rad': _ros_list(st.euler_rpy_rad),
+        'initial_state.body_rates_rps': _ros_list(st.body_rates_rps),
+        'physics_rate_hz': scenario.physics_rate_hz,
+        'control_rate_hz': scenario.control_rate_hz,
+        'lockstep': True,
+        'duration_s': float(scenario.duration_s),
+    })
+    nom = scenario.nominal
+    if nom.kind == 'pd_tracker':
+        r, g = nom.reference, nom.gains
+        nominal = dict(vehicle, **{
+            'use_sim_time': True,
+            'reference.radial_rate_mps': r.radial_rate_mps,
+            'reference.angular_rate_rps': r.angular_rate_rps,
+            'reference.z0_m': r.z0_m,
+            'reference.climb_rate_mps': r.climb_rate_mps,
+            'reference.yaw_rad': r.yaw_rad,
+            'gains.kp_pos': _ros_list(g.kp_pos),
+            'gains.kd_pos': _ros_list(g.kd_pos),
+            'gains.att_freq_rps': _ros_list(g.att_freq_rps),
+            'gains.att_damping': g.att_damping,
+        })
+        nominal_name = 'pd_tracker'
+    else:
+        nominal = dict(vehicle, use_sim_time=True,
+                       command=_ros_list(nom.command))
+        nominal_name = 'barrel_roll'
+    return {'cbf_filter': filt, nominal_name: nominal, 'quad_sim': sim}
+
+
+def write_parameter_files(params, directory):
+    """Write ``<node>.yaml`` (``/**/<node>: ros__parameters:``) per node."""
+    import yaml
+    os.makedirs(directory, exist_ok=True)
+    paths = {}
+    for name, values in params.items():
+        path = os.path.join(directory, f'{name}.yaml')
+        with open(path, 'w', encoding='utf-8') as fh:
+            fh.write(f'# generated by quad_cbf_run for node {name}\n')
+            yaml.safe_dump({f'/**/{name}': {'ros__parameters': values}}, fh,
+                           sort_keys=True, default_flow_style=None)
+        paths[name] = path
+    return paths
+
+
+class Child:
+    """One node process and where its output goes."""
+
+    def __init__(self, name, argv, env, log_path, stats_path):
+        """Start ``argv`` with its output in ``log_path``."""
+        self.name = name
+        self.log_path = log_path
+        self.stats_path = stats_path
+        env = dict(env, QUAD_CBF_STATS_FILE=stats_path)
+        self._log = open(log_path, 'wb')
+        self.proc = subprocess.Popen(argv, env=env, stdout=self._log,
+                                     stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL,
+                                     start_new_session=True)
+
+    def poll(self):
+        """Return the exit code, or None while running."""
+        return self.proc.poll()
+
+    def signal(self, sig):
+        """Send ``sig`` if still running."""
+        if self.proc.poll() is None:
+            try:
+                self.proc.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+    def tail(self, lines=15):
+        """Return the last lines of the node's output."""
+        try:
+            self._log.flush()
+            with open(self.log_path, 'rb') as fh:
+                text = fh.read().decode('utf-8', 'replace')
+        except OSError:
+            return ''
+        return '\n'.join(text.strip().splitlines()[-lines:])
+
+    def close(self):
+        """Close the output file."""
+        self._log.close()
+
+    def stats(self):
+        """Return the node's stats JSON, or None."""
+        try:
+            with open(self.stats_path, encoding='utf-8') as fh:
+                return json.load(fh)
+        except (OSError, ValueError):
+            return None
+
+
+def stop_children(children, grace_s=5.0):
+    """SIGINT everyone, then SIGTERM, then SIGKILL; wait for all."""
+    for sig, wait in ((signal.SIGINT, grace_s), (signal.SIGTERM, 3.0),
+                      (signal.SIGKILL, 3.0)):
+        alive = [c for c in children if c.poll() is None]
+        if not alive:
+            return
+        for c in alive:
+            c.signal(sig)
+        end = time.monotonic() + wait
+        while time.monotonic() < end and any(c.poll() is None for c in alive):
+            time.sleep(0.02)
+
+
+class _Recorder:
+    """In-process node: raw subscriptions feeding the bag and the log."""
+
+    def __init__(self, node, bag, bag_topics):
+        """Record into ``bag`` (or None) the resolved names in bag_topics."""
+        self.node = node
+        self.bag = bag
+        self.bag_topics = set(bag_topics)
+        self.raw = {}
+        self.sim_time_ns = -1
+        self._types = {}
+
+    def subscribe(self, rel, resolved):
+        """Subscribe (raw, reliable, deep queue) to a topic of TOPIC_TYPES."""
+        from rclpy.qos import QoSProfile
+        from .nodes.common import CLOCK_QOS, COMMAND_QOS, ODOM_QOS
+        prof = {'odom': ODOM_QOS, '/clock': CLOCK_QOS}.get(rel, COMMAND_QOS)
+        deep = QoSProfile(history=prof.history, depth=10000,
+                          reliability=prof.reliability,
+                          durability=prof.durability)
+        cls = _message_class(TOPIC_TYPES[rel])
+        self._types[rel] = cls
+        self.raw[rel] = []
+        self.node.create_subscription(cls, resolved, self._callback(rel, resolved),
+                                      deep, raw=True)
+
+    def _callback(self, rel, resolved):
+        store = self.raw[rel]
+        bag = self.bag if resolved in self.bag_topics else None
+
+        def cb(data):
+            store.append(data)
+            if bag is not None:
+                bag.write(resolved, time.time_ns(), data)
+            if rel == '/clock':
+                # CDR: 4-byte header, int32 sec, uint32 nanosec (little endian)
+                sec = int.from_bytes(data[4:8], 'little', signed=True)
+                nsec = int.from_bytes(data[8:12], 'little')
+                self.sim_time_ns = sec * 1_000_000_000 + nsec
+        return cb
+
+    def messages(self, rel):
+        """Deserialise the recorded messages of a topic."""
+        from rclpy.serialization import deserialize_message
+        if rel not in self._types:
+            return []
+        cls = self._types[rel]
+        return [deserialize_message(d, cls) for d in self.raw[rel]]
+
+
+def _message_class(type_name):
+    pkg, _, name = type_name.split('/')
+    mod = __import__(f'{pkg}.msg', fromlist=[name])
+    return getattr(mod, name)
+
+
+def build_log(recorder):
+    """Build the RunLog from the recorded topics, one row per odom tick."""
+    from .core.runlog import RunLog
+    from .nodes.common import odometry_to_state, stamp_to_ns, wrench_to_command
+    odom = {stamp_to_ns(m.header.stamp): m for m in recorder.messages('odom')}
+    nom = {stamp_to_ns(m.header.stamp): m
+           for m in recorder.messages('wrench_nominal')}
+    safe = {stamp_to_ns(m.header.stamp): m
+            for m in recorder.messages('wrench_safe')}
+    status = {}
+    if 'cbf_status' in recorder.raw:
+        for m in recorder.messages('cbf_status'):
+            status[stamp_to_ns(m.header.stamp)] = m.status[0]
+    stamps = sorted(s for s in odom if s in nom and s in safe)
+    n = len(stamps)
+    log = RunLog(t=np.array(stamps, dtype=float) * 1e-9,
+                 state=np.empty((n, 13)), u_nom=np.empty((n, 4)),
+                 u_safe=np.empty((n, 4)), slack=np.zeros(n),
+                 status=np.empty(n, dtype=object),
+                 filter_time_s=np.full(n, np.nan))
+    for i, s in enumerate(stamps):
+        log.state[i] = odometry_to_state(odom[s])
+        log.u_nom[i] = wrench_to_command(nom[s])
+        log.u_safe[i] = wrench_to_command(safe[s])
+        st = status.get(s)
+        if st is not None:
+            log.status[i] = st.message
+            vals = {kv.key: kv.value for kv in st.values}
+            slack = float(vals.get('slack_m', 'nan'))
+            log.slack[i] = slack if np.isfinite(slack) else 0.0
+            us = float(vals.get('solve_time_us', 'nan'))
+            log.filter_time_s[i] = us * 1e-6
+        else:
+            log.status[i] = 'unknown'
+    incomplete = len(odom) - n
+    return log, incomplete
+
+
+def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
+            progress=None, stall_timeout_s=30.0, startup_timeout_s=60.0):
+    """
+    Run ``scenario`` through the ROS graph; return (log, wall_s, extra).
+
+    ``extra`` holds ROS-specific metrics (lockstep misses, bag and publish
+    counts). Raises RunFailed naming the node on failure; the bag is closed
+    and readable in every case.
+    """
+    env = ros_environment()
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE',
+                                           'ROS_DOMAIN_ID',
+                                           'RMW_IMPLEMENTATION')})
+    import rclpy
+    from .nodes.common import make_executor
+
+    params = node_parameters(scenario)
+    pdir = os.path.join(out_dir, 'params')
+    paths = write_parameter_files(params, pdir)
+    logs_dir = os.path.join(out_dir, 'logs')
+    os.makedirs(logs_dir, exist_ok=True)
+    ns = namespace.strip('/')
+    prefix = f'/{ns}/' if ns else '/'
+    resolved = {t: (t if t.startswith('/') else prefix + t)
+                for t in set(DEFAULT_RECORD) | set(record or ())}
+    record = tuple(record or ())
+    unknown = [t for t in record if t not in TOPIC_TYPES]
+    if unknown:
+        raise RunFailed(f'cannot record {unknown}: known topics are {sorted(TOPIC_TYPES)}')
+    bag = None
+    if record:
+        from .bag import BagRecorder
+        bag_dir = os.path.join(out_dir, 'bag')
+        if os.path.exists(bag_dir):
+            shutil.rmtree(bag_dir)
+        bag = BagRecorder(bag_dir, {resolved[t]: TOPIC_TYPES[t] for t in record})
+    context = rclpy.Context()
+    rclpy.init(context=context, args=[])
+    node = rclpy.create_node('quad_cbf_run_recorder', context=context,
+                             namespace=('/' + ns) if ns else None)
+    executor = make_executor(context=context)
+    executor.add_node(node)
+    rec = _Recorder(node, bag, {resolved[t] for t in record})
+    # the log needs these four; odom is subscribed last (see below)
+    for t in ('wrench_nominal', 'wrench_safe', 'cbf_status', '/clock'):
+        rec.subscribe(t, resolved[t])
+    if '/diagnostics' in record:
+        rec.subscribe('/diagnostics', '/diagnostics')
+    children = []
+    t_start = time.perf_counter()
+    failure = None
+    extra = {}
+    interrupted = []
+
+    def on_signal(signum, frame):
+        interrupted.append(signum)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        ros_args = ['--ros-args']
+        if ns:
+            ros_args += ['-r', f'__ns:=/{ns}']
+        stats_dir = os.path.join(out_dir, 'stats')
+        os.makedirs(stats_dir, exist_ok=True)
+        for name in params:
+            if name == 'quad_sim':
+                continue
+            argv = resolve_executable(name) + ros_args + ['--params-file', paths[name]]
+            children.append(Child(name, argv, env, os.path.join(logs_dir, f'{name}.log'),
+                                  os.path.join(stats_dir, f'{name}.json')))
+        # wait until the filter and the nominal node are up and matched
+        need = {resolved['wrench_nominal']: (1, 2), resolved['wrench_safe']: (1, 1),
+                resolved['cbf_status']: (1, 1)}
+        _wait_graph(node, executor, children, need, startup_timeout_s, interrupted)
+        # odom last: the simulator starts once it sees its three subscribers
+        # (nominal, filter, recorder), i.e. once the whole graph is matched
+        rec.subscribe('odom', resolved['odom'])
+        sim_argv = (resolve_executable('quad_sim') + ros_args
+                    + ['--params-file', paths['quad_sim'],
+                       '-p', 'start_after_subscribers:=3'])
+        sim = Child('quad_sim', sim_argv, env, os.path.join(logs_dir, 'quad_sim.log'),
+                    os.path.join(stats_dir, 'quad_sim.json'))
+        children.append(sim)
+        last_t, last_change = -1, time.monotonic()
+        total = scenario.duration_s
+        t_loop = None
+        while True:
+            executor.spin_once(timeout_sec=0.02)
+            if interrupted:
+                raise RunFailed(f'interrupted by signal {interrupted[0]}')
+            code = sim.poll()
+            if code is not None:
+                if code != 0:
+                    raise RunFailed(f'node quad_sim exited with code {code}:\n'
+                                    + sim.tail())
+                break
+            for c in children:
+                if c is not sim and c.poll() is not None:
+                    raise RunFailed(f'node {c.name} died (exit code {c.poll()}):\n'
+                                    + c.tail())
+            if rec.sim_time_ns != last_t:
+                last_t, last_change = rec.sim_time_ns, time.monotonic()
+                if t_loop is None:
+                    t_loop = time.perf_counter()
+                if progress is not None and last_t >= 0:
+                    progress(last_t * 1e-9, total)
+            elif time.monotonic() - last_change > stall_timeout_s:
+                raise RunFailed(f'the run stalled: simulation time stuck at '
+                                f'{max(last_t, 0) * 1e-9:.3f} s for {stall_timeout_s} s'
+                                f' (quad_sim output:\n{sim.tail()})')
+        # drain what is still in flight
+        end = time.monotonic() + 1.0
+        expected = int(round(scenario.duration_s * scenario.control_rate_hz))
+        while time.monotonic() < end and len(rec.raw['wrench_safe']) < expected:
+            executor.spin_once(timeout_sec=0.02)
+        if progress is not None:
+            progress(total, total)
+        if t_loop is not None:
+            loop = time.perf_counter() - t_loop
+            extra['startup_wall_s'] = t_loop - t_start
+            extra['loop_wall_s'] = loop
+            extra['loop_real_time_factor'] = (rec.sim_time_ns * 1e-9
+                                              + 1.0 / scenario.control_rate_hz) / loop
+    except RunFailed as exc:
+        failure = exc
+    finally:
+        stop_children(children)
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.02)
+        for s, h in old.items():
+            signal.signal(s, h)
+        if bag is not None:
+            bag.close()
+        for c in children:
+            c.close()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    wall = time.perf_counter() - t_start
+    published = {}
+    for c in children:
+        st = c.stats()
+        if st:
+            published.update(st.get('published', {}))
+            if c.name == 'quad_sim':
+                extra['lockstep_misses'] = st['counts'].get('misses')
+            if c.name == 'cbf_filter':
+                extra['filter_counts'] = st['counts']
+    extra['published_counts'] = published
+    if bag is not None:
+        extra['bag_counts'] = dict(bag.counts)
+        extra['bag_complete'] = all(
+            extra['bag_counts'].get(t, 0) == published.get(t)
+            for t in extra['bag_counts'] if t in published)
+    extra['node_exit_codes'] = {c.name: c.poll() for c in children}
+    log, incomplete = build_log(rec)
+    extra['incomplete_rows'] = incomplete
+    if failure is not None:
+        failure.log = log
+        failure.wall = wall
+        failure.extra = extra
+        raise failure
+    return log, wall, extra
+
+
+def _wait_graph(node, executor, children, need, timeout_s, interrupted):
+    """Spin until every topic has its (publishers, subscribers) counts."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        executor.spin_once(timeout_sec=0.05)
+        if interrupted:
+            raise RunFailed(f'interrupted by signal {interrupted[0]}')
+        for c in children:
+            if c.poll() is not None:
+                raise RunFailed(f'node {c.name} died during start-up (exit code '
+                                f'{c.poll()}):\n' + c.tail())
+        ok = all(node.count_publishers(t) >= p and node.count_subscribers(t) >= s
+                 for t, (p, s) in need.items())
+        if ok:
+            return
+        if time.monotonic() > deadline:
+            state = {t: (node.count_publishers(t), node.count_subscribers(t))
+                     for t in need}
+            raise RunFailed(f'the graph did not come up within {timeout_s} s '
+                            f'(publishers, subscribers per topic: {state})')
