@@ -1,0 +1,17 @@
+# Parameters of the barrel_roll node (the paper's constant command).
+# Run: ros2 run quad_cbf_ros barrel_roll --ros-args --params-file config/barrel_roll_node.yaml
+# Topics: odom in; wrench_nominal out.
+barrel_roll:
+  ros__parameters:
+    # Vehicle mass, kg.
+    vehicle.mass: 1.5
+    # Body inertia diagonal, kg m^2.
+    vehicle.inertia: [0.039, 0.051, 0.102]
+    # Output lower bounds [f_T, tau_x, tau_y, tau_z].
+    limits.u_min: [0.0, -5.13, -5.13, -0.024]
+    # Output upper bounds [f_T, tau_x, tau_y, tau_z].
+    limits.u_max: [39.0, 5.13, 5.13, 0.024]
+    # frame_id of the published command.
+    body_frame: 'base_link'
+    # Constant command [f_T N, tau_x, tau_y, tau_z N m].
+    command: [19.67, 0.0, -5.13, 0.0]

@@ -1,0 +1,43 @@
+# Parameters of the cbf_filter node (defaults; the paper's spiral box).
+# Run: ros2 run quad_cbf_ros cbf_filter --ros-args --params-file config/cbf_filter.yaml
+# Topics: odom, wrench_nominal in; wrench_safe, cbf_status, /diagnostics out.
+cbf_filter:
+  ros__parameters:
+    # Safe box lower corner, m, world frame [x, y, z].
+    safe_box.min: [-1.0, -1.0, 2.0]
+    # Safe box upper corner, m, world frame [x, y, z].
+    safe_box.max: [1.0, 1.0, 6.0]
+    # ECBF gains p1..p4 of the x and y axes (> 0).
+    gains.p_xy: [1.0, 4.0, 5.0, 5.0]
+    # ECBF gains p1..p4 of the z axis (> 0).
+    gains.p_z: [1.0, 5.0, 10.0, 10.0]
+    # Vehicle mass, kg (> 0).
+    vehicle.mass: 1.5
+    # Diagonal of the body inertia, kg m^2 (> 0).
+    vehicle.inertia: [0.039, 0.051, 0.102]
+    # Input lower bounds [f_T N, tau_x, tau_y, tau_z N m].
+    limits.u_min: [0.0, -5.13, -5.13, -0.024]
+    # Input upper bounds [f_T N, tau_x, tau_y, tau_z N m].
+    limits.u_max: [39.0, 5.13, 5.13, 0.024]
+    # QP weights of (f_T, tau_x, tau_y, tau_z) (> 0).
+    weights: [1.0, 1.0, 1.0, 1.0]
+    # Cost of relaxing a row, per m of slack (> 0).
+    slack_penalty: 100000.0
+    # Shrink the safe box by this on every face, m (>= 0).
+    margin_m: 0.0
+    # The QP aims this far inside each row, m (>= 0).
+    buffer_m: 0.001
+    # QP solver: 'osqp' (default) or 'daqp'.
+    solver: 'osqp'
+    # Odometry older than this (node clock, s) is stale (> 0).
+    state_timeout_s: 0.1
+    # Wall time to wait for the odometry a command is stamped for before using the newest one, s (>= 0).
+    odom_match_timeout_s: 0.05
+    # Expected odom header.frame_id; '' accepts any.
+    world_frame: 'world'
+    # Expected odom child_frame_id and command frame_id; '' accepts any.
+    body_frame: 'base_link'
+    # false: publish the (validated, clipped) nominal unfiltered.
+    enabled: true
+    # Period of /diagnostics, wall-clock s (> 0).
+    diagnostics_period_s: 1.0

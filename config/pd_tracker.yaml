@@ -1,0 +1,33 @@
+# Parameters of the pd_tracker node (the paper's spiral).
+# Run: ros2 run quad_cbf_ros pd_tracker --ros-args --params-file config/pd_tracker.yaml
+# Topics: odom in; wrench_nominal out.
+pd_tracker:
+  ros__parameters:
+    # Vehicle mass, kg.
+    vehicle.mass: 1.5
+    # Body inertia diagonal, kg m^2.
+    vehicle.inertia: [0.039, 0.051, 0.102]
+    # Output lower bounds [f_T, tau_x, tau_y, tau_z].
+    limits.u_min: [0.0, -5.13, -5.13, -0.024]
+    # Output upper bounds [f_T, tau_x, tau_y, tau_z].
+    limits.u_max: [39.0, 5.13, 5.13, 0.024]
+    # frame_id of the published command.
+    body_frame: 'base_link'
+    # Spiral radius growth a, m/s.
+    reference.radial_rate_mps: 0.025
+    # Spiral angular rate w, rad/s.
+    reference.angular_rate_rps: 0.2
+    # Spiral start height, m.
+    reference.z0_m: 3.0
+    # Spiral climb rate, m/s.
+    reference.climb_rate_mps: 0.06
+    # Yaw reference, rad.
+    reference.yaw_rad: 0.0
+    # Position P gains, 1/s^2.
+    gains.kp_pos: [2.0, 2.0, 3.0]
+    # Velocity D gains, 1/s.
+    gains.kd_pos: [2.5, 2.5, 3.0]
+    # Attitude loop natural frequencies, rad/s.
+    gains.att_freq_rps: [12.0, 12.0, 4.0]
+    # Attitude loop damping ratio.
+    gains.att_damping: 0.9

@@ -1,0 +1,54 @@
+"""
+Write config/<node>.yaml for every node from the nodes' parameter tables.
+
+The tables in quad_cbf_ros/nodes/*.py (defaults taken from the core's
+dataclasses) are the one source of defaults; this script renders them as
+commented ROS 2 parameter files, and test/test_config_files.py checks the
+committed files still match. Run after changing a parameter::
+
+    python scripts/make_param_files.py
+"""
+
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from quad_cbf_ros.nodes.param_tables import NODE_PARAMETER_FILES  # noqa: E402
+
+
+def fmt(value):
+    """Format a parameter value as YAML."""
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, str):
+        return f"'{value}'"
+    if isinstance(value, (list, tuple)):
+        return '[' + ', '.join(fmt(v) for v in value) + ']'
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def render(node, table, intro):
+    """Return the YAML text of one node's parameter file."""
+    lines = [f'# {line}' if line else '#' for line in intro.splitlines()]
+    lines += [f'{node}:', '  ros__parameters:']
+    for name, (default, description) in table.items():
+        lines.append(f'    # {description}')
+        lines.append(f'    {name}: {fmt(default)}')
+    return '\n'.join(lines) + '\n'
+
+
+def main():
+    """Write every node's file into config/."""
+    for fname, (node, table, intro) in NODE_PARAMETER_FILES.items():
+        path = os.path.join(ROOT, 'config', fname)
+        with open(path, 'w', encoding='utf-8') as fh:
+            fh.write(render(node, table, intro))
+        print(f'wrote {path}')
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,266 @@
+"""In-process node tests: the cbf_filter node spun beside a test node."""
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from geometry_msgs.msg import WrenchStamped  # noqa: E402, I100
+from nav_msgs.msg import Odometry  # noqa: E402
+from quad_cbf_ros.core.dynamics import State  # noqa: E402
+from quad_cbf_ros.core.rotation import quaternion_from_euler  # noqa: E402
+from quad_cbf_ros.nodes import cbf_filter_node  # noqa: E402
+from quad_cbf_ros.nodes.common import (  # noqa: E402
+    InputRejected, ns_to_stamp, odometry_to_state, ParameterError,
+    state_to_odometry)
+from rcl_interfaces.msg import SetParametersResult  # noqa: E402, F401
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+HOVER = 1.5 * 9.81
+
+
+@pytest.fixture
+def ctx():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.try_shutdown(context=context)
+
+
+class Harness:
+    """A filter node plus a test node that feeds it and listens."""
+
+    def __init__(self, context, overrides=()):
+        self.context = context
+        self.filter = cbf_filter_node.make_node(
+            context=context, parameter_overrides=list(overrides))
+        self.io = rclpy.create_node('filter_test_io', context=context)
+        self.odom_pub = self.io.create_publisher(Odometry, 'odom', 10)
+        self.cmd_pub = self.io.create_publisher(WrenchStamped, 'wrench_nominal', 10)
+        self.safe = []
+        self.io.create_subscription(WrenchStamped, 'wrench_safe',
+                                    self.safe.append, 10)
+        self.ex = SingleThreadedExecutor(context=context)
+        self.ex.add_node(self.filter)
+        self.ex.add_node(self.io)
+        self.spin_until(lambda: (self.io.count_subscribers('odom') >= 1
+                                 and self.io.count_publishers('wrench_safe') >= 1))
+        self.spin(0.2)
+
+    def spin(self, seconds):
+        end = self._now() + seconds
+        while self._now() < end:
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def spin_until(self, cond, timeout=5.0):
+        end = self._now() + timeout
+        while not cond():
+            assert self._now() < end, 'timed out'
+            self.ex.spin_once(timeout_sec=0.01)
+
+    @staticmethod
+    def _now():
+        import time
+        return time.monotonic()
+
+    def odom(self, state, t_ns, frame='world', child='base_link'):
+        m = Odometry()
+        ns_to_stamp(t_ns, m.header.stamp)
+        m.header.frame_id = frame
+        m.child_frame_id = child
+        state_to_odometry(state.to_array() if hasattr(state, 'to_array') else state, m)
+        return m
+
+    def command(self, u, t_ns, frame='base_link'):
+        m = WrenchStamped()
+        ns_to_stamp(t_ns, m.header.stamp)
+        m.header.frame_id = frame
+        m.wrench.force.z = float(u[0])
+        m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z = (float(v) for v in u[1:])
+        return m
+
+    def step(self, state, u, t_ns, expect=True):
+        """Publish odom and a command stamped t_ns; return the answer or None."""
+        n = len(self.safe)
+        self.odom_pub.publish(self.odom(state, t_ns))
+        self.cmd_pub.publish(self.command(u, t_ns))
+        if expect:
+            self.spin_until(lambda: len(self.safe) > n)
+            return self.safe[-1]
+        self.spin(0.3)
+        return self.safe[-1] if len(self.safe) > n else None
+
+    def close(self):
+        self.ex.shutdown()
+        self.filter.destroy_node()
+        self.io.destroy_node()
+
+
+def as_u(msg):
+    w = msg.wrench
+    return np.array([w.force.z, w.torque.x, w.torque.y, w.torque.z])
+
+
+def test_odometry_conversion_rotates_body_velocity_to_world():
+    s = State.from_euler((0.1, 0.2, 3.0), (0.0, 0.0, 0.0), (0.0, 0.0, math.pi / 2))
+    m = Odometry()
+    state_to_odometry(s.to_array(), m)
+    m.twist.twist.linear.x = 1.0          # body x: forward
+    m.twist.twist.linear.y = 0.0
+    m.twist.twist.linear.z = 0.0
+    x = odometry_to_state(m)
+    assert np.allclose(x[3:6], [0.0, 1.0, 0.0], atol=1e-12)   # yawed 90 deg: +y
+    m.pose.pose.orientation.w = 2.0
+    with pytest.raises(InputRejected, match='norm'):
+        odometry_to_state(m)
+
+
+def test_stamp_and_frame_are_carried_and_a_safe_command_passes(ctx):
+    h = Harness(ctx)
+    try:
+        u = [HOVER, 0.01, -0.02, 0.001]
+        out = h.step(State(position_m=(0, 0, 4)), u, 123_456_789)
+        assert (out.header.stamp.sec, out.header.stamp.nanosec) == (0, 123_456_789)
+        assert out.header.frame_id == 'base_link'
+        assert np.array_equal(as_u(out), u)
+        assert out.wrench.force.x == 0.0 and out.wrench.force.y == 0.0
+    finally:
+        h.close()
+
+
+def test_filter_uses_the_world_velocity_of_a_rotated_vehicle(ctx):
+    """Yawed 90 deg, body-x velocity points at the +y wall: the filter must act."""
+    h = Harness(ctx)
+    try:
+        q = quaternion_from_euler(0.0, 0.0, math.pi / 2)
+        x = State(position_m=(0.0, 0.8, 4.0), quaternion_xyzw=tuple(q)).to_array()
+        m = h.odom(x, 1_000_000)
+        m.twist.twist.linear.x = 0.6      # body forward = world +y, toward y_max
+        n = len(h.safe)
+        h.odom_pub.publish(m)
+        h.cmd_pub.publish(h.command([HOVER, 0.0, 0.0, 0.0], 1_000_000))
+        h.spin_until(lambda: len(h.safe) > n)
+        assert h.filter.counts['pass_through'] == 0
+        # the same motion along body y (world -x, far from any wall) passes
+        m.header.stamp.nanosec = 2_000_000
+        m.twist.twist.linear.x, m.twist.twist.linear.y = 0.0, 0.05
+        h.odom_pub.publish(m)
+        h.cmd_pub.publish(h.command([HOVER, 0.0, 0.0, 0.0], 2_000_000))
+        h.spin_until(lambda: len(h.safe) > n + 1)
+        assert h.filter.counts['pass_through'] == 1
+    finally:
+        h.close()
+
+
+def test_climbing_into_the_ceiling_is_filtered(ctx):
+    h = Harness(ctx)
+    try:
+        x = State(position_m=(0, 0, 5.9), velocity_mps=(0, 0, 0.4))
+        out = h.step(x, [30.0, 0.0, 0.0, 0.0], 5_000_000)
+        assert as_u(out)[0] < HOVER
+        assert h.filter.counts['active'] + h.filter.counts['relaxed'] == 1
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize('name, value, needle', [
+    ('vehicle.mass', -1.0, 'vehicle.mass'),
+    ('vehicle.mass', 0.0, 'vehicle.mass'),
+    ('vehicle.mass', 'heavy', 'vehicle.mass'),
+    ('safe_box.min', [2.0, -1.0, 2.0], 'safe_box'),
+    ('safe_box.max', [1.0, 1.0], 'safe_box.max'),
+    ('gains.p_z', [1.0, 5.0, -10.0, 10.0], 'gains.p_z'),
+    ('gains.p_xy', [1.0, 4.0, 5.0], 'gains.p_xy'),
+    ('limits.u_min', [0.0, 6.0, -5.13, -0.024], 'limits.u_min[1]'),
+    ('weights', [1.0, 0.0, 1.0, 1.0], 'weights'),
+    ('solver', 'cvxpy', 'solver'),
+    ('state_timeout_s', 0.0, 'state_timeout_s'),
+    ('enabled', 'yes', 'enabled'),
+    ('not_a_parameter', 1.0, 'not_a_parameter'),
+])
+def test_bad_parameters_refuse_start(ctx, name, value, needle):
+    with pytest.raises(ParameterError) as err:
+        cbf_filter_node.make_node(context=ctx,
+                                  parameter_overrides=[Parameter(name, value=value)])
+    text = str(err.value)
+    assert needle in text
+    assert '\n' not in text          # one clear line
+
+
+def test_runtime_set_is_validated_and_a_new_box_takes_effect(ctx):
+    h = Harness(ctx)
+    try:
+        node = h.filter
+        res = node.set_parameters([Parameter('vehicle.mass', value=-2.0)])[0]
+        assert not res.successful and 'vehicle.mass' in res.reason
+        assert node.get_parameter('vehicle.mass').value == 1.5
+        res = node.set_parameters([Parameter('safe_box.max', value=[1.0, 1.0])])[0]
+        assert not res.successful and 'safe_box.max' in res.reason
+        x = State(position_m=(0, 0, 4.5))
+        assert np.array_equal(as_u(h.step(x, [HOVER, 0, 0, 0], 1_000_000)),
+                              [HOVER, 0, 0, 0])
+        res = node.set_parameters([Parameter('safe_box.max', value=[1.0, 1.0, 4.6])])[0]
+        assert res.successful
+        out = h.step(x, [HOVER + 3.0, 0, 0, 0], 2_000_000)
+        assert as_u(out)[0] < HOVER + 3.0          # the new ceiling is enforced
+        assert node.counts['param_rejected'] == 2
+    finally:
+        h.close()
+
+
+def test_nan_and_malformed_inputs_are_rejected_never_published(ctx):
+    h = Harness(ctx)
+    try:
+        good = State(position_m=(0, 0, 4))
+        h.step(good, [HOVER, 0, 0, 0], 1_000_000)
+        bad = h.odom(good, 2_000_000)
+        bad.pose.pose.position.x = float('nan')
+        h.odom_pub.publish(bad)
+        h.spin(0.2)
+        assert h.filter.counts['rejected_odom'] == 1
+        nan_cmd = h.command([float('nan'), 0, 0, 0], 2_000_000)
+        h.cmd_pub.publish(nan_cmd)
+        side = h.command([HOVER, 0, 0, 0], 2_000_000)
+        side.wrench.force.x = 1.0
+        h.cmd_pub.publish(side)
+        wrong = h.command([HOVER, 0, 0, 0], 2_000_000, frame='map')
+        h.cmd_pub.publish(wrong)
+        h.spin(0.3)
+        assert h.filter.counts['rejected_command'] == 3
+        h.odom_pub.publish(h.odom(good, 3_000_000, frame='map'))
+        h.spin(0.2)
+        assert h.filter.counts['rejected_odom'] == 2
+        for m in h.safe:
+            assert all(math.isfinite(v) for v in as_u(m))
+        assert len(h.safe) == 1
+    finally:
+        h.close()
+
+
+def test_no_odometry_gives_the_hover_fallback(ctx):
+    h = Harness(ctx)
+    try:
+        n = len(h.safe)
+        h.cmd_pub.publish(h.command([30.0, 1.0, 0.0, 0.0], 1_000_000))
+        h.spin_until(lambda: len(h.safe) > n)
+        assert np.allclose(as_u(h.safe[-1]), [HOVER, 0, 0, 0])
+        assert h.filter.counts['stale'] == 1
+    finally:
+        h.close()
+
+
+def test_config_file_matches_the_node_defaults():
+    import yaml
+    from quad_cbf_ros.nodes.param_tables import NODE_PARAMETER_FILES
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for fname, (node, table, _) in NODE_PARAMETER_FILES.items():
+        with open(os.path.join(root, 'config', fname), encoding='utf-8') as fh:
+            data = yaml.safe_load(fh)
+        params = data[node]['ros__parameters']
+        assert set(params) == set(table), fname
+        for name, (default, _) in table.items():
+            assert params[name] == default, (fname, name)
