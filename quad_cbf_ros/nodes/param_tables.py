@@ -13,7 +13,7 @@ from .quad_sim_node import PARAMETERS as SIM_PARAMETERS
 _RUN = 'Run: ros2 run quad_cbf_ros {node} --ros-args --params-file config/{file}'
 NODE_PARAMETER_FILES = {
     'cbf_filter.yaml': ('cbf_filter', FILTER_PARAMETERS,
-                        'Parameters of the cbf_filter node (defaults; the paper\'s '
+                        "Parameters of the cbf_filter node (defaults; the paper's "
                         'spiral box).\n' + _RUN.format(node='cbf_filter',
                                                        file='cbf_filter.yaml')
                         + '\nTopics: odom, wrench_nominal in; wrench_safe, '
