@@ -31,6 +31,12 @@ cbf_filter:
     solver: 'osqp'
     # Odometry older than this (node clock, s) is stale (> 0).
     state_timeout_s: 0.1
+    # Command when the state is stale: 'level_hover' (zero torque, thrust m g / cos(last tilt)), 'zero_thrust' or 'hold_last'.
+    stale_fallback: 'level_hover'
+    # No nominal command for this long (wall clock, s) while odometry flows triggers on_command_timeout (> 0).
+    command_timeout_s: 0.1
+    # 'hover': answer each odometry with the filtered built-in level-and-hover controller; 'silent': publish nothing.
+    on_command_timeout: 'hover'
     # Wall time to wait for the odometry a command is stamped for before using the newest one, s (>= 0).
     odom_match_timeout_s: 0.05
     # Expected odom header.frame_id; '' accepts any.

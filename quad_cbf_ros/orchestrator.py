@@ -55,6 +55,10 @@ class RunFailed(RuntimeError):
     """The ROS run did not complete; the message names the culprit."""
 
 
+class RunDegraded(RunFailed):
+    """The run completed, but a node died on the way (named)."""
+
+
 def ros_environment(base=None):
     """Return a copy of the environment with DDS kept on localhost."""
     env = dict(os.environ if base is None else base)
@@ -121,6 +125,9 @@ def node_parameters(scenario):
         'margin_m': cfg.margin_m,
         'buffer_m': cfg.buffer_m,
         'solver': cfg.solver,
+        # lockstep runs faster than real time: a silent controller is one
+        # that has not answered for half a second of wall time
+        'command_timeout_s': 0.5,
     })
     st = scenario.initial_state
     sim = dict(vehicle, **{
@@ -179,6 +186,7 @@ class Child:
         self.name = name
         self.log_path = log_path
         self.stats_path = stats_path
+        self.argv = list(argv)
         env = dict(env, QUAD_CBF_STATS_FILE=stats_path)
         self._log = open(log_path, 'wb')
         self.proc = subprocess.Popen(argv, env=env, stdout=self._log,
@@ -304,7 +312,9 @@ def build_log(recorder):
     if 'cbf_status' in recorder.raw:
         for m in recorder.messages('cbf_status'):
             status[stamp_to_ns(m.header.stamp)] = m.status[0]
-    stamps = sorted(s for s in odom if s in nom and s in safe)
+    # a row per tick the filter answered; u_nom is NaN where the nominal
+    # controller was silent (dead) and the filter answered for it
+    stamps = sorted(s for s in odom if s in safe)
     n = len(stamps)
     log = RunLog(t=np.array(stamps, dtype=float) * 1e-9,
                  state=np.empty((n, 13)), u_nom=np.empty((n, 4)),
@@ -313,7 +323,7 @@ def build_log(recorder):
                  filter_time_s=np.full(n, np.nan))
     for i, s in enumerate(stamps):
         log.state[i] = odometry_to_state(odom[s])
-        log.u_nom[i] = wrench_to_command(nom[s])
+        log.u_nom[i] = wrench_to_command(nom[s]) if s in nom else np.nan
         log.u_safe[i] = wrench_to_command(safe[s])
         st = status.get(s)
         if st is not None:
@@ -330,13 +340,18 @@ def build_log(recorder):
 
 
 def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
-            progress=None, stall_timeout_s=30.0, startup_timeout_s=60.0):
+            progress=None, stall_timeout_s=30.0, startup_timeout_s=60.0,
+            max_filter_restarts=3, on_event=None):
     """
     Run ``scenario`` through the ROS graph; return (log, wall_s, extra).
 
     ``extra`` holds ROS-specific metrics (lockstep misses, bag and publish
-    counts). Raises RunFailed naming the node on failure; the bag is closed
-    and readable in every case.
+    counts, node failures). A nominal node that dies is reported and the run
+    goes on (the filter answers for it); a filter that dies is restarted up
+    to ``max_filter_restarts`` times; then RunDegraded is raised at the end.
+    A dead simulator, a stall or a signal raise RunFailed at once. The bag
+    is closed and readable in every case; ``on_event(text)`` hears about
+    failures as they happen.
     """
     env = ros_environment()
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE',
@@ -381,6 +396,7 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
     t_start = time.perf_counter()
     failure = None
     extra = {}
+    failures, notes = {}, []
     interrupted = []
 
     def on_signal(signum, frame):
@@ -415,6 +431,7 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         last_t, last_change = -1, time.monotonic()
         total = scenario.duration_s
         t_loop = None
+        dead, restarts = [], 0
         while True:
             executor.spin_once(timeout_sec=0.02)
             if interrupted:
@@ -425,10 +442,28 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                     raise RunFailed(f'node quad_sim exited with code {code}:\n'
                                     + sim.tail())
                 break
-            for c in children:
-                if c is not sim and c.poll() is not None:
-                    raise RunFailed(f'node {c.name} died (exit code {c.poll()}):\n'
+            for i, c in enumerate(children):
+                if c is sim or c.poll() is None or c in dead:
+                    continue
+                dead.append(c)
+                failures[c.name] = c.poll()
+                note = (f'node {c.name} died (exit code {c.poll()}) at '
+                        f'{max(rec.sim_time_ns, 0) * 1e-9:.3f} s simulation time')
+                if c.name == 'cbf_filter' and restarts < max_filter_restarts:
+                    restarts += 1
+                    children.append(Child(c.name, c.argv, env,
+                                          c.log_path + f'.restart{restarts}',
+                                          c.stats_path + f'.restart{restarts}'))
+                    note += f'; restarted it ({restarts}/{max_filter_restarts})'
+                elif c.name == 'cbf_filter':
+                    raise RunFailed(note + ' and the restart budget is spent:\n'
                                     + c.tail())
+                else:
+                    note += ('; continuing: the filter answers for the silent '
+                             'controller')
+                notes.append(note)
+                if on_event is not None:
+                    on_event(note)
             if rec.sim_time_ns != last_t:
                 last_t, last_change = rec.sim_time_ns, time.monotonic()
                 if t_loop is None:
@@ -485,8 +520,13 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
             extra['bag_counts'].get(t, 0) == published.get(t)
             for t in extra['bag_counts'] if t in published)
     extra['node_exit_codes'] = {c.name: c.poll() for c in children}
+    extra['node_failures'] = failures
+    extra['filter_restarts'] = sum(1 for c in children if c.name == 'cbf_filter') - 1
+    extra['events'] = notes
     log, incomplete = build_log(rec)
     extra['incomplete_rows'] = incomplete
+    if failure is None and failures:
+        failure = RunDegraded('; '.join(notes))
     if failure is not None:
         failure.log = log
         failure.wall = wall

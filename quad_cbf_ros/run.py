@@ -1,6 +1,10 @@
 """
 ``quad_cbf_run``: run a scenario end to end and write log, metrics, figures.
 
+Exit codes: 0 success; 1 the run failed (a node or the simulator died, the
+run stalled, a signal); 2 bad arguments or scenario; 3 the run completed but
+a node died on the way (named on stderr and in metrics.json).
+
 Examples::
 
     quad_cbf_run --scenario spiral --out out/spiral
@@ -143,15 +147,17 @@ def main(argv=None):
         log, wall = timed_run_offline(scenario, progress=bar)
         extra = {}
     else:
-        from .orchestrator import DEFAULT_RECORD, run_ros, RunFailed
+        from .orchestrator import DEFAULT_RECORD, run_ros, RunDegraded, RunFailed
         record = () if args.no_record else (args.record or DEFAULT_RECORD)
         try:
-            log, wall, extra = run_ros(scenario, out, record=record,
-                                       namespace=args.namespace, progress=bar)
+            log, wall, extra = run_ros(
+                scenario, out, record=record, namespace=args.namespace,
+                progress=bar,
+                on_event=lambda text: print(f'\nquad_cbf_run: {text}', file=sys.stderr))
         except RunFailed as exc:
             print(f'\nquad_cbf_run: {exc}', file=sys.stderr)
             log, wall, extra = exc.log, exc.wall, dict(exc.extra, failure=str(exc))
-            code = 1
+            code = 3 if isinstance(exc, RunDegraded) else 1
     extra['backend'] = args.backend
     metrics = write_outputs(log, scenario, out, wall, plots=not args.no_plots and code == 0,
                             extra=extra)

@@ -101,15 +101,19 @@ class PDTracker:
         self._yaw = getattr(self.reference, 'yaw_rad', 0.0)
 
     def __call__(self, t, x):
-        """Nominal command (4,) at time t (s) and flat state x (13,)."""
-        veh = self.vehicle
+        """Return the nominal command (4,) at time t (s) and flat state x (13,)."""
         pos_d, vel_d, acc_d = self.reference(t)
+        return self.track(x, pos_d, vel_d, acc_d, self.gains.kp_pos,
+                          self.gains.kd_pos)
+
+    def track(self, x, pos_d, vel_d, acc_d, kp, kd):
+        """Return the command (4,) tracking a position/velocity/acceleration."""
+        veh = self.vehicle
         r, v = x[0:3], x[3:6]
         R = rotation_matrix(x[6:10])
         w_b = x[10:13]
-        g = self.gains
-        acc_cmd = (acc_d + np.asarray(g.kp_pos) * (pos_d - r)
-                   + np.asarray(g.kd_pos) * (vel_d - v))
+        acc_cmd = (np.asarray(acc_d) + np.asarray(kp) * (np.asarray(pos_d) - r)
+                   + np.asarray(kd) * (np.asarray(vel_d) - v))
         acc_cmd[2] += veh.gravity_mps2
         f_t = veh.mass_kg * float(acc_cmd @ R[:, 2])
         n = float(np.linalg.norm(acc_cmd))
@@ -125,6 +129,47 @@ class PDTracker:
         j = np.asarray(veh.inertia_kgm2)
         tau = -self._k_r * e_r - self._k_w * w_b + np.cross(w_b, j * w_b)
         return veh.clip(np.concatenate(([f_t], tau)))
+
+
+class HoverController:
+    """
+    Level the vehicle and bring it to rest: the filter's built-in stand-in.
+
+    The cascaded PD of :class:`PDTracker` with no position goal: the
+    desired acceleration only damps the velocity (``-kd v``), the attitude
+    loop levels the vehicle at its current yaw. Used by the cbf_filter node
+    when the nominal controller falls silent; its output is filtered like
+    any nominal command, so the box stays invariant.
+    """
+
+    def __init__(self, vehicle=IF750A, kd=(1.5, 1.5, 2.0), gains=None):
+        """Damp velocity with gains ``kd`` (1/s)."""
+        self.kd = tuple(float(k) for k in kd)
+        self._pd = PDTracker(SpiralReference(), gains, vehicle)
+
+    def __call__(self, t, x):
+        """Return the command (4,) for flat state x (13,)."""
+        self._pd._yaw = math.atan2(2.0 * (x[9] * x[8] + x[6] * x[7]),
+                                   1.0 - 2.0 * (x[7] ** 2 + x[8] ** 2))
+        zero = np.zeros(3)
+        return self._pd.track(x, x[0:3], zero, zero, zero, self.kd)
+
+
+def open_loop_hover(vehicle, quaternion_xyzw, max_tilt_rad=math.radians(60.0)):
+    """
+    Return the open-loop fallback when no fresh state is available.
+
+    Zero torque and the thrust that would hold altitude at the last known
+    attitude: ``m G / cos(tilt)`` for tilts up to ``max_tilt_rad`` (default
+    60 deg, i.e. at most twice the hover thrust), ``m G`` beyond (more would
+    push a strongly tilted vehicle sideways). Clipped to the input box.
+    """
+    from .rotation import tilt_angle
+    tilt = tilt_angle(quaternion_xyzw)
+    f = vehicle.hover_thrust_n
+    if tilt <= max_tilt_rad:
+        f /= math.cos(tilt)
+    return vehicle.clip([f, 0.0, 0.0, 0.0])
 
 
 class ConstantCommand:

@@ -25,9 +25,11 @@ import numpy as np
 
 from .common import (as_bool, as_float, as_floats, as_list, as_str,
                      COMMAND_QOS, command_to_wrench, declare_all, InputRejected,
-                     ODOM_QOS, odometry_to_state, ParameterError, run_node,
+                     ns_to_stamp, ODOM_QOS, odometry_to_state, ParameterError,
+                     run_node,
                      stamp_to_ns, wrench_to_command, write_stats)
 from ..core.barriers import BarrierGains, SafeBox
+from ..core.controllers import HoverController, open_loop_hover
 from ..core.filter import FilterConfig, FilterStatus, SafetyFilter
 from ..core.vehicle import VehicleParams
 
@@ -52,6 +54,14 @@ PARAMETERS = {
     'buffer_m': (_F.buffer_m, 'The QP aims this far inside each row, m (>= 0).'),
     'solver': (_F.solver, "QP solver: 'osqp' (default) or 'daqp'."),
     'state_timeout_s': (0.1, 'Odometry older than this (node clock, s) is stale (> 0).'),
+    'stale_fallback': ('level_hover', "Command when the state is stale: 'level_hover' "
+                                      '(zero torque, thrust m g / cos(last tilt)), '
+                                      "'zero_thrust' or 'hold_last'."),
+    'command_timeout_s': (0.1, 'No nominal command for this long (wall clock, s) while '
+                               'odometry flows triggers on_command_timeout (> 0).'),
+    'on_command_timeout': ('hover', "'hover': answer each odometry with the filtered "
+                                    "built-in level-and-hover controller; 'silent': "
+                                    'publish nothing.'),
     'odom_match_timeout_s': (0.05, 'Wall time to wait for the odometry a command is '
                                    'stamped for before using the newest one, s (>= 0).'),
     'world_frame': ('world', "Expected odom header.frame_id; '' accepts any."),
@@ -61,9 +71,12 @@ PARAMETERS = {
     'diagnostics_period_s': (1.0, 'Period of /diagnostics, wall-clock s (> 0).'),
 }
 
+STALE_FALLBACKS = ('level_hover', 'zero_thrust', 'hold_last')
+
 #: DiagnosticStatus level of each per-step status
 _LEVEL = {'pass_through': b'\x00', 'active': b'\x00', 'disabled': b'\x01',
-          'relaxed': b'\x01', 'fallback': b'\x02', 'stale': b'\x02'}
+          'relaxed': b'\x01', 'fallback': b'\x02', 'stale': b'\x02',
+          'no_command': b'\x02'}
 
 _CORE_NAMES = {'mass_kg': 'vehicle.mass', 'inertia_kgm2': 'vehicle.inertia',
                'u_min': 'limits.u_min', 'u_max': 'limits.u_max'}
@@ -77,6 +90,43 @@ def _core_error(exc):
             text = ros + text[len(core):]
             break
     return ParameterError(f'parameter {text}')
+
+
+def in_safe_set(result):
+    """
+    Tell whether the step's state lies in the intersection of C_0..C_4.
+
+    True when the state is inside the box (v_0 >= 0), every v_1 >= 0 and
+    the command meets every enforced row (the guarantee holds): the
+    condition of the paper's Theorem 1.
+    """
+    return bool(result.guarantee and result.barriers[:, 0:2].min() >= 0.0)
+
+
+def diagnostic_level(window, enabled):
+    """
+    Return (level, message) of /diagnostics from the counts of one period.
+
+    ERROR: a fallback, a stale-state or a no-command answer was published;
+    WARN: relaxed steps (guarantee off), inputs rejected, the state outside
+    the safe set, the filter disabled, or nothing to do; OK otherwise.
+    """
+    w = window
+    if w['fallback'] or w['stale'] or w['no_command']:
+        parts = [f'{w[k]} {k}' for k in ('fallback', 'stale', 'no_command') if w[k]]
+        return 2, 'fallback commands published: ' + ', '.join(parts)
+    if not enabled:
+        return 1, 'disabled: passing nominal commands through unfiltered'
+    if w['relaxed']:
+        return 1, f"{w['relaxed']} relaxed steps: the CBF guarantee was off"
+    if w['outside_safe_set']:
+        return 1, 'the state is outside the safe set; driving it back'
+    if w['rejected_odom'] or w['rejected_command']:
+        return 1, (f"rejected {w['rejected_odom']} odometry and "
+                   f"{w['rejected_command']} command messages")
+    if w['commands'] == 0:
+        return 1, 'no commands in the last period'
+    return 0, 'filtering'
 
 
 def settings_from_parameters(values):
@@ -120,8 +170,16 @@ def settings_from_parameters(values):
         'enabled': as_bool('enabled', v['enabled']),
         'diagnostics_period_s': as_float('diagnostics_period_s',
                                          v['diagnostics_period_s']),
+        'command_timeout_s': as_float('command_timeout_s', v['command_timeout_s']),
+        'stale_fallback': as_str('stale_fallback', v['stale_fallback']),
+        'on_command_timeout': as_str('on_command_timeout', v['on_command_timeout']),
     }
-    for name in ('state_timeout_s', 'diagnostics_period_s'):
+    for name, allowed in (('stale_fallback', STALE_FALLBACKS),
+                          ('on_command_timeout', ('hover', 'silent'))):
+        if node[name] not in allowed:
+            raise ParameterError(f'parameter {name}: expected one of {list(allowed)}, '
+                                 f'got {node[name]!r}')
+    for name in ('state_timeout_s', 'diagnostics_period_s', 'command_timeout_s'):
         if node[name] <= 0.0:
             raise ParameterError(f'parameter {name}: expected a value > 0, '
                                  f'got {node[name]!r}')
@@ -148,6 +206,7 @@ def make_node(**node_kwargs):
             self._values = declare_all(self, PARAMETERS)
             cfg, self._settings = settings_from_parameters(self._values)
             self._filter = SafetyFilter(cfg)
+            self._hover = HoverController(cfg.vehicle)
             self._msgs = (WrenchStamped, DiagnosticArray, DiagnosticStatus,
                           KeyValue)
             # per-step messages are reused; only their fields change
@@ -163,9 +222,15 @@ def make_node(**node_kwargs):
             self._last_safe = self._filter.hover_command()
             self.counts = {'commands': 0, 'published': 0, 'pass_through': 0,
                            'active': 0, 'relaxed': 0, 'fallback': 0, 'stale': 0,
-                           'disabled': 0, 'rejected_odom': 0,
+                           'no_command': 0, 'disabled': 0, 'rejected_odom': 0,
                            'rejected_command': 0, 'unmatched': 0,
-                           'param_rejected': 0, 'rescued': 0}
+                           'param_rejected': 0, 'rescued': 0,
+                           'outside_safe_set': 0, 'late_command': 0}
+            self._window = dict.fromkeys(self.counts, 0)   # since last /diagnostics
+            self._last_cmd_wall = None          # wall time of the last command
+            self._answered = -1                 # newest odom stamp answered
+            self._silence_answered = -1         # ... by the watchdog
+            self._silent = False                # answering for a silent controller
             self._times = deque(maxlen=2000)
             self._diag_count = 0
             self._last = None                        # last FilterResult
@@ -184,8 +249,7 @@ def make_node(**node_kwargs):
             self._diag_timer = self.create_timer(
                 self._settings['diagnostics_period_s'], self._publish_diagnostics,
                 clock=wall)
-            self._match_timer = self.create_timer(0.005, self._flush_pending,
-                                                  clock=wall)
+            self._match_timer = self.create_timer(0.005, self._watchdog, clock=wall)
             self.get_logger().info(
                 f'filtering with box {list(cfg.box.min_m)}..{list(cfg.box.max_m)}, '
                 f'solver {cfg.solver}, enabled {self._settings["enabled"]}')
@@ -210,6 +274,7 @@ def make_node(**node_kwargs):
             self._values = new
             if cfg != self._filter.config:
                 self._filter = SafetyFilter(cfg)
+                self._hover = HoverController(cfg.vehicle)
                 self.get_logger().info('new filter configuration in force')
             if settings['diagnostics_period_s'] != self._settings['diagnostics_period_s']:
                 self._diag_timer.timer_period_ns = int(
@@ -248,7 +313,11 @@ def make_node(**node_kwargs):
                                    'valid state')
                 return
             self._last_odom_stamp = stamp
-            self._odom_buf.append((stamp, x, self.get_clock().now().nanoseconds))
+            self._odom_buf.append((stamp, x, self.get_clock().now().nanoseconds,
+                                   time.monotonic()))
+            if self._silent and stamp > self._answered:
+                self._answer_silence(stamp, x)
+                return
             if self._pending is not None and stamp >= self._pending[2]:
                 pending, self._pending = self._pending, None
                 self._process(*pending[:3])
@@ -268,6 +337,14 @@ def make_node(**node_kwargs):
                 self._warn('cmd', f'rejected nominal command: {exc}')
                 return
             self._last_cmd_stamp = stamp
+            self._last_cmd_wall = time.monotonic()
+            if self._silent:
+                self._silent = False
+                self.get_logger().info('nominal commands are back')
+            if stamp <= self._silence_answered:
+                # the watchdog already answered this tick for a silent controller
+                self._bump('late_command')
+                return
             if self._pending is not None:             # superseded: answer it now
                 self._process(*self._pending[:3])
                 self._pending = None
@@ -279,12 +356,40 @@ def make_node(**node_kwargs):
                 return
             self._process(msg, u0, stamp)
 
-        def _flush_pending(self):
-            if self._pending is None:
+        def _watchdog(self):
+            """Flush a command whose odometry never came; answer for a silent controller."""
+            now = time.monotonic()
+            if self._pending is not None:
+                if now - self._pending[3] >= self._settings['odom_match_timeout_s']:
+                    pending, self._pending = self._pending, None
+                    self._process(*pending[:3])
                 return
-            if time.monotonic() - self._pending[3] >= self._settings['odom_match_timeout_s']:
-                pending, self._pending = self._pending, None
-                self._process(*pending[:3])
+            if not self._odom_buf or self._settings['on_command_timeout'] != 'hover':
+                return
+            stamp, x, _, t_wall = self._odom_buf[-1]
+            since_cmd = (now - self._last_cmd_wall if self._last_cmd_wall is not None
+                         else now - t_wall)
+            if (stamp > self._answered and now - t_wall >= self._settings['command_timeout_s']
+                    and since_cmd >= self._settings['command_timeout_s']):
+                # the controller is silent: answer now and, until it speaks
+                # again, answer every odometry as it arrives
+                self._silent = True
+                self._answer_silence(stamp, x)
+
+        def _answer_silence(self, stamp, x):
+            """Publish the filtered built-in hover command for odometry ``stamp``."""
+            self._bump('no_command')
+            self._warn('no_command', 'no nominal command for '
+                       f"{self._settings['command_timeout_s']} s: answering with the "
+                       'filtered built-in level-and-hover controller')
+            result = self._filter.step(x, self._hover(stamp * 1e-9, x))
+            self._last = result
+            header = self._out.header
+            ns_to_stamp(stamp, header.stamp)
+            header.frame_id = self._settings['body_frame']
+            self._answered = stamp
+            self._silence_answered = stamp
+            self._emit(header, result.command, 'no_command', result)
 
         # -- the step ---------------------------------------------------
         def _state_for(self, stamp):
@@ -292,52 +397,75 @@ def make_node(**node_kwargs):
             if not self._odom_buf:
                 return None
             now = self.get_clock().now().nanoseconds
-            for s, x, t_recv in reversed(self._odom_buf):
+            for s, x, t_recv, _ in reversed(self._odom_buf):
                 if s == stamp:
                     return x, True, now - t_recv
-            s, x, t_recv = self._odom_buf[-1]
+            s, x, t_recv, _ = self._odom_buf[-1]
             return x, False, now - t_recv
 
+        def _bump(self, key, n=1):
+            self.counts[key] += n
+            self._window[key] += n
+
+        def _stale_command(self):
+            mode = self._settings['stale_fallback']
+            veh = self._filter.config.vehicle
+            if mode == 'hold_last':
+                return np.array(self._last_safe)
+            if mode == 'zero_thrust':
+                return veh.clip([0.0, 0.0, 0.0, 0.0])
+            q = self._odom_buf[-1][1][6:10] if self._odom_buf else (0.0, 0.0, 0.0, 1.0)
+            return open_loop_hover(veh, q)
+
         def _process(self, msg, u0, stamp):
-            self.counts['commands'] += 1
+            self._bump('commands')
+            self._answered = max(self._answered, stamp)
             found = self._state_for(stamp)
             filt = self._filter
             result = None
             if found is None or found[2] > self._settings['state_timeout_s'] * 1e9:
-                self.counts['stale'] += 1
+                status = 'stale'
                 self._warn('stale', 'no fresh odometry (older than '
                            f"{self._settings['state_timeout_s']} s): publishing the "
-                           'fallback (hover thrust, zero torque)')
-                cmd = filt.hover_command()
-                status = 'stale'
+                           f"'{self._settings['stale_fallback']}' fallback")
+                cmd = self._stale_command()
             elif not self._settings['enabled']:
-                self.counts['disabled'] += 1
-                cmd = filt.config.vehicle.clip(u0)
                 status = 'disabled'
+                cmd = filt.config.vehicle.clip(u0)
             else:
                 x, matched, _ = found
                 if not matched:
-                    self.counts['unmatched'] += 1
+                    self._bump('unmatched')
                 result = filt.step(x, u0)
-                self._times.append(result.solve_time_s)
+                self._last = result
                 cmd = result.command
                 status = result.status.value
-                self.counts[status] += 1
-                self.counts['rescued'] += int(result.rescued)
-                self._last = result
+                self._bump('rescued', int(result.rescued))
                 if result.status in (FilterStatus.RELAXED, FilterStatus.FALLBACK):
                     self._warn(status, f'filter {status}: slack {result.slack_m:.3g} m, '
                                        f'the CBF guarantee is off for this step')
+            self._emit(msg.header, cmd, status, result)
+
+        def _emit(self, header, cmd, status, result):
+            """Publish a command and its per-step status; count it."""
             if not np.all(np.isfinite(cmd)):        # cannot happen; never publish NaN
-                cmd = filt.hover_command()
+                cmd = self._filter.hover_command()
                 status = 'fallback'
+            self._bump(status)
+            if result is not None:
+                self._times.append(result.solve_time_s)
+                if not in_safe_set(result):
+                    self._bump('outside_safe_set')
+                    self._warn('outside', 'the state is outside the safe set (box or '
+                               'C_1 violated, or no command meets every row); the '
+                               'filter drives it back with the least relaxation')
             self._last_safe = cmd
             out = self._out
-            out.header = msg.header
+            out.header = header
             command_to_wrench(cmd, out)
             self._pub.publish(out)
-            self.counts['published'] += 1
-            self._publish_status(msg.header, status, result)
+            self._bump('published')
+            self._publish_status(header, status, result)
 
         def _publish_status(self, header, status, result):
             arr = self._status_msg
@@ -361,24 +489,18 @@ def make_node(**node_kwargs):
         def _publish_diagnostics(self):
             DiagnosticArray, DiagnosticStatus, KeyValue = self._msgs[1:]
             c = self.counts
+            w = self._window
             res = self._last
             times = np.array(self._times) * 1e6 if self._times else None
-            if c['fallback'] or c['stale']:
-                level, text = 2, 'fallback or stale-state commands published'
-            elif c['relaxed']:
-                level, text = 1, 'relaxed steps: guarantee was off at times'
-            elif c['commands'] == 0:
-                level, text = 1, 'no commands yet'
-            else:
-                level, text = 0, 'filtering'
-            if not self._settings['enabled']:
-                level, text = 1, 'disabled: passing nominal commands through'
+            level, text = diagnostic_level(w, self._settings['enabled'])
+            self._window = dict.fromkeys(self.counts, 0)
             st = DiagnosticStatus()
             st.name = f'{self.get_fully_qualified_name()}: safety filter'
             st.hardware_id = self.get_namespace()
             st.level = bytes([level])
             st.message = text
             kv = [('status', res.status.value if res else 'none'),
+                  ('in_safe_set', str(in_safe_set(res)) if res else 'unknown'),
                   ('active_faces', ' '.join(res.active_faces) if res else ''),
                   ('min_barrier', f'{res.min_barrier:.6g}' if res else 'nan'),
                   ('slack_m', f'{res.slack_m:.6g}' if res else 'nan'),
