@@ -32,6 +32,7 @@ setup(
     entry_points={
         'console_scripts': [
             'quad_cbf_run = quad_cbf_ros.run:main',
+            'quad_cbf_replay = quad_cbf_ros.replay:main',
             'cbf_filter = quad_cbf_ros.nodes.cbf_filter_node:main',
             'quad_sim = quad_cbf_ros.nodes.quad_sim_node:main',
             'pd_tracker = quad_cbf_ros.nodes.nominal_nodes:main_pd_tracker',

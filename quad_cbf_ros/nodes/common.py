@@ -83,18 +83,29 @@ def odometry_to_state(msg):
     o = msg.pose.pose.orientation
     lv = msg.twist.twist.linear
     av = msg.twist.twist.angular
-    vals = (p.x, p.y, p.z, o.x, o.y, o.z, o.w, lv.x, lv.y, lv.z,
-            av.x, av.y, av.z)
+    return odometry_fields_to_state((p.x, p.y, p.z, o.x, o.y, o.z, o.w, lv.x, lv.y,
+                                     lv.z, av.x, av.y, av.z))
+
+
+def odometry_fields_to_state(vals):
+    """
+    Convert raw Odometry fields to the flat state (13,).
+
+    ``vals`` = (position xyz, orientation xyzw, body linear velocity xyz,
+    body angular velocity xyz), as in the message. Same checks as
+    :func:`odometry_to_state`; usable without ROS messages (bag replay).
+    """
     if not all(math.isfinite(v) for v in vals):
         raise InputRejected('odometry has a NaN or Inf value')
-    q = np.array((o.x, o.y, o.z, o.w))
+    q = np.array(vals[3:7], dtype=float)
     n = float(np.linalg.norm(q))
     if abs(n - 1.0) > QUATERNION_NORM_TOLERANCE:
         raise InputRejected(f'odometry quaternion has norm {n:.6g}, not 1')
     q /= n
-    v_world = rotation_matrix(q) @ np.array((lv.x, lv.y, lv.z))
-    return np.array((p.x, p.y, p.z, v_world[0], v_world[1], v_world[2],
-                     q[0], q[1], q[2], q[3], av.x, av.y, av.z))
+    v_world = rotation_matrix(q) @ np.array(vals[7:10], dtype=float)
+    return np.array((vals[0], vals[1], vals[2], v_world[0], v_world[1], v_world[2],
+                     q[0], q[1], q[2], q[3], vals[10], vals[11], vals[12]),
+                    dtype=float)
 
 
 def state_to_odometry(x, msg):
