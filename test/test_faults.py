@@ -109,3 +109,23 @@ def test_killed_filter_is_restarted_and_the_missed_steps_are_counted(tmp_path):
     assert log.t[-1] == pytest.approx(6.0 - 0.005)    # it ran to the end
     counts = topic_counts(os.path.join(out, 'bag'))
     assert counts['/odom'] == 1200
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_interrupted_run_closes_a_readable_bag(tmp_path, sig):
+    out = str(tmp_path / 'run')
+    proc = start_run(out, '--scenario', 'spiral', '--duration', '20')
+    wait_sim_time(proc, 1.0)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 1, stdout + stderr
+    assert f'interrupted by signal {int(sig)}' in stderr
+    counts = topic_counts(os.path.join(out, 'bag'))   # checks metadata == content
+    assert 100 < counts['/odom'] < 4000
+    assert counts['/wrench_safe'] >= counts['/odom'] - 2
+    log = RunLog.read_csv(os.path.join(out, 'log.csv'))
+    assert len(log) >= counts['/odom'] - 2
+    m = json.load(open(os.path.join(out, 'metrics.json')))
+    assert 'interrupted' in m['failure']
+    # no node survives its orchestrator
+    assert all(code is not None for code in m['node_exit_codes'].values())
