@@ -21,6 +21,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
 HOVER = 1.5 * 9.81
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture
@@ -167,7 +168,7 @@ def test_climbing_into_the_ceiling_is_filtered(ctx):
         h.close()
 
 
-@pytest.mark.parametrize('name, value, needle', [
+BAD_PARAMETERS = [
     ('vehicle.mass', -1.0, 'vehicle.mass'),
     ('vehicle.mass', 0.0, 'vehicle.mass'),
     ('vehicle.mass', 'heavy', 'vehicle.mass'),
@@ -180,8 +181,14 @@ def test_climbing_into_the_ceiling_is_filtered(ctx):
     ('solver', 'cvxpy', 'solver'),
     ('state_timeout_s', 0.0, 'state_timeout_s'),
     ('enabled', 'yes', 'enabled'),
-    ('not_a_parameter', 1.0, 'not_a_parameter'),
-])
+    ('stale_fallback', 'pray', 'stale_fallback'),
+    ('on_command_timeout', 'panic', 'on_command_timeout'),
+    ('command_timeout_s', -1.0, 'command_timeout_s'),
+]
+
+
+@pytest.mark.parametrize('name, value, needle',
+                         BAD_PARAMETERS + [('not_a_parameter', 1.0, 'not_a_parameter')])
 def test_bad_parameters_refuse_start(ctx, name, value, needle):
     with pytest.raises(ParameterError) as err:
         cbf_filter_node.make_node(context=ctx,
@@ -189,6 +196,70 @@ def test_bad_parameters_refuse_start(ctx, name, value, needle):
     text = str(err.value)
     assert needle in text
     assert '\n' not in text          # one clear line
+
+
+@pytest.mark.parametrize('name, value, needle', BAD_PARAMETERS)
+def test_bad_runtime_set_is_rejected_and_the_old_value_stays(ctx, name, value, needle):
+    node = cbf_filter_node.make_node(context=ctx)
+    try:
+        old = node.get_parameter(name).value
+        res = node.set_parameters([Parameter(name, value=value)])[0]
+        assert not res.successful
+        assert needle in res.reason and '\n' not in res.reason
+        assert node.get_parameter(name).value == old
+        assert node.counts['param_rejected'] == 1
+    finally:
+        node.destroy_node()
+
+
+def test_undeclared_runtime_parameter_is_rejected(ctx):
+    from rclpy.exceptions import ParameterNotDeclaredException
+    node = cbf_filter_node.make_node(context=ctx)
+    try:
+        with pytest.raises(ParameterNotDeclaredException):
+            node.set_parameters([Parameter('safe_box.mid', value=[0.0, 0.0, 0.0])])
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize('line, needle', [
+    ('vehicle.mass: -1.5', 'vehicle.mass'),
+    ('safe_box.min: [1.0, -1.0, 2.0]', 'safe_box'),
+    ('gains.p_xy: [1.0, 4.0, 5.0]', 'gains.p_xy'),
+    ("weights: ['a', 1.0, 1.0, 1.0]", 'weights'),
+    ('limits.u_max: [39.0, 5.13, -6.0, 0.024]', 'limits.u_min[2]'),
+    ('gains.p_z: [1.0, 0.0, 10.0, 10.0]', 'gains.p_z'),
+    ('safe_box.centre: [0.0, 0.0, 4.0]', 'safe_box.centre'),
+])
+def test_a_bad_parameter_file_stops_the_node_with_one_line(tmp_path, line, needle):
+    import subprocess
+    import sys
+    key = line.split(':')[0]
+    text = open(os.path.join(ROOT, 'config', 'cbf_filter.yaml'), encoding='utf-8').read()
+    lines = [ln for ln in text.splitlines() if not ln.strip().startswith(key + ':')]
+    lines.append('    ' + line)
+    path = tmp_path / 'bad.yaml'
+    path.write_text('\n'.join(lines) + '\n')
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    proc = subprocess.run(
+        [sys.executable, '-c', 'from quad_cbf_ros.nodes.cbf_filter_node import main; main()',
+         '--ros-args', '--params-file', str(path)],
+        env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    fatal = [ln for ln in proc.stderr.splitlines() if 'FATAL' in ln]
+    assert len(fatal) == 1 and needle in fatal[0], proc.stderr
+
+
+def test_diagnostic_levels():
+    from quad_cbf_ros.nodes.cbf_filter_node import diagnostic_level
+    base = dict.fromkeys(('fallback', 'stale', 'no_command', 'relaxed',
+                          'outside_safe_set', 'rejected_odom', 'rejected_command'), 0)
+    assert diagnostic_level(dict(base, commands=10), True)[0] == 0
+    assert diagnostic_level(dict(base, commands=10, relaxed=1), True)[0] == 1
+    assert diagnostic_level(dict(base, commands=10, outside_safe_set=3), True)[0] == 1
+    assert diagnostic_level(dict(base, commands=10, stale=1), True)[0] == 2
+    assert diagnostic_level(dict(base, commands=0), True)[0] == 1
+    assert diagnostic_level(dict(base, commands=10), False)[0] == 1
 
 
 def test_runtime_set_is_validated_and_a_new_box_takes_effect(ctx):
@@ -256,7 +327,7 @@ def test_no_odometry_gives_the_hover_fallback(ctx):
 def test_config_file_matches_the_node_defaults():
     import yaml
     from quad_cbf_ros.nodes.param_tables import NODE_PARAMETER_FILES
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = ROOT
     for fname, (node, table, _) in NODE_PARAMETER_FILES.items():
         with open(os.path.join(root, 'config', fname), encoding='utf-8') as fh:
             data = yaml.safe_load(fh)

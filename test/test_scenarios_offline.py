@@ -82,3 +82,27 @@ def test_scenario_errors_name_the_key(tmp_path):
         node[keys[-1]] = value
         with pytest.raises(ValueError, match=needle.replace('.', r'\.')):
             scenario_from_dict(data)
+
+
+@pytest.mark.parametrize('start, expect_relaxed', [
+    ({'position_m': (0.0, 0.0, 6.3)}, False),            # above the ceiling
+    ({'position_m': (1.2, 0.0, 4.0)}, True),             # beside the box
+    ({'position_m': (0.9, 0.0, 4.0), 'velocity_mps': (0.8, 0.0, 0.0)}, True),
+])
+def test_a_start_outside_the_safe_set_is_driven_back_inside(start, expect_relaxed):
+    """Outside the box, or inside but outside C_1..C_4 (rushing at a wall)."""
+    from dataclasses import replace
+    from quad_cbf_ros.core.dynamics import State
+    from quad_cbf_ros.core.scenario import NominalSpec
+    sc = load_scenario('spiral')
+    hover = (sc.vehicle.hover_thrust_n, 0.0, 0.0, 0.0)
+    sc = replace(sc, initial_state=State(**start), duration_s=6.0,
+                 nominal=NominalSpec(kind='constant', command=hover))
+    log = run_offline(sc)
+    box = sc.filter_config.box
+    viol = np.array([box.violation(p) for p in log.state[:, 0:3]])
+    assert np.all(np.isfinite(log.u_safe))
+    assert 'fallback' not in set(log.status)
+    assert viol[-200:].max() == 0.0                  # back inside, and stays
+    assert viol.max() <= box.violation(start['position_m']) + 0.15
+    assert ('relaxed' in set(log.status)) == expect_relaxed

@@ -8,16 +8,18 @@ dataclasses. rclpy is imported here and in the node modules only.
 QoS (chosen on purpose):
 
 * Commands (``wrench_nominal``, ``wrench_safe``) and the per-step status:
-  reliable, keep-last 10, volatile. A command must not be dropped silently
-  (the lockstep simulator waits for it), but a deep queue of old commands is
-  worthless to a vehicle, so the history is shallow.
-* Odometry: reliable, keep-last 10. The filter only ever uses the newest
-  state (or the one whose stamp matches the command), so a deeper queue
-  adds nothing; reliable rather than best-effort because in lockstep every
-  tick's state must arrive, and on one host the cost is negligible. Users
-  with a lossy best-effort estimator can set the publisher to best effort:
-  a reliable subscription does not match it, so ``odom_reliability``
-  selects the subscription's policy.
+  reliable, keep-last 50, volatile. A command must not be dropped silently
+  (the lockstep simulator waits for it, and every command is accounted for),
+  and the depth rides out a scheduling hiccup of 50 ms at 1 kHz without a
+  loss; it is shallow on the time scale of the vehicle (a longer backlog
+  is answered late, never replayed from a deep store). Volatile: a command
+  from before a node (re)started is stale by definition.
+* Odometry: reliable, keep-last 50, for the same reasons; the filter only
+  uses the newest state or the one whose stamp matches the command.
+  Reliable rather than best-effort because in lockstep every tick's state
+  must arrive; on one host the cost is negligible. (A reliable subscription
+  does not match a best-effort publisher: an estimator publishing best
+  effort needs a remap through a reliable relay, or a reliable publisher.)
 * ``/clock``: reliable, keep-last 10 (what rclpy's time source subscribes
   with), ``/diagnostics``: reliable, keep-last 10.
 """
@@ -32,10 +34,10 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
 
 from ..core.rotation import rotation_matrix
 
-COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -257,6 +259,34 @@ def write_stats(node, published):
         node.get_logger().error(f'cannot write stats to {path}: {exc}')
 
 
+def explain_parameter_file_error(argv):
+    """
+    Name the parameter behind rcl's refusal of a parameter file, if we can.
+
+    rcl rejects a file whose list mixes types (``[1, 4, 5.0, 5]``, or a
+    string among numbers) before the node exists, naming only a line
+    number. This reads the ``--params-file`` arguments and returns a line
+    naming such parameters, or None.
+    """
+    import yaml
+    paths = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == '--params-file']
+    found = []
+    for path in paths:
+        try:
+            with open(path, encoding='utf-8') as fh:
+                data = yaml.safe_load(fh) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            return f'cannot read parameter file {path}: {exc}'
+        for block in data.values():
+            params = (block or {}).get('ros__parameters', {}) if isinstance(block, dict) else {}
+            for key, value in params.items():
+                if isinstance(value, list) and len({type(v) for v in value}) > 1:
+                    found.append(f'parameter {key}: expected a list of one type '
+                                 f'(e.g. all floats: write 1.0, not 1), got {value!r} '
+                                 f'in {path}')
+    return '; '.join(found) or None
+
+
 def make_executor(context=None):
     """
     Return the executor the nodes spin with.
@@ -297,9 +327,18 @@ def run_node(make_node, args=None, executor_factory=None):
     simulator); others are spun until shutdown. ``close()`` runs on the way
     out, whatever happened.
     """
+    import sys
     import rclpy
     from rclpy.executors import ExternalShutdownException
-    rclpy.init(args=args)
+    name = getattr(make_node, 'node_name', 'quad_cbf_ros')
+    try:
+        rclpy.init(args=args)
+    except Exception as exc:  # noqa: BLE001 - rcl refuses the command line
+        text = ' '.join(str(exc).split())
+        hint = explain_parameter_file_error(sys.argv if args is None else args)
+        rclpy.logging.get_logger(name).fatal(
+            f'refusing to start: {hint or text}')
+        return 2
     node = None
     code = 0
     try:
@@ -313,8 +352,7 @@ def run_node(make_node, args=None, executor_factory=None):
             spin_until_shutdown(executor)
     except ParameterError as exc:
         # one clear line, then exit: a node must not run on bad parameters
-        rclpy.logging.get_logger(getattr(make_node, 'node_name', 'quad_cbf_ros')
-                                 ).fatal(f'refusing to start: {exc}')
+        rclpy.logging.get_logger(name).fatal(f'refusing to start: {exc}')
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
