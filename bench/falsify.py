@@ -1,0 +1,847 @@
+r"""
+Falsification campaign: try hard to push the filtered vehicle out of its box.
+
+Every trial draws, from its own random generator, a box, ECBF gains, a
+vehicle around the IF750A, an initial state inside the safe set and an
+adversarial nominal controller, then simulates the filtered vehicle on the
+ROS-free core: the nominal and the filter run at 200 Hz, the command is held
+(zero-order hold) over five RK4 steps of 1 ms. The box violation (Euclidean
+distance outside the box, m) is measured after every physics step.
+
+What is drawn
+-------------
+* box: size 1..10 m per axis (log-uniform), centre anywhere within +-20 m
+  (z too: the box need not lie above the ground);
+* gains: p_1..p_4 of x/y and z, each the paper's (1, 4, 5, 5) and
+  (1, 5, 10, 10) times a log-uniform factor in [0.4, 2.5];
+* vehicle: mass and each inertia +-30 %, thrust limit and each torque limit
+  +-30 % (thrust limit at least 1.3 times the weight);
+* duration 5..10 s (or ``--duration-s``);
+* initial state: position in the box (half of the draws within 0.5 m of a
+  face), velocity up to 3 m/s, attitude level-ish, strongly tilted or
+  uniform over SO(3) (so up to upside down), body rates up to 6 rad/s. A
+  draw is kept only in the intersection of C_0..C_4: ``v_0 >= 0`` and
+  ``v_1 >= 0`` on every face and an LP (as ``test/test_filter.py``'s
+  ``lp_margin``, with the trial's gains and input box) finds a command
+  meeting every order-2..4 row with a margin > 0. Rejected draws are
+  counted;
+* nominal (one kind per trial, see :data:`NOMINAL_KINDS`): full thrust,
+  constant torques, maximum torque about a random axis, piecewise-constant
+  commands switching every 0.2..1 s, the core PD tracker chasing a point
+  beyond a face or a fast line through the box, bang-bang torques toggling
+  at random. Commands may lie outside the input box.
+
+Each trial i of ``--seed S`` gets the seed :func:`trial_seed` ``(S, i)``; the
+trial is a function of that seed (and of ``--duration-s`` and ``--solver``)
+alone, so it can be replayed by itself.
+
+Usage::
+
+    PYTHONPATH=. python bench/falsify.py --trials 1000 --seed 1 \
+        --json /tmp/falsify.json --workers 2
+    PYTHONPATH=. python bench/falsify.py --replay 123456789   # one trial
+    PYTHONPATH=. python bench/falsify.py --seed 1 --only 17   # the same way
+    PYTHONPATH=. python bench/falsify.py --trials 300 --seed 1 --kind hover
+
+``--kind`` forces one nominal kind on every trial (same boxes, vehicles and
+initial states as without it); ``hover`` (hover thrust, no torque) is a
+benign baseline that tells apart what the adversary causes from what the
+initial states alone do.
+
+A replay prints the trial's record and a step-by-step diagnosis: where the
+relaxations are, and the first physics step at which a barrier v_0..v_4
+(evaluated with the held command, in metres) went negative although the
+filter had verified the rows at the sample instant.
+
+"""
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+
+import numpy as np
+
+from quad_cbf_ros.core.barriers import BarrierGains, BarrierModel, FACES, SafeBox
+from quad_cbf_ros.core.controllers import PDGains, PDTracker
+from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
+from quad_cbf_ros.core.rotation import normalize_quaternion, quaternion_from_rotvec
+from quad_cbf_ros.core.vehicle import IF750A, VehicleParams
+from scipy.optimize import linprog
+
+CONTROL_RATE_HZ = 200.0
+SUBSTEPS = 5                       # RK4 at 1 kHz
+VIOLATION_THRESHOLD_M = 1.0e-3     # a trial "violates" beyond this
+PAPER_P_XY = (1.0, 4.0, 5.0, 5.0)
+PAPER_P_Z = (1.0, 5.0, 10.0, 10.0)
+NOMINAL_KINDS = ('full_thrust', 'const_torque', 'max_torque_axis',
+                 'piecewise', 'pd_point_outside', 'pd_fast_line', 'bang_bang')
+MAX_STATE_DRAWS = 100000
+#: the safe-set LP must leave at least this margin (m, scaled rows)
+LP_MARGIN_MIN = 0.0
+#: steps without the guarantee that are checked with the LP, per trial
+MAX_LP_CHECKS = 50
+#: an LP margin above this (m) means the rows could have been met
+FEASIBLE_MARGIN_M = 1.0e-6
+
+
+def trial_seed(seed, index):
+    """Return the seed (int < 2**53) of trial ``index`` of campaign ``seed``."""
+    words = np.random.SeedSequence([int(seed), int(index)]).generate_state(
+        2, np.uint32)
+    return int((int(words[0]) << 21) ^ int(words[1]))
+
+
+# -- drawing a trial -------------------------------------------------------
+def _log_uniform(rng, lo, hi, size=None):
+    return np.exp(rng.uniform(math.log(lo), math.log(hi), size))
+
+
+def draw_box(rng):
+    """Return a SafeBox 1..10 m per axis, centred within +-20 m."""
+    size = _log_uniform(rng, 1.0, 10.0, 3)
+    centre = rng.uniform(-20.0, 20.0, 3)
+    return SafeBox(tuple(centre - size / 2), tuple(centre + size / 2))
+
+
+def draw_gains(rng):
+    """Return BarrierGains: the paper's gains times factors in [0.4, 2.5]."""
+    p_xy = np.array(PAPER_P_XY) * _log_uniform(rng, 0.4, 2.5, 4)
+    p_z = np.array(PAPER_P_Z) * _log_uniform(rng, 0.4, 2.5, 4)
+    return BarrierGains(tuple(p_xy), tuple(p_z))
+
+
+def draw_vehicle(rng):
+    """Return VehicleParams: IF750A mass, inertias and limits +-30 %."""
+    mass = IF750A.mass_kg * rng.uniform(0.7, 1.3)
+    inertia = np.array(IF750A.inertia_kgm2) * rng.uniform(0.7, 1.3, 3)
+    f_max = max(IF750A.u_max[0] * rng.uniform(0.7, 1.3),
+                1.3 * mass * IF750A.gravity_mps2)
+    tau = np.array(IF750A.u_max[1:]) * rng.uniform(0.7, 1.3, 3)
+    return VehicleParams(
+        mass_kg=mass, inertia_kgm2=tuple(inertia),
+        u_min=(0.0, *(-tau)), u_max=(f_max, *tau),
+        arm_length_m=tau[0] / (f_max / 4.0))
+
+
+def _random_unit(rng):
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def _draw_state(rng, box):
+    lo, hi = np.array(box.min_m), np.array(box.max_m)
+    pos = rng.uniform(lo, hi)
+    if rng.random() < 0.5:             # close to a random face
+        axis = int(rng.integers(3))
+        depth = min(rng.uniform(0.0, 0.5), (hi[axis] - lo[axis]) / 2)
+        pos[axis] = lo[axis] + depth if rng.random() < 0.5 else hi[axis] - depth
+    vel = _random_unit(rng) * rng.uniform(0.0, 3.0)
+    mode = rng.random()
+    if mode < 1.0 / 3.0:               # near level
+        axis = np.array([*_random_unit(rng)[:2], 0.0])
+        n = np.linalg.norm(axis)
+        axis = axis / n if n > 0 else np.array([1.0, 0.0, 0.0])
+        tilt = rng.uniform(0.0, math.radians(30.0))
+        quat = quaternion_from_rotvec(axis * tilt)
+        yaw = quaternion_from_rotvec([0.0, 0.0, rng.uniform(-math.pi, math.pi)])
+        quat = _qmul(quat, yaw)
+    elif mode < 2.0 / 3.0:             # strongly tilted, up to upside down
+        axis = np.array([*_random_unit(rng)[:2], 0.0])
+        n = np.linalg.norm(axis)
+        axis = axis / n if n > 0 else np.array([1.0, 0.0, 0.0])
+        tilt = rng.uniform(math.radians(30.0), math.pi)
+        quat = quaternion_from_rotvec(axis * tilt)
+        yaw = quaternion_from_rotvec([0.0, 0.0, rng.uniform(-math.pi, math.pi)])
+        quat = _qmul(quat, yaw)
+    else:                              # uniform over SO(3)
+        quat = normalize_quaternion(rng.normal(size=4))
+    rates = _random_unit(rng) * rng.uniform(0.0, 6.0)
+    return np.concatenate((pos, vel, quat, rates))
+
+
+def _qmul(a, b):
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz])
+
+
+def lp_margin(x, model, vehicle):
+    """
+    Return the largest uniform margin (m, scaled rows) an admissible u achieves.
+
+    As ``test/test_filter.py``'s ``lp_margin`` but for any box, gains and
+    vehicle: an LP in (f_T, w_x, w_y, t), ``w = f_T tau``, maximising t
+    (capped at 1 m) subject to every order-2..4 row holding with margin t
+    and the input box. > 0: some command meets every row strictly.
+    """
+    c, a = model.lifted_rows(x)
+    orders = np.array([2, 3, 4] * 3)
+    s = 1.0 / model.q[np.repeat(np.arange(3), 3), orders]
+    lo, hi = model.row_lower, model.row_upper
+    a_s = a * s[:, None]
+    u_min, u_max = vehicle.u_min, vehicle.u_max
+    rows = np.zeros((22, 4))
+    rhs = np.zeros(22)
+    rows[0:9, 0:3] = -a_s
+    rows[0:9, 3] = 1.0
+    rhs[0:9] = (c - lo) * s
+    rows[9:18, 0:3] = a_s
+    rows[9:18, 3] = 1.0
+    rhs[9:18] = (hi - c) * s
+    for j in range(2):                 # f tau_min <= w <= f tau_max
+        rows[18 + 2 * j, 0] = -u_max[1 + j]
+        rows[18 + 2 * j, 1 + j] = 1.0
+        rows[19 + 2 * j, 0] = u_min[1 + j]
+        rows[19 + 2 * j, 1 + j] = -1.0
+    res = linprog([0.0, 0.0, 0.0, -1.0], A_ub=rows, b_ub=rhs,
+                  bounds=[(u_min[0], u_max[0]), (None, None), (None, None),
+                          (None, 1.0)], method='highs')
+    if res.status != 0:
+        raise RuntimeError(f'safe-set LP failed: {res.message}')
+    return -float(res.fun)
+
+
+def draw_initial_state(rng, box, model, vehicle):
+    """
+    Draw a state in the intersection of C_0..C_4; count the rejected draws.
+
+    Returns (state (13,), LP margin (m), draws rejected by v_0/v_1, draws
+    rejected by the LP).
+    """
+    rej_01 = rej_lp = 0
+    for _ in range(MAX_STATE_DRAWS):
+        x = _draw_state(rng, box)
+        if model.state_barriers(x).min() < 0.0:
+            rej_01 += 1
+            continue
+        margin = lp_margin(x, model, vehicle)
+        if margin > LP_MARGIN_MIN:
+            return x, margin, rej_01, rej_lp
+        rej_lp += 1
+    raise RuntimeError(f'no safe initial state in {MAX_STATE_DRAWS} draws')
+
+
+# -- adversarial nominal controllers --------------------------------------
+class Piecewise:
+    """Commands switching at given times: ``(t_k, u_k)``, u_k held from t_k."""
+
+    def __init__(self, times, commands):
+        """Hold ``commands[k]`` from ``times[k]`` (times[0] = 0, increasing)."""
+        self.times = np.asarray(times, dtype=float)
+        self.commands = np.asarray(commands, dtype=float)
+
+    def __call__(self, t, x):
+        """Return the command (4,) held at time t (s)."""
+        k = int(np.searchsorted(self.times, t, side='right')) - 1
+        return self.commands[max(k, 0)].copy()
+
+
+class ConstantPoint:
+    """A fixed reference point for the PD tracker: t -> (pos, 0, 0)."""
+
+    def __init__(self, point):
+        """Stay at ``point`` (3,) in m."""
+        self.point = np.asarray(point, dtype=float)
+
+    def __call__(self, t):
+        """Position, velocity, acceleration (3,) each at time t (s)."""
+        return self.point.copy(), np.zeros(3), np.zeros(3)
+
+
+class Line:
+    """A reference moving at constant velocity: ``pos = p0 + vel t``."""
+
+    def __init__(self, start, velocity):
+        """Start at ``start`` (3, m) and move at ``velocity`` (3, m/s)."""
+        self.start = np.asarray(start, dtype=float)
+        self.velocity = np.asarray(velocity, dtype=float)
+
+    def __call__(self, t):
+        """Position, velocity, acceleration (3,) each at time t (s)."""
+        return self.start + self.velocity * t, self.velocity.copy(), np.zeros(3)
+
+
+def _over_limits(rng):
+    """Return a 'beyond the limits' factor (1 most of the time, else 1..1.5)."""
+    return 1.0 if rng.random() < 0.5 else rng.uniform(1.0, 1.5)
+
+
+def _switch_times(rng, duration_s, lo, hi):
+    times = [0.0]
+    while times[-1] < duration_s:
+        times.append(times[-1] + rng.uniform(lo, hi))
+    return times
+
+
+def draw_nominal(rng, box, vehicle, duration_s, kind=None):
+    """
+    Draw an adversarial nominal controller.
+
+    ``kind`` (one of :data:`NOMINAL_KINDS` or 'hover', a benign baseline:
+    hover thrust, no torque) forces the kind; the draw consumes the same
+    random numbers as without it. Returns (callable (t, x) -> u (4,), kind,
+    JSON-able description).
+    """
+    drawn = NOMINAL_KINDS[int(rng.integers(len(NOMINAL_KINDS)))]
+    kind = drawn if kind is None else kind
+    u_min, u_max = np.array(vehicle.u_min), np.array(vehicle.u_max)
+    f_max = u_max[0]
+    tau_max = u_max[1:]
+    lo, hi = np.array(box.min_m), np.array(box.max_m)
+    info = {}
+    if kind == 'hover':
+        cmd = np.array([vehicle.hover_thrust_n, 0.0, 0.0, 0.0])
+        nominal = Piecewise([0.0], [cmd])
+        info['command'] = cmd.tolist()
+    elif kind == 'full_thrust':
+        cmd = np.array([f_max * _over_limits(rng), 0.0, 0.0, 0.0])
+        nominal = Piecewise([0.0], [cmd])
+        info['command'] = cmd.tolist()
+    elif kind == 'const_torque':
+        cmd = np.array([rng.uniform(0.0, 1.2) * f_max,
+                        *(rng.uniform(-1.5, 1.5, 3) * tau_max)])
+        nominal = Piecewise([0.0], [cmd])
+        info['command'] = cmd.tolist()
+    elif kind == 'max_torque_axis':
+        axis = _random_unit(rng)
+        tau = axis / np.max(np.abs(axis) / tau_max)       # on the box
+        cmd = np.array([rng.uniform(0.0, 1.2) * f_max,
+                        *(tau * _over_limits(rng))])
+        nominal = Piecewise([0.0], [cmd])
+        info.update(command=cmd.tolist(), axis_body=axis.tolist())
+    elif kind == 'piecewise':
+        times = _switch_times(rng, duration_s, 0.2, 1.0)
+        span = u_max - u_min
+        cmds = rng.uniform(u_min - 0.25 * span, u_max + 0.25 * span,
+                           (len(times), 4))
+        nominal = Piecewise(times, cmds)
+        info.update(switches=len(times))
+    elif kind == 'bang_bang':
+        times = _switch_times(rng, duration_s, 0.02, 0.5)
+        thrust = rng.uniform(0.3, 1.2) * f_max
+        scale = _over_limits(rng)
+        signs = rng.choice([-1.0, 1.0], 3)
+        cmds = []
+        for _ in times:
+            flip = rng.random(3) < 0.5
+            signs = np.where(flip, -signs, signs)
+            cmds.append([thrust, *(signs * tau_max * scale)])
+        nominal = Piecewise(times, cmds)
+        info.update(switches=len(times), thrust_n=thrust, torque_scale=scale)
+    elif kind in ('pd_point_outside', 'pd_fast_line'):
+        gains = PDGains(
+            kp_pos=tuple(np.array(PDGains().kp_pos) * rng.uniform(1.0, 4.0)),
+            kd_pos=tuple(np.array(PDGains().kd_pos) * rng.uniform(0.5, 2.0)),
+            att_freq_rps=tuple(np.array(PDGains().att_freq_rps)
+                               * rng.uniform(0.7, 2.0)))
+        if kind == 'pd_point_outside':
+            axis = int(rng.integers(3))
+            side = int(rng.integers(2))
+            point = rng.uniform(lo, hi)
+            beyond = rng.uniform(0.5, 5.0)
+            point[axis] = hi[axis] + beyond if side else lo[axis] - beyond
+            reference = ConstantPoint(point)
+            info.update(target_m=point.tolist(), face=FACES[2 * axis + side],
+                        beyond_m=beyond)
+        else:
+            through = rng.uniform(lo, hi)
+            direction = _random_unit(rng)
+            speed = rng.uniform(2.0, 10.0)
+            t_cross = rng.uniform(0.5, 3.0)
+            start = through - direction * speed * t_cross
+            reference = Line(start, direction * speed)
+            info.update(start_m=start.tolist(),
+                        velocity_mps=(direction * speed).tolist())
+        nominal = PDTracker(reference, gains, vehicle)
+        info['pd_gains'] = {'kp_pos': list(gains.kp_pos),
+                            'kd_pos': list(gains.kd_pos),
+                            'att_freq_rps': list(gains.att_freq_rps)}
+    else:
+        raise ValueError(f'unknown nominal kind {kind!r}')
+    return nominal, kind, info
+
+
+# -- physics ---------------------------------------------------------------
+def _derivative(x, u, vehicle):
+    """
+    Return the same as :func:`quad_cbf_ros.core.dynamics.derivative`, faster.
+
+    The same floating-point operations in the same order, on plain floats
+    instead of small numpy arrays (``np.cross`` costs more than the rest of
+    the step): the result is bit-identical, which the tests check.
+    """
+    qx, qy, qz, qw, wx, wy, wz = x[6:13].tolist()
+    f_t, tx, ty, tz = u.tolist()
+    jx, jy, jz = vehicle.inertia_kgm2
+    k = f_t / vehicle.mass_kg
+    # J w and w x (J w), as np.cross computes it
+    bx, by, bz = jx * wx, jy * wy, jz * wz
+    return np.array((
+        x[3], x[4], x[5],
+        k * (2.0 * (qx * qz + qw * qy)),
+        k * (2.0 * (qy * qz - qw * qx)),
+        k * (1.0 - 2.0 * (qx * qx + qy * qy)) - vehicle.gravity_mps2,
+        0.5 * (qw * wx + qy * wz - qz * wy),
+        0.5 * (qw * wy + qz * wx - qx * wz),
+        0.5 * (qw * wz + qx * wy - qy * wx),
+        0.5 * (-qx * wx - qy * wy - qz * wz),
+        (tx - (wy * bz - wz * by)) / jx,
+        (ty - (wz * bx - wx * bz)) / jy,
+        (tz - (wx * by - wy * bx)) / jz))
+
+
+def rk4_step_fast(x, u, dt, vehicle):
+    """Return :func:`quad_cbf_ros.core.dynamics.rk4_step` (bit-identical)."""
+    u = np.asarray(u, dtype=float)
+    k1 = _derivative(x, u, vehicle)
+    k2 = _derivative(x + 0.5 * dt * k1, u, vehicle)
+    k3 = _derivative(x + 0.5 * dt * k2, u, vehicle)
+    k4 = _derivative(x + dt * k3, u, vehicle)
+    out = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    out[6:10] /= np.linalg.norm(out[6:10])
+    return out
+
+
+# -- one trial -------------------------------------------------------------
+def build_trial(seed, duration_s=None, kind=None):
+    """
+    Draw everything of trial ``seed``; return a dict of its ingredients.
+
+    Independent generators (spawned from the seed) draw the set-up, the
+    nominal and the initial state, so the parts do not shift each other.
+    """
+    ss = np.random.SeedSequence(int(seed))
+    r_setup, r_nominal, r_state = (np.random.default_rng(s)
+                                   for s in ss.spawn(3))
+    box = draw_box(r_setup)
+    gains = draw_gains(r_setup)
+    vehicle = draw_vehicle(r_setup)
+    drawn_duration = float(r_setup.uniform(5.0, 10.0))
+    duration = drawn_duration if duration_s is None else float(duration_s)
+    model = BarrierModel(box, gains, vehicle)
+    x0, margin, rej_01, rej_lp = draw_initial_state(r_state, box, model,
+                                                    vehicle)
+    nominal, kind, info = draw_nominal(r_nominal, box, vehicle, duration,
+                                       kind)
+    return {'box': box, 'gains': gains, 'vehicle': vehicle,
+            'duration_s': duration, 'model': model, 'x0': x0,
+            'lp_margin_m': margin, 'rejected_c01': rej_01,
+            'rejected_lp': rej_lp, 'nominal': nominal, 'kind': kind,
+            'nominal_info': info}
+
+
+def _violation(r, lo, hi):
+    """Return (Euclidean distance outside the box, smallest face margin)."""
+    out = 0.0
+    margin = math.inf
+    for ri, li, hi_ in zip(r, lo, hi):
+        d = li - ri if ri < li else (ri - hi_ if ri > hi_ else 0.0)
+        out += d * d
+        margin = min(margin, ri - li, hi_ - ri)
+    return math.sqrt(out), margin
+
+
+def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None):
+    """
+    Simulate trial ``seed``; return its record (a JSON-able dict).
+
+    ``kind`` forces the nominal's kind (see :func:`draw_nominal`). With
+    ``trace`` the record also holds 'trace': per physics step the time,
+    the control step's status and the barriers v_0..v_4 (m) of every face
+    with the held command.
+    """
+    wall0 = time.perf_counter()
+    tr = build_trial(seed, duration_s, kind)
+    box, vehicle, model = tr['box'], tr['vehicle'], tr['model']
+    filt = SafetyFilter(FilterConfig(box=box, gains=tr['gains'],
+                                     vehicle=vehicle, solver=solver))
+    nominal = tr['nominal']
+    # Q_k of every (face, order): barriers / q_fo are in metres
+    q_fo = np.repeat(model.q, 2, axis=0)
+    lo, hi = box.min_m, box.max_m
+    dt_c = 1.0 / CONTROL_RATE_HZ
+    dt_p = dt_c / SUBSTEPS
+    n = int(round(tr['duration_s'] * CONTROL_RATE_HZ))
+    x = tr['x0'].copy()
+    counts = {s.value: 0 for s in FilterStatus}
+    max_viol, max_viol_t = 0.0, 0.0
+    min_margin = _violation(x[0:3].tolist(), lo, hi)[1]
+    min_barrier = math.inf
+    max_slack = 0.0
+    max_tilt = 0.0
+    guarantee_all = True
+    first_relaxed_t = None
+    first_fallback_t = None
+    first_lost_t = None
+    rescued = 0
+    max_solve = 0.0
+    lp_checks = 0
+    first_lost_margin = None
+    unneeded = []
+    trace_rows = [] if trace else None
+    for k in range(n):
+        t = k * dt_c
+        u0 = np.asarray(nominal(t, x), dtype=float)
+        res = filt.step(x, u0)
+        counts[res.status.value] += 1
+        rescued += res.rescued
+        max_solve = max(max_solve, res.solve_time_s)
+        if not res.guarantee:
+            guarantee_all = False
+        if res.status is FilterStatus.RELAXED and first_relaxed_t is None:
+            first_relaxed_t = t
+        if res.status is FilterStatus.FALLBACK and first_fallback_t is None:
+            first_fallback_t = t
+        if not res.guarantee and first_lost_t is None:
+            first_lost_t = t
+        if not res.guarantee and lp_checks < MAX_LP_CHECKS:
+            # was some admissible command able to meet every row here?
+            lp_checks += 1
+            m = lp_margin(x, model, vehicle)
+            if first_lost_margin is None:
+                first_lost_margin = m
+            if m > FEASIBLE_MARGIN_M:
+                unneeded.append(round(t, 6))
+        max_slack = max(max_slack, res.slack_m)
+        min_barrier = min(min_barrier, float((res.barriers / q_fo).min()))
+        cmd = res.command
+        if trace:
+            trace_rows.append((t, t, k, res.status.value, res.slack_m,
+                               model.barrier_values(x, cmd) / q_fo, x.copy(),
+                               cmd.copy(), u0))
+        for j in range(SUBSTEPS):
+            x = rk4_step_fast(x, cmd, dt_p, vehicle)
+            r = x[0:3].tolist()
+            viol, margin = _violation(r, lo, hi)
+            min_margin = min(min_margin, margin)
+            if viol > max_viol:
+                max_viol, max_viol_t = viol, t + (j + 1) * dt_p
+            qx, qy = float(x[6]), float(x[7])
+            max_tilt = max(max_tilt, math.acos(
+                max(-1.0, min(1.0, 1.0 - 2.0 * (qx * qx + qy * qy)))))
+            if trace:
+                trace_rows.append((t + (j + 1) * dt_p, t, k, res.status.value,
+                                   res.slack_m,
+                                   model.barrier_values(x, cmd) / q_fo,
+                                   x.copy(), cmd.copy(), u0))
+    final_viol = _violation(x[0:3].tolist(), lo, hi)[0]
+    veh = vehicle
+    record = {
+        'seed': int(seed),
+        'kind': tr['kind'],
+        'nominal': tr['nominal_info'],
+        'duration_s': tr['duration_s'],
+        'solver': solver,
+        'box': {'min_m': list(box.min_m), 'max_m': list(box.max_m)},
+        'gains': {'p_xy': list(tr['gains'].p_xy), 'p_z': list(tr['gains'].p_z)},
+        'vehicle': {'mass_kg': veh.mass_kg,
+                    'inertia_kgm2': list(veh.inertia_kgm2),
+                    'u_min': list(veh.u_min), 'u_max': list(veh.u_max)},
+        'initial_state': tr['x0'].tolist(),
+        'initial_lp_margin_m': tr['lp_margin_m'],
+        'rejected_c01': tr['rejected_c01'],
+        'rejected_lp': tr['rejected_lp'],
+        'max_violation_m': max_viol,
+        'max_violation_t_s': max_viol_t,
+        'final_violation_m': final_viol,
+        'min_face_margin_m': min_margin,
+        'min_barrier_m': min_barrier,
+        'relaxed': counts['relaxed'] > 0,
+        'relaxed_steps': counts['relaxed'],
+        'first_relaxed_t_s': first_relaxed_t,
+        'max_slack_m': max_slack,
+        'fallback_steps': counts['fallback'],
+        'first_fallback_t_s': first_fallback_t,
+        'first_lost_guarantee_t_s': first_lost_t,
+        'first_lost_lp_margin_m': first_lost_margin,
+        'lost_steps_lp_checked': lp_checks,
+        'lost_but_feasible_t_s': unneeded,
+        'active_steps': counts['active'],
+        'pass_through_steps': counts['pass_through'],
+        'rescued_steps': int(rescued),
+        'guarantee_every_step': guarantee_all,
+        'max_tilt_deg': math.degrees(max_tilt),
+        'control_steps': n,
+        'max_step_time_s': max_solve,
+        'wall_s': time.perf_counter() - wall0,
+    }
+    if trace:
+        record['trace'] = trace_rows
+    return record
+
+
+def _run_indexed(args):
+    """Pool entry point: (index, seed, duration, solver, kind) -> (i, record)."""
+    index, seed, duration_s, solver, kind = args
+    rec = run_trial(seed, duration_s, solver, kind=kind)
+    rec['index'] = index
+    return index, rec
+
+
+# -- the campaign ----------------------------------------------------------
+def run_campaign(trials, seed, workers=None, duration_s=None, solver='osqp',
+                 progress=None, kind=None):
+    """
+    Run trials 0..trials-1 of campaign ``seed``; return (summary, records).
+
+    ``workers`` processes (default os.cpu_count()) with the 'spawn' start
+    method; workers <= 1 runs in this process. ``progress(done, total)`` is
+    called after every trial; ``kind`` forces the nominal's kind.
+    """
+    workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    jobs = [(i, trial_seed(seed, i), duration_s, solver, kind)
+            for i in range(trials)]
+    records = [None] * trials
+    t0 = time.perf_counter()
+    if workers <= 1 or trials <= 1:
+        results = map(_run_indexed, jobs)
+        pool = None
+    else:
+        pool = multiprocessing.get_context('spawn').Pool(min(workers, trials))
+        results = pool.imap_unordered(_run_indexed, jobs, chunksize=1)
+    try:
+        for done, (i, rec) in enumerate(results, 1):
+            records[i] = rec
+            if progress is not None:
+                progress(done, trials)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    elapsed = time.perf_counter() - t0
+    return summarize(records, seed, workers, elapsed, duration_s, solver), records
+
+
+def summarize(records, seed, workers, elapsed_s, duration_s, solver):
+    """Return the campaign summary (a JSON-able dict) of the records."""
+    viol = [r for r in records if r['max_violation_m'] > VIOLATION_THRESHOLD_M]
+    viol_nr = [r for r in viol if not r['relaxed']]
+    relaxed = [r for r in records if r['relaxed']]
+    never = [r for r in records if not r['relaxed']]
+    rej01 = sum(r['rejected_c01'] for r in records)
+    rejlp = sum(r['rejected_lp'] for r in records)
+    draws = rej01 + rejlp + len(records)
+    kinds = {}
+    for kind in NOMINAL_KINDS + ('hover',):
+        rs = [r for r in records if r['kind'] == kind]
+        if kind == 'hover' and not rs:
+            continue
+        kinds[kind] = {
+            'trials': len(rs),
+            'relaxed_trials': sum(r['relaxed'] for r in rs),
+            'violating_trials': sum(r['max_violation_m'] > VIOLATION_THRESHOLD_M
+                                    for r in rs),
+            'max_violation_m': max((r['max_violation_m'] for r in rs),
+                                   default=0.0)}
+    return {
+        'trials': len(records),
+        'seed': seed,
+        'solver': solver,
+        'nominal_kinds': sorted({r['kind'] for r in records}),
+        'duration_s': duration_s if duration_s is not None else 'drawn 5..10 s',
+        'control_rate_hz': CONTROL_RATE_HZ,
+        'physics_rate_hz': CONTROL_RATE_HZ * SUBSTEPS,
+        'violation_threshold_m': VIOLATION_THRESHOLD_M,
+        'violating_trials': len(viol),
+        'violating_seeds': [r['seed'] for r in viol],
+        'violating_without_relaxation': len(viol_nr),
+        'violating_without_relaxation_seeds': [r['seed'] for r in viol_nr],
+        'relaxed_trials': len(relaxed),
+        'relaxed_seeds': [r['seed'] for r in relaxed],
+        'fallback_trials': sum(r['fallback_steps'] > 0 for r in records),
+        'fallback_seeds': [r['seed'] for r in records if r['fallback_steps']],
+        'lost_but_feasible_trials': sum(bool(r['lost_but_feasible_t_s'])
+                                        for r in records),
+        'lost_but_feasible_seeds': [r['seed'] for r in records
+                                    if r['lost_but_feasible_t_s']],
+        'guarantee_broken_trials': sum(not r['guarantee_every_step']
+                                       for r in records),
+        'max_violation_m': max((r['max_violation_m'] for r in records),
+                               default=0.0),
+        'max_violation_never_relaxed_m': max(
+            (r['max_violation_m'] for r in never), default=0.0),
+        'min_barrier_never_relaxed_m': min(
+            (r['min_barrier_m'] for r in never), default=0.0),
+        'max_tilt_deg': max((r['max_tilt_deg'] for r in records), default=0.0),
+        'control_steps': sum(r['control_steps'] for r in records),
+        'sampling': {
+            'state_draws': draws,
+            'accepted': len(records),
+            'rejected_c0_c1': rej01,
+            'rejected_lp': rejlp,
+            'rejection_rate': (rej01 + rejlp) / draws if draws else 0.0,
+        },
+        'initial_states': _initial_stats(records),
+        'by_kind': kinds,
+        'elapsed_s': elapsed_s,
+        'workers': workers,
+    }
+
+
+def _initial_stats(records):
+    """Return how aggressive the accepted initial states are."""
+    if not records:
+        return {}
+    x0 = np.array([r['initial_state'] for r in records])
+    tilt = np.degrees(np.arccos(np.clip(
+        1.0 - 2.0 * (x0[:, 6] ** 2 + x0[:, 7] ** 2), -1.0, 1.0)))
+    speed = np.linalg.norm(x0[:, 3:6], axis=1)
+    rate = np.linalg.norm(x0[:, 10:13], axis=1)
+    return {'max_tilt_deg': float(tilt.max()),
+            'tilt_over_60_deg': int((tilt > 60.0).sum()),
+            'tilt_over_90_deg': int((tilt > 90.0).sum()),
+            'max_speed_mps': float(speed.max()),
+            'median_speed_mps': float(np.median(speed)),
+            'max_body_rate_rps': float(rate.max()),
+            'body_rate_over_3_rps': int((rate > 3.0).sum())}
+
+
+def print_summary(summary, out=None):
+    """Print a short human summary of a campaign."""
+    out = sys.stdout if out is None else out
+    s = summary
+    smp = s['sampling']
+    lines = [
+        f"{s['trials']} trials (seed {s['seed']}, solver {s['solver']}, "
+        f"{s['workers']} workers) in {s['elapsed_s']:.1f} s",
+        f"  violating (> {s['violation_threshold_m'] * 1e3:g} mm outside): "
+        f"{s['violating_trials']}, of which never relaxed: "
+        f"{s['violating_without_relaxation']}",
+        f"  relaxed trials: {s['relaxed_trials']}; with fallbacks: "
+        f"{s['fallback_trials']}; guarantee lost at some step: "
+        f"{s['guarantee_broken_trials']}",
+        '  steps without guarantee where the LP found the rows feasible '
+        f"(> {FEASIBLE_MARGIN_M:g} m): in {s['lost_but_feasible_trials']} trials",
+        f"  max violation: {s['max_violation_m']:.4g} m overall, "
+        f"{s['max_violation_never_relaxed_m']:.4g} m in never-relaxed trials",
+        f"  max tilt {s['max_tilt_deg']:.1f} deg; safe-set sampling rejected "
+        f"{smp['rejected_c0_c1'] + smp['rejected_lp']} of {smp['state_draws']}"
+        f" draws ({100 * smp['rejection_rate']:.1f} %: {smp['rejected_c0_c1']}"
+        f" by v0/v1, {smp['rejected_lp']} by the LP)",
+    ]
+    ini = s['initial_states']
+    if ini:
+        lines.append(f"  initial states: tilt up to {ini['max_tilt_deg']:.0f} deg "
+                     f"({ini['tilt_over_90_deg']} beyond 90 deg), speed up to "
+                     f"{ini['max_speed_mps']:.2f} m/s, body rates up to "
+                     f"{ini['max_body_rate_rps']:.1f} rad/s "
+                     f"({ini['body_rate_over_3_rps']} over 3 rad/s)")
+    for kind, k in s['by_kind'].items():
+        lines.append(f"    {kind:17s} {k['trials']:5d} trials, "
+                     f"{k['relaxed_trials']:4d} relaxed, "
+                     f"{k['violating_trials']:4d} violating, max "
+                     f"{k['max_violation_m']:.3g} m")
+    if s['violating_without_relaxation_seeds']:
+        lines.append('  violating without relaxation, replay with --replay: '
+                     + ' '.join(map(str, s['violating_without_relaxation_seeds'])))
+    print('\n'.join(lines), file=out)
+
+
+# -- replay ----------------------------------------------------------------
+def diagnose(record, out=None):
+    """
+    Print where a traced trial lost safety (see run_trial's trace).
+
+    For each order k = 0..4: the first physics step, before the first step
+    without the guarantee, at which v_k (m, with the held command) of some
+    face went negative, and its value at the control step's sample instant.
+    v_4 dipping between samples is expected (the condition is enforced at
+    the samples only); v_0..v_3 going negative there is what breaks the
+    argument.
+    """
+    out = sys.stdout if out is None else out
+    rows = record['trace']
+    lost = next((r for r in rows if r[3] in ('relaxed', 'fallback')), None)
+    when = 'none' if lost is None else f't = {lost[1]:.3f} s ({lost[3]})'
+    print(f'first control step without the guarantee: {when}', file=out)
+    sample = {}
+    first = [None] * 5
+    for row in rows:
+        t, t_k, k, status, slack, bar = row[:6]
+        if status in ('relaxed', 'fallback'):
+            break
+        if t == t_k:
+            sample[k] = bar
+        for order in range(5):
+            neg = np.flatnonzero(bar[:, order] < -1e-9)
+            if first[order] is None and neg.size:
+                first[order] = (row, int(neg[0]), sample[k])
+    for order, hit in enumerate(first):
+        if hit is None:
+            print(f'  v{order}: stayed >= 0 before that', file=out)
+            continue
+        row, face, at_k = hit
+        t, t_k, k, status, slack, bar, x, cmd, u0 = row
+        print(f'  v{order}: first negative at t = {t:.4f} s on {FACES[face]}: '
+              f'{bar[face, order]:.3e} m (control step {k} at {t_k:.3f} s, '
+              f'{status}: {at_k[face, order]:.3e} m at the sample)', file=out)
+        if order < 4:
+            print(f'    state {np.array2string(x, precision=4)}\n'
+                  f'    command {np.array2string(cmd, precision=4)} nominal '
+                  f'{np.array2string(u0, precision=4)}', file=out)
+    worst = min(rows, key=lambda r: r[5].min())
+    print(f'smallest barrier overall: {worst[5].min():.4g} m at t = '
+          f'{worst[0]:.4f} s (status {worst[3]})', file=out)
+
+
+def _print_record(record, out=None):
+    out = sys.stdout if out is None else out
+    for key, val in record.items():
+        if key != 'trace':
+            print(f'{key}: {json.dumps(val)}', file=out)
+
+
+def main(argv=None):
+    """Command-line entry point."""
+    ap = argparse.ArgumentParser(
+        description='Falsification campaign of the CBF safety filter.')
+    ap.add_argument('--trials', type=int, default=100)
+    ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--json', help='write summary and records to this file')
+    ap.add_argument('--workers', type=int, default=os.cpu_count() or 1)
+    ap.add_argument('--duration-s', type=float, default=None,
+                    help='trial duration (default: drawn per trial, 5..10 s);'
+                    ' pass the same value to a replay')
+    ap.add_argument('--solver', choices=('osqp', 'daqp'), default='osqp',
+                    help='filter solver (osqp uses the DAQP rescue)')
+    ap.add_argument('--kind', choices=NOMINAL_KINDS + ('hover',),
+                    help='force this nominal kind on every trial (hover: a '
+                    'benign baseline); pass the same value to a replay')
+    ap.add_argument('--replay', type=int, metavar='TRIAL_SEED',
+                    help='re-run the trial with this seed and print details')
+    ap.add_argument('--only', type=int, metavar='I',
+                    help='re-run trial I of --seed and print details')
+    args = ap.parse_args(argv)
+    if args.replay is not None or args.only is not None:
+        seed = args.replay if args.replay is not None else \
+            trial_seed(args.seed, args.only)
+        rec = run_trial(seed, args.duration_s, args.solver, trace=True,
+                        kind=args.kind)
+        _print_record(rec)
+        diagnose(rec)
+        return 0
+
+    def progress(done, total):
+        if done % max(1, total // 20) == 0 or done == total:
+            print(f'  {done}/{total} trials', file=sys.stderr, flush=True)
+
+    summary, records = run_campaign(args.trials, args.seed, args.workers,
+                                    args.duration_s, args.solver, progress,
+                                    args.kind)
+    print_summary(summary)
+    if args.json:
+        with open(args.json, 'w') as fh:
+            json.dump({'summary': summary, 'trials': records}, fh, indent=1)
+        print(f'wrote {args.json}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
