@@ -91,3 +91,21 @@ def test_a_bad_scenario_is_refused_before_anything_starts(tmp_path):
     assert proc.returncode == 2
     assert 'extra_key' in proc.stderr and 'scenario.vehicle' in proc.stderr
     assert not (tmp_path / 'o').exists()
+
+
+def test_a_full_run_records_every_published_message(tmp_path):
+    """The paper's barrel roll, all 20 s: bag counts equal publish counts."""
+    from quad_cbf_ros.bag import bag_info, topic_counts
+    out = str(tmp_path / 'full')
+    proc = run_cli('--scenario', 'barrel_roll_paper', '--out', out, '--no-plots')
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    m = load(out)
+    counts = topic_counts(os.path.join(out, 'bag'))      # metadata == content
+    assert set(counts) == {'/odom', '/wrench_nominal', '/wrench_safe', '/cbf_status',
+                           '/diagnostics', '/clock'}
+    for topic, n in counts.items():
+        assert n == m['published_counts'][topic], topic
+    assert counts['/odom'] == 4000 and counts['/diagnostics'] >= 1
+    info = bag_info(os.path.join(out, 'bag'))
+    assert info['storage_identifier'] == 'mcap'
+    assert m['bag_complete'] is True
