@@ -1,7 +1,16 @@
-# Paper, Section IV-B, as published: a constant "barrel roll" command
-# u0 = [19.67 N, 0, -5.13 N m, 0] with the unweighted QP. With these
-# settings the filter cancels the torque and the vehicle does not roll
-# (see README, "The barrel roll").
+# Paper, Section IV-B, made to roll safely: the same vehicle, start, box,
+# ECBF gains, unweighted QP and constant "barrel roll" command
+# u0 = [19.67 N, 0, -5.13 N m, 0] as config/barrel_roll_paper.yaml, plus
+# two recoverability barriers (docs/barrel_roll.md):
+#
+# * a body-rate barrier |omega_x|, |omega_y| <= rate_limit_rps;
+# * a flip gate: the tilt stays below flip_guard_tilt_deg unless a flip
+#   with the thrust off (spun up at flip_commit_accel_rps2 to
+#   flip_commit_rate_rps) would bring z_B back to flip_exit_tilt_deg on the
+#   far side with every z_min, x and y row of the box still met.
+#
+# Offline (200 Hz, 20 s): 10 complete rolls, no step relaxed, the box
+# never left.
 scenario:
   name: barrel_roll
   duration_s: 20.0
@@ -24,7 +33,15 @@ scenario:
     gains:
       p_xy: [1.0, 4.0, 5.0, 5.0]
       p_z: [1.0, 5.0, 10.0, 10.0]
-    weights: [1.0, 1.0, 1.0, 1.0]
+    weights: [1.0, 1.0, 1.0, 1.0]   # the paper's unweighted norm
+    rate_limit_rps: 14.0            # body-rate barrier on omega_x, omega_y
+    rate_gain: 10.0                 # 1/s
+    flip_guard_tilt_deg: 3.0        # brake the tilt before this ...
+    flip_exit_tilt_deg: 110.0       # ... unless the budget covers the flip
+    flip_commit_rate_rps: 13.0      # backup flip: held body rate
+    flip_commit_accel_rps2: 90.0    # backup flip: spin-up (tau_y,max/J_y = 100.6)
+    flip_brake_decel_rps2: 60.0     # the brake's deceleration
+    flip_gains: [10.0, 10.0]        # alpha of the brake and budget rows, 1/s
   nominal:
     type: constant
     command: [19.67, 0.0, -5.13, 0.0]

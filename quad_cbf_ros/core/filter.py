@@ -77,6 +77,30 @@ The step, cheapest first:
    zero thrust; ``guarantee`` is False.
 
 A command is never NaN and always inside the input box.
+
+Recoverability barriers (optional, off by default)
+--------------------------------------------------
+Two more barriers keep an aggressive nominal (the barrel roll) from
+driving the vehicle into states where no command meets the box rows
+(see :mod:`quad_cbf_ros.core.extra_barriers` and docs/barrel_roll.md):
+
+* ``rate_limit_rps``: ``h_i = omega_max^2 - omega_i^2`` (body x, y). Its
+  condition is a bound on tau_i alone, enforced by tightening the torque
+  box of the step: rows 7-10 read ``f_T lo_i <= w_i <= f_T hi_i`` with the
+  tightened bounds, exact in the lifted variables, and at f_T = 0 tau is
+  clipped to them.
+* ``flip_guard_tilt_deg``: the flip gate. Its row ``c0 + c_f f_T + c . tau
+  >= 0`` is either thrust-only (then intersected with the thrust interval)
+  or QP row 14, the row times f_T with the f_T^2 term bounded by its
+  secant (sufficient, affine). The row has no slack: it is written only
+  when some admissible input meets it, and left out when none does.
+
+Both are verified on their true form after the solve, like the box rows:
+a step is active (guarantee True) only if every enforced row of all three
+kinds holds to row_tolerance; if the box rows hold but a rate or gate row
+cannot, the step is relaxed with ``slack_m = 0`` and the violation (N m of
+torque) in ``max_residual``. With both options off (the default) the QP,
+its rows and the step are exactly as above.
 """
 
 from dataclasses import dataclass, field
@@ -88,6 +112,7 @@ import time
 import numpy as np
 
 from .barriers import BarrierGains, BarrierModel, FACES, SafeBox
+from .extra_barriers import BodyRateBarrier, FlipGate
 from .qp import available_backends, INF, make_backend, QPStatus
 from .vehicle import _scalar, _vec, VehicleParams
 
@@ -141,6 +166,30 @@ class FilterConfig:
     exact_rescue : bool
         With ``solver='osqp'``: when OSQP returns no verified command, solve
         the same QP with DAQP (if installed) before falling back.
+    rate_limit_rps : float > 0 or None
+        omega_max of the body-rate barrier ``h_i = omega_max^2 - omega_i^2``
+        (i = x, y); None (default) leaves it out. See :mod:`.extra_barriers`.
+    rate_gain : float > 0
+        alpha of that barrier's condition ``dh_i/dt + alpha h_i >= 0``
+        (1/s).
+    flip_guard_tilt_deg : float in (0, 90) or None
+        theta_g of the flip gate (:class:`.extra_barriers.FlipGate`): the
+        vehicle tilts past it only on a flip whose free-fall budget covers
+        the whole inverted phase. None (default) leaves the gate out.
+    flip_exit_tilt_deg : float in (0, 180)
+        theta_e: the tilt on the far side of a flip from which thrust is
+        counted on again.
+    flip_commit_rate_rps : float > 0
+        omega_c: the body rate the gate's backup flip holds (rad/s); below
+        ``rate_limit_rps``.
+    flip_commit_accel_rps2 : float > 0
+        a_c: the rate the backup flip spins up at (rad/s^2); below the
+        torque authority tau_max / J.
+    flip_brake_decel_rps2 : float > 0
+        a: the deceleration of the body rate the brake assumes (rad/s^2);
+        below the torque authority.
+    flip_gains : tuple of 2 floats > 0
+        alpha of the brake and of the flip-budget conditions (1/s).
 
     """
 
@@ -157,6 +206,14 @@ class FilterConfig:
     buffer_m: float = 1.0e-3
     max_iterations: int = 500
     exact_rescue: bool = True
+    rate_limit_rps: object = None
+    rate_gain: float = 10.0
+    flip_guard_tilt_deg: object = None
+    flip_exit_tilt_deg: float = 90.0
+    flip_commit_rate_rps: float = 8.0
+    flip_commit_accel_rps2: float = 60.0
+    flip_brake_decel_rps2: float = 60.0
+    flip_gains: tuple = (10.0, 10.0)
 
     def __post_init__(self):
         """Validate every field; raise ValueError naming the first bad one."""
@@ -197,6 +254,67 @@ class FilterConfig:
         if not isinstance(self.exact_rescue, bool):
             raise ValueError('exact_rescue: expected true or false, got '
                              f'{self.exact_rescue!r}')
+        if self.rate_limit_rps is not None:
+            val = _scalar('rate_limit_rps', self.rate_limit_rps)
+            if val <= 0.0:
+                raise ValueError('rate_limit_rps: expected a value > 0 '
+                                 f'(rad/s) or null, got {val!r}')
+            object.__setattr__(self, 'rate_limit_rps', val)
+        gain = _scalar('rate_gain', self.rate_gain)
+        if gain <= 0.0:
+            raise ValueError(f'rate_gain: expected a value > 0, got {gain!r}')
+        object.__setattr__(self, 'rate_gain', gain)
+        self._validate_flip_gate()
+
+    def _validate_flip_gate(self):
+        """Validate the flip_* fields; raise ValueError naming the field."""
+        if self.flip_guard_tilt_deg is not None:
+            val = _scalar('flip_guard_tilt_deg', self.flip_guard_tilt_deg)
+            if not 0.0 < val < 90.0:
+                raise ValueError('flip_guard_tilt_deg: expected a tilt in '
+                                 f'(0, 90) deg or null, got {val!r}')
+            object.__setattr__(self, 'flip_guard_tilt_deg', val)
+        val = _scalar('flip_exit_tilt_deg', self.flip_exit_tilt_deg)
+        if not 0.0 < val < 180.0:
+            raise ValueError('flip_exit_tilt_deg: expected a tilt in '
+                             f'(0, 180) deg, got {val!r}')
+        object.__setattr__(self, 'flip_exit_tilt_deg', val)
+        for name in ('flip_commit_rate_rps', 'flip_commit_accel_rps2',
+                     'flip_brake_decel_rps2'):
+            val = _scalar(name, getattr(self, name))
+            if val <= 0.0:
+                raise ValueError(f'{name}: expected a value > 0, got {val!r}')
+            object.__setattr__(self, name, val)
+        if isinstance(self.flip_gains, str):     # _vec would read characters
+            raise ValueError('flip_gains: expected a list of 2 numbers, got '
+                             f'{self.flip_gains!r}')
+        try:
+            fg = _vec('flip_gains', self.flip_gains, 2)
+        except ValueError as exc:
+            if str(exc).startswith('flip_gains'):
+                raise
+            raise ValueError('flip_gains: expected a list of 2 numbers, got '
+                             f'{self.flip_gains!r}') from None
+        if min(fg) <= 0.0:
+            raise ValueError(f'flip_gains: expected two values > 0, got '
+                             f'{list(fg)!r}')
+        object.__setattr__(self, 'flip_gains', fg)
+        if self.flip_guard_tilt_deg is None or self.rate_limit_rps is None:
+            return
+        if self.flip_commit_rate_rps >= self.rate_limit_rps:
+            raise ValueError(
+                'flip_commit_rate_rps: expected a rate below rate_limit_rps '
+                f'({self.rate_limit_rps!r}), got {self.flip_commit_rate_rps!r}')
+        # leaving a flip at the exit tilt, the brake must still be satisfied
+        stop = ((self.rate_limit_rps + FlipGate.RATE_MARGIN) ** 2
+                / (2.0 * self.flip_brake_decel_rps2))
+        room = math.radians(self.flip_guard_tilt_deg + self.flip_exit_tilt_deg)
+        if stop >= room:
+            raise ValueError(
+                f'flip_brake_decel_rps2: braking from rate_limit_rps takes '
+                f'{math.degrees(stop):.0f} deg, expected less than '
+                'flip_guard_tilt_deg + flip_exit_tilt_deg = '
+                f'{math.degrees(room):.0f} deg')
 
     def effective_box(self):
         """Return the box the filter enforces: ``box`` shrunk by ``margin_m``."""
@@ -228,10 +346,12 @@ class FilterResult:
         the fallback command happens to meet the rows (it is checked). When
         False the forward-invariance argument does not cover this step.
     slack_m : float
-        Largest true-row violation of ``command``, divided by Q_k (m);
-        0 when the guarantee holds.
+        Largest box-row violation of ``command``, divided by Q_k (m);
+        0 when the guarantee holds (and when only a rate or flip-gate row
+        fails).
     max_residual : float
-        Largest true-row violation in row units (0 when all hold).
+        Largest true-row violation in row units (0 when all hold); the
+        rate and flip-gate rows count in N m of torque.
     solve_time_s : float
         Wall time of the whole step (rows, solves, checks).
     qp_iterations : int
@@ -323,6 +443,30 @@ class SafetyFilter:
         self._u_max = np.array(veh.u_max)
         self._wt = tuple(cfg.weights)
         self._limits = (tuple(veh.u_min), tuple(veh.u_max))
+        #: the input box of this step: ``_limits`` unless the rate barrier
+        #: tightens the torque box (see _set_rate_box)
+        self._tbox = self._limits
+        self._rate = None
+        self._rate_bounds = None
+        if cfg.rate_limit_rps is not None:
+            self._rate = BodyRateBarrier(cfg.rate_limit_rps, cfg.rate_gain,
+                                         veh)
+        self._gate = None
+        #: the gate's row of this step, (c0, c_f, c_x, c_y) in N m: a
+        #: thrust-only row (c_x = c_y = 0) goes to the thrust interval, any
+        #: other to QP row 14
+        self._gate_row = None
+        self._gate_tau = False
+        #: False while the step is solved without the recoverability rows
+        self._gate_active = False
+        self._gate_buf = cfg.buffer_m
+        if cfg.flip_guard_tilt_deg is not None:
+            self._gate = FlipGate(
+                math.radians(cfg.flip_guard_tilt_deg),
+                math.radians(cfg.flip_exit_tilt_deg),
+                cfg.flip_commit_rate_rps, cfg.flip_commit_accel_rps2,
+                cfg.flip_brake_decel_rps2, cfg.flip_gains, veh, self.box,
+                cfg.gains)
         orders = np.array([2, 3, 4] * 3)
         #: Q_k of each of the 9 rows: row / Q_k is in metres
         self.row_scale = self.model.q[np.repeat(np.arange(3), 3), orders]
@@ -346,10 +490,21 @@ class SafetyFilter:
 
         With ``k_s = sqrt(1 mm / rho)`` the quadratic slack cost is
         ``sigma^2`` and the linear one ``rho k_s sigma``.
+
+        With the flip gate, one more row, without slack::
+
+            14    lin f_T / f_ref + c . v >= rhs / f_ref
+
+        (the gate's torque row ``c0 + c_f f_T + c . tau >= 0`` times
+        f_T / f_ref, see :meth:`_fill_gate_row`). It is written only when
+        some admissible input meets it, so the QP stays feasible (the box
+        rows keep their slack), and left out otherwise.
         """
         rho = self.config.slack_penalty
         k_s = math.sqrt(self._SLACK_QUAD_M / rho)
-        a_qp = np.zeros((14, 6))
+        gate = self._gate is not None
+        n = 6
+        a_qp = np.zeros((14 + gate, n))
         eye = np.eye(3)
         a_qp[0:3, 3:6] = -k_s * eye
         a_qp[3:6, 3:6] = k_s * eye
@@ -360,19 +515,23 @@ class SafetyFilter:
         mask = a_qp != 0.0
         mask[0:6, 0:3] = True                   # filled on every step
         mask[7:11, 0] = True
+        if gate:
+            mask[14, 0:3] = True
         self._a_qp = a_qp
         self._l_qp = np.array([-INF] * 3 + [0.0] * 3 + [0.0]
-                              + [-INF, 0.0, -INF, 0.0] + [0.0] * 3)
+                              + [-INF, 0.0, -INF, 0.0] + [0.0] * 3
+                              + [-INF] * gate)
         self._u_qp = np.array([0.0] * 3 + [INF] * 3 + [0.0]
-                              + [0.0, INF, 0.0, INF] + [INF] * 3)
-        self._p_qp = np.full(6, 2.0)
+                              + [0.0, INF, 0.0, INF] + [INF] * 3
+                              + [INF] * gate)
+        self._p_qp = np.full(n, 2.0)
         self._q_qp = np.array([0.0] * 3 + [rho * k_s] * 3)
         iters = self.config.max_iterations
-        self._qp = make_backend(self.config.solver, 6, mask, max_iter=iters)
+        self._qp = make_backend(self.config.solver, n, mask, max_iter=iters)
         self._rescue = None
         if (self.config.solver == 'osqp' and self.config.exact_rescue
                 and 'daqp' in available_backends()):
-            self._rescue = make_backend('daqp', 6, mask, max_iter=iters)
+            self._rescue = make_backend('daqp', n, mask, max_iter=iters)
 
     def hover_command(self):
         """Hover thrust m G (clipped to the box) with zero torque, shape (4,)."""
@@ -415,12 +574,55 @@ class SafetyFilter:
         c, a = self.model.lifted_rows(x)
         lo = self.model.row_lower
         hi = self.model.row_upper
+        rate = self._rate
+        if rate is not None:
+            self._set_rate_box(x)
+        gate = self._gate
+        if gate is not None:
+            self._set_gate_row(x)
+        extra = rate is not None or gate is not None
         if (u0 >= self._u_min).all() and (u0 <= self._u_max).all():
             g = self._rows_at(c, a, u0)
-            if (g >= lo).all() and (g <= hi).all():
+            if (g >= lo).all() and (g <= hi).all() and (
+                    not extra or self._extra_residual(u0) == 0.0):
                 return self._result(x, u0.copy(), FilterStatus.PASS_THROUGH,
                                     g, t0, 0, '')
         a_s = a * self._inv_scale[:, None]
+        cmd, g, verified, converged, iters, message, rescued = \
+            self._solve_rows(c, a, a_s, u0)
+        if extra and not (cmd is not None and verified):
+            # The recoverability rows are helpers of the box: they must never
+            # cost a box row. Solve again without them; if the box then
+            # holds, the step is relaxed (a helper fails) but the box exact.
+            self._tbox = self._limits
+            self._gate_active = False
+            alt = self._solve_rows(c, a, a_s, u0)
+            iters += alt[4]
+            if alt[0] is not None and (
+                    cmd is None or alt[2]
+                    or self._violation(alt[1]) < self._violation(g)):
+                cmd, g, verified, converged, _, message, rescued = alt
+                message = f'{message}; without the recoverability rows'
+        if cmd is not None and verified and (
+                not extra or self._extra_residual(cmd)
+                <= self.config.row_tolerance):
+            status = FilterStatus.ACTIVE
+        elif cmd is not None and verified:
+            status = FilterStatus.RELAXED      # the box holds, a helper not
+        elif cmd is not None and converged:
+            status = FilterStatus.RELAXED      # the least relaxation
+        else:
+            cmd, g = self._fallback(c, a, u0, cmd)
+            status = FilterStatus.FALLBACK
+        self._last_command = cmd
+        return self._result(x, cmd, status, g, t0, iters, message, rescued)
+
+    def _solve_rows(self, c, a, a_s, u0):
+        """
+        Attempt with the buffer, then (if that fails) without it.
+
+        Returns what :meth:`_attempt` returns, iterations summed.
+        """
         buf = self.config.buffer_m
         att = self._attempt(c, a, a_s, u0, buf)
         cmd, g, verified, converged, iters, message, rescued = att
@@ -433,15 +635,7 @@ class SafetyFilter:
                     cmd is None or att0[2]
                     or self._violation(att0[1]) < self._violation(g)):
                 cmd, g, verified, converged, _, message, rescued = att0
-        if cmd is not None and verified:
-            status = FilterStatus.ACTIVE
-        elif cmd is not None and converged:
-            status = FilterStatus.RELAXED      # the least relaxation
-        else:
-            cmd, g = self._fallback(c, a, u0, cmd)
-            status = FilterStatus.FALLBACK
-        self._last_command = cmd
-        return self._result(x, cmd, status, g, t0, iters, message, rescued)
+        return cmd, g, verified, converged, iters, message, rescued
 
     def _attempt(self, c, a, a_s, u0, buf):
         """
@@ -455,6 +649,9 @@ class SafetyFilter:
         hi_s = (self.model.row_upper - c) * scale - buf
         thr = self._THRUST_ROWS
         f_lo, f_hi = self._thrust_interval(a_s[thr, 0], lo_s[thr], hi_s[thr])
+        self._gate_buf = buf
+        if self._gate_active and not self._gate_tau:
+            f_lo, f_hi = self._gate_interval(f_lo, f_hi, buf)
         snap = self._SNAP_ROWS
         self._u_qp[0:3] = hi_s[snap]
         self._l_qp[3:6] = lo_s[snap]
@@ -503,7 +700,7 @@ class SafetyFilter:
         """
         iters = 0
         cmd = None
-        lo, hi = self._limits
+        lo, hi = self._tbox
         tau = (min(max(float(u0[1]), lo[1]), hi[1]),
                min(max(float(u0[2]), lo[2]), hi[2]))
         for _ in range(1 + self.config.objective_refinements):
@@ -590,16 +787,54 @@ class SafetyFilter:
         a_qp[0:3, 0] = a_snap[:, 0]
         a_qp[0:3, 1:3] = a_snap[:, 1:3] * f_ref
         a_qp[3:6, 0:3] = a_qp[0:3, 0:3]
-        lo, hi = self._limits
+        lo, hi = self._tbox
         inv = 1.0 / f_ref
         a_qp[7, 0] = -hi[1] * inv
         a_qp[8, 0] = -lo[1] * inv
         a_qp[9, 0] = -hi[2] * inv
         a_qp[10, 0] = -lo[2] * inv
+        if self._gate is not None:
+            if self._gate_active and self._gate_tau:
+                self._fill_gate_row(inv)
+            else:
+                self._l_qp[14] = -INF
+
+    def _fill_gate_row(self, inv):
+        """
+        Write QP row 14: the gate's torque row times f_T / f_ref.
+
+        ``(c0 - buf) f + c_f f^2 + c . w >= 0``; the f^2 term is bounded
+        below by its secant over the thrust interval [f_lo, f_hi] when
+        c_f < 0 and by 0 when c_f > 0 (the help of thrust is not counted):
+        a sufficient affine row, exact at the ends of the interval when
+        c_f < 0. The row is hard (no slack) and written only when some
+        torque meets the true row at f_lo, so the QP stays feasible (a soft
+        lifted row would scale with f_T and let the QP escape to a tiny
+        thrust where breaking it costs nothing). When no torque meets it the
+        row is left out (l = -inf): a helper that cannot hold must not pull
+        the thrust down; the step will not verify.
+        """
+        c0, c_f, c_x, c_y = self._gate_row
+        c0 -= self._gate_buffer
+        f_lo, f_hi = self._f_interval
+        if c_f >= 0.0:
+            lin, rhs = c0, 0.0
+        else:
+            lin, rhs = c0 + c_f * (f_lo + f_hi), c_f * f_lo * f_hi
+        lo, hi = self._tbox
+        best = (max(c_x * lo[1], c_x * hi[1]) + max(c_y * lo[2], c_y * hi[2]))
+        if c0 + min(c_f, 0.0) * f_lo + best < 0.0:
+            self._l_qp[14] = -INF
+            return
+        a_qp = self._a_qp
+        a_qp[14, 0] = lin * inv
+        a_qp[14, 1] = c_x
+        a_qp[14, 2] = c_y
+        self._l_qp[14] = rhs * inv
 
     def _recover(self, z, u0, f_ref):
         """Command (4,) in the input box from a solution (f_T, v_x, v_y)."""
-        lo, hi = self._limits
+        lo, hi = self._tbox
         # The thrust interval is a bound on f_T alone: clipping to it makes
         # the order-2 and order-3 rows exact whatever the solver tolerance.
         f_lo, f_hi = self._f_interval
@@ -607,8 +842,10 @@ class SafetyFilter:
         if f > 1e-9:
             k = f_ref / f
             tx, ty = float(z[1]) * k, float(z[2]) * k
-        else:                      # no row depends on tau when f_T = 0
+        else:                      # no box row depends on tau when f_T = 0
             tx, ty = float(u0[1]), float(u0[2])
+            if self._gate_active and self._gate_tau:
+                tx, ty = self._gate_torque(tx, ty)
         return np.array((f, min(max(tx, lo[1]), hi[1]),
                          min(max(ty, lo[2]), hi[2]),
                          min(max(float(u0[3]), lo[3]), hi[3])))
@@ -630,6 +867,9 @@ class SafetyFilter:
                  veh.clip([0.0, 0.0, 0.0, 0.0])]
         if iterate is not None:
             cands.insert(0, iterate)
+        if self._rate is not None:     # torques into this step's torque box
+            lo, hi = self._tbox
+            cands = [np.minimum(np.maximum(u, lo), hi) for u in cands]
         best = None
         for u in cands:
             g = self._rows_at(c, a, u)
@@ -640,9 +880,105 @@ class SafetyFilter:
                 best = (viol, np.array(u, dtype=float), g)
         return best[1], best[2]
 
+    def _set_rate_box(self, x):
+        """
+        Intersect the torque box with the rate barrier's bounds at x.
+
+        Sets ``_tbox`` (the input box of this step) and ``_rate_bounds``.
+        Where the bounds leave no torque in the box (the rate is beyond what
+        the torque can bring back at rate alpha), the box end closest to
+        them is used and the step cannot be verified.
+        """
+        lo, hi = self._limits
+        bounds = self._rate.torque_bounds(x)
+        self._rate_bounds = bounds
+        t_lo = list(lo)
+        t_hi = list(hi)
+        for i in (1, 2):
+            b_lo, b_hi = bounds[2 * i - 2], bounds[2 * i - 1]
+            new_lo = max(lo[i], b_lo)
+            new_hi = min(hi[i], b_hi)
+            if new_lo > new_hi:
+                new_lo = new_hi = hi[i] if b_lo > hi[i] else lo[i]
+            t_lo[i] = new_lo
+            t_hi[i] = new_hi
+        self._tbox = (tuple(t_lo), tuple(t_hi))
+
+    @property
+    def _gate_buffer(self):
+        """Buffer of the gate's row in this attempt (N m; the box's, in m)."""
+        return self._gate_buf
+
+    def _set_gate_row(self, x):
+        """Form the flip gate's row of this step (see ``_gate_row``)."""
+        row = self._gate.rows(x)[1]
+        self._gate_row = row
+        self._gate_tau = abs(row[2]) + abs(row[3]) > 1e-12
+        self._gate_active = True
+
+    def _gate_interval(self, f_lo, f_hi, buf):
+        """
+        Intersect the thrust interval with the gate's thrust-only row.
+
+        The row ``c0 + c_f f >= 0`` is aimed ``buf`` inside. If that leaves
+        no thrust, the gate gives way (the box rows keep their interval)
+        and the step cannot be verified.
+        """
+        c0, c_f = self._gate_row[0:2]
+        c0 -= buf
+        lo, hi = f_lo, f_hi
+        if c_f > 0.0:
+            lo = max(lo, -c0 / c_f)
+        elif c_f < 0.0:
+            hi = min(hi, -c0 / c_f)
+        elif c0 < 0.0:
+            return f_lo, f_hi
+        return (lo, hi) if lo <= hi else (f_lo, f_hi)
+
+    def _gate_torque(self, tx, ty):
+        """
+        Torque (tau_x, tau_y) meeting the gate's torque row, near (tx, ty).
+
+        Used at f_T = 0, where tau is not set by the lifted variables: the
+        projection onto the row's half-plane, clipped to the torque box; if
+        the clip breaks the row, the box corner that best meets it.
+        """
+        c0, _, c_x, c_y = self._gate_row
+        lo, hi = self._tbox
+        short = self._gate_buffer - (c0 + c_x * tx + c_y * ty)
+        if short > 0.0:                      # step along the normal
+            k = short / (c_x * c_x + c_y * c_y)
+            tx += k * c_x
+            ty += k * c_y
+        tx = min(max(tx, lo[1]), hi[1])
+        ty = min(max(ty, lo[2]), hi[2])
+        if c0 + c_x * tx + c_y * ty < 0.0:
+            tx = hi[1] if c_x > 0.0 else lo[1]
+            ty = hi[2] if c_y > 0.0 else lo[2]
+        return tx, ty
+
+    def _extra_residual(self, u):
+        """Largest violation of the rate and gate rows at u (>= 0)."""
+        out = 0.0
+        if self._rate is not None:
+            out = self._rate_residual(u)
+        if self._gate is not None:
+            c0, c_f, c_x, c_y = self._gate_row
+            out = max(out, -(c0 + c_f * float(u[0]) + c_x * float(u[1])
+                             + c_y * float(u[2])))
+        return out
+
+    def _rate_residual(self, u):
+        """Largest violation (N m of torque) of the rate rows at u, >= 0."""
+        bx_lo, bx_hi, by_lo, by_hi = self._rate_bounds
+        tx, ty = float(u[1]), float(u[2])
+        return max(bx_lo - tx, tx - bx_hi, by_lo - ty, ty - by_hi, 0.0)
+
     def _result(self, x, cmd, status, g, t0, iters, message, rescued=False):
         d = np.maximum(self.model.row_lower - g, g - self.model.row_upper)
         max_res = max(float(d.max()), 0.0)
+        if self._rate is not None or self._gate is not None:
+            max_res = max(max_res, self._extra_residual(cmd))
         if status is FilterStatus.FALLBACK:
             # a fallback command is checked like any other
             guarantee = max_res <= self.config.row_tolerance

@@ -186,7 +186,10 @@ def _state_from(path, data):
 FILTER_KEYS = ('safe_box', 'gains', 'weights', 'slack_penalty', 'margin_m',
                'solver', 'row_tolerance', 'thrust_floor_n',
                'objective_refinements', 'buffer_m', 'max_iterations',
-               'exact_rescue')
+               'exact_rescue', 'rate_limit_rps', 'rate_gain',
+               'flip_guard_tilt_deg', 'flip_exit_tilt_deg',
+               'flip_commit_rate_rps', 'flip_commit_accel_rps2',
+               'flip_brake_decel_rps2', 'flip_gains')
 
 
 def filter_config_from_dict(data, vehicle, path='filter'):

@@ -1,0 +1,356 @@
+r"""
+Barriers beyond the box: a body-rate barrier that keeps a spin recoverable.
+
+For the body axes i in {x, y}::
+
+    h_i(x) = omega_max^2 - omega_i^2,
+    dh_i/dt = -2 omega_i (tau_i - g_i) / J_i,   g = omega_B x J omega_B
+
+(Euler's equation, ``J omega_B' = tau - omega_B x J omega_B``), so h_i has
+relative degree 1 in tau and its CBF condition ``dh_i/dt + alpha h_i >= 0``
+is, for omega_i != 0, a bound on tau_i alone::
+
+    omega_i > 0:  tau_i <= b_i,    omega_i < 0:  tau_i >= b_i,
+    b_i = g_i + alpha h_i J_i / (2 omega_i)
+
+(omega_i = 0: h_i = omega_max^2 > 0 and the condition holds for every
+tau_i). Multiplying the condition by f_T >= 0 makes it affine in the
+filter's lifted variables ``(f_T, w = f_T tau)``: ``f_T lo_i <= w_i <= f_T
+hi_i``, the same form as the torque box, so the filter enforces the rate
+barrier by tightening the torque box of the step, exactly, without a new
+QP row. At ``f_T = 0`` w no longer determines tau; no box row depends on tau
+there and the filter takes tau in the tightened box directly.
+
+The bound is exact on the true dynamics (Euler's equation has no
+approximation), and the set ``|omega_i| <= omega_max`` is controlled
+invariant on its own whenever ``|g_i| <= tau_max,i`` on it (the torque can
+always stop the rate growing); with the IF750A and |omega_z| small that
+holds by a wide margin. tau_z does not enter: it is left to the nominal.
+"""
+
+import math
+
+from .barriers import ecbf_coefficients
+
+
+class BodyRateBarrier:
+    """
+    The barrier ``h_i = omega_max^2 - omega_i^2`` on body x and y.
+
+    Built once from the limit, the gain alpha and a VehicleParams; the
+    filter calls :meth:`torque_bounds` on every step (plain floats).
+    """
+
+    def __init__(self, omega_max, alpha, vehicle):
+        """Keep omega_max (rad/s, > 0), alpha (1/s, > 0) and the inertia."""
+        self.omega_max = float(omega_max)
+        self.alpha = float(alpha)
+        self._w2 = self.omega_max * self.omega_max
+        self._j = tuple(vehicle.inertia_kgm2)
+
+    def _terms(self, x):
+        """Return ((omega_x, g_x, J_x), (omega_y, g_y, J_y)) at state x."""
+        p, q, r = float(x[10]), float(x[11]), float(x[12])
+        jx, jy, jz = self._j
+        # g = omega x J omega, body frame
+        return ((p, q * r * (jz - jy), jx), (q, r * p * (jx - jz), jy))
+
+    def values(self, x):
+        """Return (h_x, h_y) at state x (13,), rad^2/s^2."""
+        p, q = float(x[10]), float(x[11])
+        return (self._w2 - p * p, self._w2 - q * q)
+
+    def conditions(self, x, u):
+        """Return dh_i/dt + alpha h_i (i = x, y) at x and u (4,), rad^2/s^3."""
+        out = []
+        for (w, g, j), tau in zip(self._terms(x), (float(u[1]), float(u[2]))):
+            h = self._w2 - w * w
+            out.append(-2.0 * w * (tau - g) / j + self.alpha * h)
+        return tuple(out)
+
+    def torque_bounds(self, x):
+        """
+        Bounds the condition puts on (tau_x, tau_y) at state x, N m.
+
+        Returns ``(lo_x, hi_x, lo_y, hi_y)``, infinite where the condition
+        does not bound that side; the condition holds for tau_i exactly when
+        ``lo_i <= tau_i <= hi_i``.
+        """
+        out = []
+        alpha, w2 = self.alpha, self._w2
+        for w, g, j in self._terms(x):
+            if w > 0.0:
+                out += [-math.inf, g + alpha * (w2 - w * w) * j / (2.0 * w)]
+            elif w < 0.0:
+                out += [g + alpha * (w2 - w * w) * j / (2.0 * w), math.inf]
+            else:
+                out += [-math.inf, math.inf]
+        return tuple(out)
+
+
+class FlipGate:
+    r"""
+    Recoverability of a flip: a small-tilt brake, or a committed flip.
+
+    Phase. theta is the tilt (angle between z_B and world z), r = |(omega_x,
+    omega_y)| the body rate that can tilt the vehicle, and psi the tilt
+    measured along the motion: ``psi = theta`` while the tilt grows,
+    ``psi = -theta`` while it shrinks faster than ``DEADBAND`` (so psi runs
+    from -pi to pi through a roll and ``d psi / dt = |theta'| <= r``).
+
+    Two barriers; the vehicle must satisfy one of them (max composition)::
+
+        brake:  h_b = theta_g - psi - max(u + eps, 0)^2 / (2 a),
+                u = d psi / dt
+        flip:   h_f = min_j B_j(T)                                      (m)
+
+    * h_b >= 0: braking the tilt at a stops it before the guard tilt
+      theta_g (small: thrust still holds altitude and position). Only the
+      tilting part of the rate counts, so turning back upright is always
+      allowed. Its condition is affine in tau alone. eps (``RATE_MARGIN``)
+      is the rate one control period of full torque can add before the
+      next command: with it the torque keeps a term in the condition even
+      at rest on the guard (the tilt has relative degree 2, so without it a
+      held vehicle would creep past the guard by about one step of
+      nominal torque each sample).
+    * B_j are the box rows with the thrust off (ballistic flight), scaled
+      to metres: the z_min rows (k = 2, 3, 4) T seconds ahead, and the
+      x and y rows at the smaller end of [0, T] (they are linear in time in
+      free fall: now when moving away from the face, T ahead when moving
+      towards it, so the whole interval is covered; the z_min rows are
+      concave in time and falling at any realistic climb rate, so their
+      value at T covers it too). The z_max rows are not in the budget. T is
+      the time the backup manoeuvre (thrust off, body rate raised at a_c up
+      to omega_c, then held) needs to turn psi to the exit, where the tilt
+      is back to theta_e on the far side (``psi = 2 pi - theta_e``, or
+      ``-theta_e`` after the bottom). h_f >= 0: the backup reaches the exit
+      with every box row still met. T is time-consistent (``dT/dt = -1``
+      along the backup), so the backup input meets the condition
+      ``dh_f/dt + alpha_f h_f >= 0``, affine in (f_T, tau).
+
+    Hand-overs keep the composite nonnegative: h_b >= 0 needs psi <=
+    theta_g, so the vehicle passes the guard only on the flip branch
+    (h_f >= 0); at the exit (psi = -theta_e) the brake takes over with
+    ``h_b >= theta_g + theta_e - (omega_max + eps)^2 / (2 a) > 0``
+    (checked at configuration). The filter enforces the branch with the
+    larger value (h_b scaled by ``LENGTH`` m/rad) and, of the flip rows,
+    the smallest; a jump of psi from -theta to +theta (the tilt turning
+    round while above the guard) is the one transition this does not
+    cover, and the time-consistency of T is exact only for a planar roll
+    (``d psi / dt = r``): a rotation with an azimuthal part spends budget
+    faster, which the alpha_f h_f margin has to absorb.
+
+    The rows are the exact derivatives of these functions along the true
+    dynamics, in plain floats.
+    """
+
+    #: m/rad: h_b is compared with h_f (m) as LENGTH * h_b
+    LENGTH = 0.1
+    #: below this body rate (rad/s) d r / dt has no direction
+    R_MIN = 1e-6
+    #: below this sin(theta) the tilt rate is not formed (upright/inverted)
+    SIN_MIN = 1e-6
+    #: the tilt counts as shrinking (psi = -theta) only when it shrinks
+    #: faster than this (rad/s): a vehicle held at the guard must not flip
+    #: branch on every small oscillation
+    DEADBAND = 0.5
+    #: eps of the brake (rad/s): 100 rad/s^2 of torque over a 5 ms period
+    RATE_MARGIN = 0.5
+
+    def __init__(self, guard_tilt_rad, exit_tilt_rad, commit_rate,
+                 commit_accel, brake_decel, gains, vehicle, box, gains_ecbf):
+        """Keep the parameters; precompute the box rows' coefficients."""
+        self.theta_g = float(guard_tilt_rad)
+        self.theta_e = float(exit_tilt_rad)
+        self.w_c = float(commit_rate)
+        self.a_c = float(commit_accel)
+        self.a = float(brake_decel)
+        self.alpha_b, self.alpha_f = (float(v) for v in gains)
+        self._j = tuple(vehicle.inertia_kgm2)
+        self._m_inv = 1.0 / vehicle.mass_kg
+        self._g = vehicle.gravity_mps2
+        self._lo = tuple(float(v) for v in box.min_m)
+        self._hi = tuple(float(v) for v in box.max_m)
+        #: per axis, (Gamma_k0, Gamma_k1, Gamma_k2) / Q_k for k = 2, 3, 4
+        self._rows = []
+        for p in gains_ecbf.per_axis():
+            gam, q = ecbf_coefficients(p)
+            self._rows.append(tuple((float(gam[k, 0] / q[k]),
+                                     float(gam[k, 1] / q[k]),
+                                     float(gam[k, 2] / q[k]))
+                                    for k in (2, 3, 4)))
+
+    # -- state quantities ---------------------------------------------------
+    def attitude(self, x):
+        """
+        Tilt quantities at state x.
+
+        Returns a tuple ``(psi, sigma, theta_dot, sin_t, s, s_dot, S, rate)``
+        with sigma = +1 on the growing branch, -1 on the shrinking one,
+        ``s = cos(theta)``, and ``S = (S_x, S_y, S_0)`` such that
+        ``s'' = S_x tau_x + S_y tau_y + S_0``.
+        """
+        qx, qy, qz, qw, p, q, r = (float(v) for v in x[6:13])
+        r20 = 2.0 * (qx * qz - qw * qy)
+        r21 = 2.0 * (qy * qz + qw * qx)
+        s = 1.0 - 2.0 * (qx * qx + qy * qy)
+        sin_t = math.sqrt(r20 * r20 + r21 * r21)
+        theta = math.atan2(sin_t, s)
+        s_dot = r20 * q - r21 * p          # d/dt of z_B . e_z
+        rate = math.sqrt(p * p + q * q)
+        if sin_t > self.SIN_MIN:
+            theta_dot = -s_dot / sin_t
+        else:          # upright: every rate tilts; inverted: every untilts
+            theta_dot = rate if s > 0.0 else -rate
+        sigma = -1.0 if theta_dot < -self.DEADBAND else 1.0
+        jx, jy, jz = self._j
+        gx = q * r * (jz - jy)             # omega x J omega, body x and y
+        gy = r * p * (jx - jz)
+        s_x = -r21 / jx
+        s_y = r20 / jy
+        s_0 = (r * (r21 * q + r20 * p) - s * (p * p + q * q)
+               - s_x * gx - s_y * gy)
+        return (sigma * theta, sigma, theta_dot, sin_t, s, s_dot,
+                (s_x, s_y, s_0), rate)
+
+    def exit_angle(self, psi):
+        """Return Delta, the phase (rad) the backup still has to turn."""
+        if psi > -self.theta_e:
+            return 2.0 * math.pi - self.theta_e - psi
+        return -self.theta_e - psi
+
+    def backup_time(self, delta, rate):
+        """
+        Return (T, dT/dDelta, dT/dr) of the backup manoeuvre.
+
+        The rate is raised at a_c up to omega_c (held if already above);
+        along it ``dT/dt = -1``.
+        """
+        if delta <= 0.0:
+            return 0.0, 0.0, 0.0
+        wc, ac = self.w_c, self.a_c
+        if rate >= wc:
+            return delta / rate, 1.0 / rate, -delta / (rate * rate)
+        d1 = (wc * wc - rate * rate) / (2.0 * ac)
+        if delta <= d1:
+            root = math.sqrt(rate * rate + 2.0 * ac * delta)
+            return (root - rate) / ac, 1.0 / root, (rate / root - 1.0) / ac
+        return ((wc - rate) / ac + (delta - d1) / wc, 1.0 / wc,
+                (rate / wc - 1.0) / ac)
+
+    def brake_value(self, x):
+        """Return h_b (rad) at state x."""
+        psi, sigma, theta_dot = self.attitude(x)[0:3]
+        u = max(sigma * theta_dot + self.RATE_MARGIN, 0.0)
+        return self.theta_g - psi - u * u / (2.0 * self.a)
+
+    def budget(self, x, t_rem):
+        """
+        Return the free-fall rows B_j (m) with T = t_rem, and their slopes.
+
+        A list of (B, dB/dT, c_f): along the true dynamics
+        ``dB/dt = dB/dT (1 + dT/dt) + c_f f_T`` exactly (the ballistic part
+        of the motion is what dB/dT describes; c_f is per newton of thrust).
+        """
+        qx, qy, qz, qw = (float(v) for v in x[6:10])
+        zb = (2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx),
+              1.0 - 2.0 * (qx * qx + qy * qy))
+        g = self._g
+        m_inv = self._m_inv
+        out = []
+        for axis in range(3):
+            pos, vel = float(x[axis]), float(x[3 + axis])
+            acc_f = zb[axis] * m_inv           # d(vel)/dt per newton
+            lo, hi = self._lo[axis], self._hi[axis]
+            if axis == 2:                      # z_min only, at T
+                he = pos - lo + vel * t_rem - 0.5 * g * t_rem * t_rem
+                hde = vel - g * t_rem
+                for g0, g1, g2 in self._rows[2]:
+                    out.append((g0 * he + g1 * hde - g2 * g,
+                                g0 * hde - g1 * g,
+                                (g0 * t_rem + g1) * acc_f))
+                continue
+            for sign, h0 in ((1.0, pos - lo), (-1.0, hi - pos)):
+                hd = sign * vel
+                # linear in time: the smaller end is now when moving away
+                # from the face, T ahead when moving towards it
+                tt = t_rem if hd < 0.0 else 0.0
+                he = h0 + hd * tt
+                for g0, g1, _ in self._rows[axis]:
+                    out.append((g0 * he + g1 * hd,
+                                g0 * hd if tt else 0.0,
+                                sign * (g0 * tt + g1) * acc_f))
+        return out
+
+    def budget_values(self, x):
+        """Return the B_j (m) at state x."""
+        psi, _, _, _, _, _, _, rate = self.attitude(x)
+        t_rem = self.backup_time(self.exit_angle(psi), rate)[0]
+        return [b[0] for b in self.budget(x, t_rem)]
+
+    def value(self, x):
+        """Return the composite value max(LENGTH * h_b, h_f) (m)."""
+        return max(self.LENGTH * self.brake_value(x),
+                   min(self.budget_values(x)))
+
+    # -- rows -----------------------------------------------------------------
+    def rows(self, x, scaled=True):
+        """
+        Return the condition of the active branch at state x.
+
+        Returns ``(branch, row)`` with branch 'brake' or 'flip' and
+        ``row = (c0, c_f, c_x, c_y)``, meaning
+        ``c0 + c_f f_T + c_x tau_x + c_y tau_y >= 0``: the branch's
+        ``dh/dt + alpha h``, exact, scaled to be a torque (N m): the brake
+        row by ``a J_y / omega_c``, the flip row by the length of its torque
+        gradient (when it has one). ``scaled=False``: in the barrier's own
+        units (rad/s for the brake, m/s for the flip).
+        """
+        att = self.attitude(x)
+        psi, sigma, theta_dot, sin_t, s, s_dot, (s_x, s_y, s_0), rate = att
+        p, q, r = float(x[10]), float(x[11]), float(x[12])
+        jx, jy, jz = self._j
+        u = sigma * theta_dot                  # d psi / dt on the branch
+        up = max(u + self.RATE_MARGIN, 0.0)
+        h_b = self.theta_g - psi - up * up / (2.0 * self.a)
+        t_rem, t_d, t_r = self.backup_time(self.exit_angle(psi), rate)
+        rows = self.budget(x, t_rem)
+        i_min = min(range(len(rows)), key=lambda i: rows[i][0])
+        h_f, b_t, c_f = rows[i_min]
+        if self.LENGTH * h_b >= h_f:
+            row = self._brake_row(h_b, sigma, up, sin_t, s, s_dot, s_x, s_y,
+                                  s_0)
+            if not scaled:
+                k = self.w_c / (self._j[1] * self.a)
+                row = tuple(k * v for v in row)
+            return 'brake', row
+        # T' = t_d * (-|theta'|) + t_r * r',  r r' = omega . omega'
+        psi_dot = min(abs(theta_dot), rate)
+        ex = p / jx
+        ey = q / jy
+        drift = ex * q * r * (jz - jy) + ey * r * p * (jx - jz)
+        k_r = b_t * t_r / rate if rate > self.R_MIN else 0.0
+        c0 = b_t * (1.0 - t_d * psi_dot) - k_r * drift + self.alpha_f * h_f
+        c_x, c_y = k_r * ex, k_r * ey
+        norm = math.hypot(c_x, c_y)
+        k = 1.0 / norm if scaled and norm > 1e-9 else 1.0
+        return 'flip', (k * c0, k * c_f, k * c_x, k * c_y)
+
+    def _brake_row(self, h_b, sigma, up, sin_t, s, s_dot, s_x, s_y, s_0):
+        # theta'' = -s''/sin - s_dot^2 s / sin^3 ;  psi'' = sigma theta''
+        # h_b' = -sigma theta' - (up / a) sigma theta''
+        theta_dot = -s_dot / sin_t if sin_t > self.SIN_MIN else 0.0
+        c0 = -sigma * theta_dot + self.alpha_b * h_b
+        c_x = c_y = 0.0
+        if up > 0.0 and sin_t > self.SIN_MIN:
+            k = up * sigma / (self.a * sin_t)
+            c0 += k * (s_0 + s_dot * s_dot * s / (sin_t * sin_t))
+            c_x = k * s_x
+            c_y = k * s_y
+        scale = self._j[1] * self.a / self.w_c   # rad/s -> N m
+        return (scale * c0, 0.0, scale * c_x, scale * c_y)
+
+    def condition(self, x, u):
+        """Return the active branch's ``dh/dt + alpha h`` at x and u (4,)."""
+        _, (c0, c_f, c_x, c_y) = self.rows(x)
+        return c0 + c_f * float(u[0]) + c_x * float(u[1]) + c_y * float(u[2])
