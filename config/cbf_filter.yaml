@@ -29,6 +29,26 @@ cbf_filter:
     buffer_m: 0.001
     # QP solver: 'osqp' (default) or 'daqp'.
     solver: 'osqp'
+    # With osqp: hand a QP OSQP stops short on to DAQP.
+    exact_rescue: true
+    # Iteration limit of the QP solver (> 0).
+    max_iterations: 500
+    # Body-rate barrier |omega_x|, |omega_y| <= this, rad/s; 0 disables (docs/barrel_roll.md).
+    rate_limit_rps: 0.0
+    # alpha of the body-rate barrier, 1/s (> 0).
+    rate_gain: 10.0
+    # Flip gate: brake the tilt before this unless a thrust-off flip is covered, deg; 0 disables.
+    flip_guard_tilt_deg: 0.0
+    # Flip gate: tilt on the far side where thrust counts again, deg.
+    flip_exit_tilt_deg: 90.0
+    # Flip gate: body rate of the backup flip, rad/s.
+    flip_commit_rate_rps: 8.0
+    # Flip gate: spin-up of the backup flip, rad/s^2.
+    flip_commit_accel_rps2: 60.0
+    # Flip gate: deceleration the brake assumes, rad/s^2.
+    flip_brake_decel_rps2: 60.0
+    # Flip gate: alpha of the brake and budget rows, 1/s.
+    flip_gains: [10.0, 10.0]
     # Odometry older than this (node clock, s) is stale (> 0).
     state_timeout_s: 0.1
     # Command when the state is stale: 'level_hover' (zero torque, thrust m g / cos(last tilt)), 'zero_thrust' or 'hold_last'.

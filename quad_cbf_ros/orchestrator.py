@@ -125,6 +125,16 @@ def node_parameters(scenario):
         'margin_m': cfg.margin_m,
         'buffer_m': cfg.buffer_m,
         'solver': cfg.solver,
+        'exact_rescue': cfg.exact_rescue,
+        'max_iterations': cfg.max_iterations,
+        'rate_limit_rps': cfg.rate_limit_rps or 0.0,
+        'rate_gain': cfg.rate_gain,
+        'flip_guard_tilt_deg': cfg.flip_guard_tilt_deg or 0.0,
+        'flip_exit_tilt_deg': cfg.flip_exit_tilt_deg,
+        'flip_commit_rate_rps': cfg.flip_commit_rate_rps,
+        'flip_commit_accel_rps2': cfg.flip_commit_accel_rps2,
+        'flip_brake_decel_rps2': cfg.flip_brake_decel_rps2,
+        'flip_gains': _ros_list(cfg.flip_gains),
         # lockstep runs faster than real time: a silent controller is one
         # that has not answered for half a second of wall time
         'command_timeout_s': 0.5,

@@ -505,10 +505,31 @@ def _strip_plane(r, zb, lo, hi):
     return int(np.argmax(np.ptp(zb[:, :2], axis=0)))
 
 
+def _snapshot_rows(quats, n_snapshots):
+    """Return the row indices of the snapshots (see plot_attitude_strip)."""
+    q = np.asarray(quats, dtype=float)
+    n = len(q)
+    cos_tilt = 1.0 - 2.0 * (q[:, 0] ** 2 + q[:, 1] ** 2)
+    over = np.nonzero(cos_tilt < 0.0)[0]
+    lo, hi = 0, n - 1
+    if len(over):
+        upright = cos_tilt > np.cos(np.radians(20.0))
+        before = np.nonzero(upright[:over[0]])[0]
+        after = np.nonzero(upright[over[0]:])[0]
+        lo = int(before[-1]) if len(before) else 0
+        hi = int(over[0] + after[0]) if len(after) else n - 1
+    return np.unique(np.round(np.linspace(lo, hi, n_snapshots)).astype(int))
+
+
 def plot_attitude_strip(log, box, path, n_snapshots=8, title=None,
                         arm_length_m=None):
     """
-    Draw side-view snapshots of the vehicle at evenly spaced times (Fig. 9).
+    Draw side-view snapshots of the vehicle (Fig. 9).
+
+    When the vehicle turns past 90 deg at some point, the panels span the
+    first such manoeuvre (from the last upright sample before it to the
+    first upright one after it), so the strip shows a roll; otherwise they
+    are spread evenly over the run.
 
     Each panel is an orthographic side view (x-z or y-z, whichever plane
     the horizontal motion is in) with the safe box, the path flown so far
@@ -525,8 +546,8 @@ def plot_attitude_strip(log, box, path, n_snapshots=8, title=None,
     path : str or path-like
         Output PNG.
     n_snapshots : int
-        Number of panels (>= 1), at ``linspace`` indices over the log
-        (first and last row included).
+        Number of panels (>= 1), at ``linspace`` indices over the first
+        roll, or over the whole log (first and last row included).
     title : str, optional
         Figure title.
     arm_length_m : float, optional
@@ -546,7 +567,7 @@ def plot_attitude_strip(log, box, path, n_snapshots=8, title=None,
     lo, hi = _box_arrays(box)
     r = np.asarray(log.state[:, 0:3], dtype=float)
     t = np.asarray(log.t, dtype=float)
-    idx = np.unique(np.round(np.linspace(0, n - 1, n_snapshots)).astype(int))
+    idx = _snapshot_rows(log.state[:, 6:10], n_snapshots)
     rot = _rotation_matrices(log.state[idx, 6:10])
     h = _strip_plane(r, _rotation_matrices(
         log.state[_stride_index(n, 2000), 6:10])[:, :, 2], lo, hi)

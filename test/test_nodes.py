@@ -335,3 +335,17 @@ def test_config_file_matches_the_node_defaults():
         assert set(params) == set(table), fname
         for name, (default, _) in table.items():
             assert params[name] == default, (fname, name)
+
+
+@pytest.mark.parametrize('name', ['spiral', 'barrel_roll', 'barrel_roll_paper'])
+def test_the_ros_graph_runs_the_scenarios_own_filter(name):
+    """Scenario -> node parameters -> FilterConfig is the identity."""
+    from quad_cbf_ros.core.scenario import load_scenario
+    from quad_cbf_ros.orchestrator import node_parameters
+    sc = load_scenario(name)
+    values = {k: v for k, (v, _) in cbf_filter_node.PARAMETERS.items()}
+    params = node_parameters(sc)['cbf_filter']
+    assert set(params) - {'use_sim_time'} <= set(values)
+    values.update({k: v for k, v in params.items() if k != 'use_sim_time'})
+    cfg, _ = cbf_filter_node.settings_from_parameters(values)
+    assert cfg == sc.filter_config

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from .common import (as_bool, as_float, as_floats, as_list, as_str,
+from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str,
                      COMMAND_QOS, command_to_wrench, declare_all, InputRejected,
                      ns_to_stamp, ODOM_QOS, odometry_to_state, ParameterError,
                      run_node,
@@ -53,6 +53,23 @@ PARAMETERS = {
     'margin_m': (_F.margin_m, 'Shrink the safe box by this on every face, m (>= 0).'),
     'buffer_m': (_F.buffer_m, 'The QP aims this far inside each row, m (>= 0).'),
     'solver': (_F.solver, "QP solver: 'osqp' (default) or 'daqp'."),
+    'exact_rescue': (_F.exact_rescue, 'With osqp: hand a QP OSQP stops short on to DAQP.'),
+    'max_iterations': (_F.max_iterations, 'Iteration limit of the QP solver (> 0).'),
+    'rate_limit_rps': (0.0, 'Body-rate barrier |omega_x|, |omega_y| <= this, rad/s; '
+                            '0 disables (docs/barrel_roll.md).'),
+    'rate_gain': (_F.rate_gain, 'alpha of the body-rate barrier, 1/s (> 0).'),
+    'flip_guard_tilt_deg': (0.0, 'Flip gate: brake the tilt before this unless a '
+                                 'thrust-off flip is covered, deg; 0 disables.'),
+    'flip_exit_tilt_deg': (_F.flip_exit_tilt_deg, 'Flip gate: tilt on the far side '
+                                                  'where thrust counts again, deg.'),
+    'flip_commit_rate_rps': (_F.flip_commit_rate_rps, 'Flip gate: body rate of the '
+                                                      'backup flip, rad/s.'),
+    'flip_commit_accel_rps2': (_F.flip_commit_accel_rps2, 'Flip gate: spin-up of the '
+                                                          'backup flip, rad/s^2.'),
+    'flip_brake_decel_rps2': (_F.flip_brake_decel_rps2, 'Flip gate: deceleration the '
+                                                        'brake assumes, rad/s^2.'),
+    'flip_gains': (as_list(_F.flip_gains), 'Flip gate: alpha of the brake and budget '
+                                           'rows, 1/s.'),
     'state_timeout_s': (0.1, 'Odometry older than this (node clock, s) is stale (> 0).'),
     'stale_fallback': ('level_hover', "Command when the state is stale: 'level_hover' "
                                       '(zero torque, thrust m g / cos(last tilt)), '
@@ -129,6 +146,12 @@ def diagnostic_level(window, enabled):
     return 0, 'filtering'
 
 
+def _zero_off(name, value):
+    """Return None for 0 (option off), else the positive float."""
+    out = as_float(name, value)
+    return None if out == 0.0 else out
+
+
 def settings_from_parameters(values):
     """
     Validate parameter values; return (FilterConfig, node settings dict).
@@ -156,7 +179,20 @@ def settings_from_parameters(values):
             slack_penalty=as_float('slack_penalty', v['slack_penalty']),
             margin_m=as_float('margin_m', v['margin_m']),
             buffer_m=as_float('buffer_m', v['buffer_m']),
-            solver=as_str('solver', v['solver']))
+            solver=as_str('solver', v['solver']),
+            exact_rescue=as_bool('exact_rescue', v['exact_rescue']),
+            max_iterations=as_int('max_iterations', v['max_iterations']),
+            rate_limit_rps=_zero_off('rate_limit_rps', v['rate_limit_rps']),
+            rate_gain=as_float('rate_gain', v['rate_gain']),
+            flip_guard_tilt_deg=_zero_off('flip_guard_tilt_deg', v['flip_guard_tilt_deg']),
+            flip_exit_tilt_deg=as_float('flip_exit_tilt_deg', v['flip_exit_tilt_deg']),
+            flip_commit_rate_rps=as_float('flip_commit_rate_rps',
+                                          v['flip_commit_rate_rps']),
+            flip_commit_accel_rps2=as_float('flip_commit_accel_rps2',
+                                            v['flip_commit_accel_rps2']),
+            flip_brake_decel_rps2=as_float('flip_brake_decel_rps2',
+                                           v['flip_brake_decel_rps2']),
+            flip_gains=as_floats('flip_gains', v['flip_gains'], 2))
     except ParameterError:
         raise
     except ValueError as exc:
