@@ -648,7 +648,16 @@ class SafetyFilter:
         lo_s = (self.model.row_lower - c) * scale + buf
         hi_s = (self.model.row_upper - c) * scale - buf
         thr = self._THRUST_ROWS
-        f_lo, f_hi = self._thrust_interval(a_s[thr, 0], lo_s[thr], hi_s[thr])
+        a_f, lo_t, hi_t = a_s[thr, 0], lo_s[thr], hi_s[thr]
+        f_lo, f_hi, ok = self._thrust_interval(a_f, lo_t, hi_t)
+        if not ok and buf > 0.0:
+            # A row with a near-zero thrust coefficient (x and y at a level
+            # attitude: thrust barely moves x) cannot be pushed buf inside
+            # by thrust; the true rows may still all hold. Take their exact
+            # interval before settling for the least violation.
+            f_lo0, f_hi0, ok0 = self._thrust_interval(a_f, lo_t - buf, hi_t + buf)
+            if ok0:
+                f_lo, f_hi = f_lo0, f_hi0
         self._gate_buf = buf
         if self._gate_active and not self._gate_tau:
             f_lo, f_hi = self._gate_interval(f_lo, f_hi, buf)
@@ -727,12 +736,13 @@ class SafetyFilter:
     # -- helpers ---------------------------------------------------------
     def _thrust_interval(self, a_f, lo, hi):
         """
-        Thrust interval (N) meeting, or least violating, 1-D rows.
+        Return the thrust interval (N) meeting, or least violating, 1-D rows.
 
-        Rows ``lo_i <= a_i f <= hi_i`` (scaled, m). Returns the interval of
-        f in [f_min, f_max] where all hold; if there is none, the interval
-        minimising ``sum_i violation_i(f)`` (convex, piecewise linear, so
-        its minimisers form an interval between breakpoints).
+        Rows ``lo_i <= a_i f <= hi_i`` (scaled, m). Returns ``(f_lo, f_hi,
+        True)``, the interval of f in [f_min, f_max] where all hold; if
+        there is none, ``(f_lo, f_hi, False)`` with the interval minimising
+        ``sum_i violation_i(f)`` (convex, piecewise linear, so its
+        minimisers form an interval between breakpoints).
         """
         f_lo, f_hi = self._limits[0][0], self._limits[1][0]
         rows = list(zip(a_f.tolist(), lo.tolist(), hi.tolist()))
@@ -747,7 +757,7 @@ class SafetyFilter:
             elif li > 0.0 or hi_ < 0.0:
                 ok = False
         if ok and f_lo <= f_hi:
-            return f_lo, f_hi
+            return f_lo, f_hi, True
         f_min, f_max = self._limits[0][0], self._limits[1][0]
         pts = {f_min, f_max}
         for ai, li, hi_ in rows:
@@ -761,7 +771,7 @@ class SafetyFilter:
         scored = sorted((violation(f), f) for f in pts)
         best = scored[0][0]
         at = [f for v, f in scored if v <= best + 1e-12 * max(1.0, best)]
-        return min(at), max(at)
+        return min(at), max(at), False
 
     def _fill(self, a_snap, u0, f_ref, tau):
         """
