@@ -658,6 +658,10 @@ class SafetyFilter:
             f_lo0, f_hi0, ok0 = self._thrust_interval(a_f, lo_t - buf, hi_t + buf)
             if ok0:
                 f_lo, f_hi = f_lo0, f_hi0
+        if f_hi - f_lo < 1e-4 * self._limits[1][0]:
+            # a (nearly) pinned thrust: make it an equality, which OSQP
+            # treats as such (a sliver of an inequality stalls its ADMM)
+            f_lo = f_hi = 0.5 * (f_lo + f_hi)
         self._gate_buf = buf
         if self._gate_active and not self._gate_tau:
             f_lo, f_hi = self._gate_interval(f_lo, f_hi, buf)

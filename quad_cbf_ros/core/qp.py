@@ -101,6 +101,7 @@ class OsqpBackend:
         # ~30 us of Python bookkeeping per solve (derivative caches, an info
         # namespace) that the filter does not use.
         self._ext = self._solver._solver
+        self._p_last = None
         status = osqp.SolverStatus
         self._solved = status.OSQP_SOLVED
         self._max_iter = status.OSQP_MAX_ITER_REACHED
@@ -117,7 +118,14 @@ class OsqpBackend:
         ext = self._ext
         try:
             ext.update_data_vec(q=q, l=lower, u=upper)
-            ext.update_data_mat(P_x=p_diag, P_i=None,
+            # P rarely changes (the filter's is constant): send it only then
+            key = p_diag.tobytes()
+            if key != self._p_last:
+                self._p_last = key
+                p_x = p_diag
+            else:
+                p_x = None
+            ext.update_data_mat(P_x=p_x, P_i=None,
                                 A_x=a[self._rows, self._cols], A_i=None)
             ext.solve()
             info = ext.info
@@ -153,13 +161,19 @@ class DaqpBackend:
         if 'max_iter' in self._settings:
             self._settings['iter_limit'] = self._settings.pop('max_iter')
         self._sense = np.zeros(self.m, dtype=np.int32)
+        self._p_last = None
+        self._h = None
 
     def solve(self, p_diag, q, a, lower, upper):
         """Solve with new data (dense a of shape (m, n))."""
         t0 = time.perf_counter()
+        key = p_diag.tobytes()
+        if key != self._p_last:
+            self._p_last = key
+            self._h = np.diag(p_diag)
         try:
             x, _, flag, info = self._daqp.solve(
-                np.diag(p_diag), q, np.ascontiguousarray(a), upper, lower,
+                self._h, q, np.ascontiguousarray(a), upper, lower,
                 self._sense, **self._settings)
         except Exception as exc:  # noqa: BLE001 - a failure is a status
             return QPSolution(QPStatus.ERROR, None, 0,
