@@ -29,6 +29,37 @@ FIGURES = ('trajectory_3d.png', 'positions.png', 'inputs.png', 'euler.png',
            'attitude_strip.png')
 
 
+DISAGREE = """
+* **When the filter first acts in the spiral (37.5 s, paper: about 45 s).**
+  Here the filter first changes the *torques*, for the x and y faces: the
+  spiral's radius 0.025 t reaches the 1 m wall at 40 s and the ECBF rows,
+  which look at velocity and acceleration too, act about 2.5 s earlier. The
+  *thrust* is first cut at 48.6 s, when z nears the 6 m ceiling (z_ref reaches
+  6 m at 50 s). The paper's "about 45 s" lies between the two and is read off
+  its input plot; its cascaded PD gains are not given, and the tracker's lag
+  moves both instants. From then on the thrust is regulated as the paper
+  describes: the tracker asks for ever more (23 N at 80 s) and the filter holds
+  the vehicle at the ceiling near hover thrust (14.7 N).
+* **The barrel roll as published does not roll here (0 rolls, paper: several).**
+  With the unweighted norm the cheapest way to meet the order-4 rows of a
+  tilting vehicle is to cancel the torque: the filter does exactly that, the
+  vehicle tilts to 18 deg and settles against a corner of the box. Lighter
+  thrust weights make it roll, but then no command meets every row once the
+  thrust points down and the vehicle leaves the box (docs/barrel_roll.md has
+  the measurements). The paper's result may depend on details it does not
+  state (Gazebo's controller loop, weights). This package's `barrel_roll`
+  scenario keeps the paper's QP and adds a body-rate barrier and a flip gate:
+  it rolls 10 times in 20 s and never relaxes.
+* **Table I's inertia is not physical.** J_zz = 0.102 > J_xx + J_yy = 0.090
+  violates the triangle inequality of every rigid body; PyBullet would zero it,
+  so the simulator sets the exact values after loading (see the README).
+* **ROS against offline.** The two backends use different integrators
+  (PyBullet's semi-implicit Euler at 1 kHz, RK4 at 1 kHz): the spiral agrees to
+  the control step, the barrel roll's smallest margin differs by about 0.2 m
+  because each flip is timed by the flip gate on slightly different states.
+"""
+
+
 def run(scenario, backend, out):
     """Run one scenario with quad_cbf_run; return its metrics."""
     cmd = [sys.executable, '-m', 'quad_cbf_ros.run', '--scenario', scenario,
@@ -52,7 +83,12 @@ def thrust_regulation(out, z_near=5.9):
         return None
     late = slice(near[0], None)
     cut = log.u_nom[late, 0] - log.u_safe[late, 0]
+    d = np.abs(log.u_safe - log.u_nom)
+    torque = (d[:, 1:3] > 1e-9).any(axis=1)
+    thrust = d[:, 0] > 1e-3
     return {'t_near_s': float(log.t[near[0]]),
+            'first_torque_s': float(log.t[np.argmax(torque)]) if torque.any() else None,
+            'first_thrust_s': float(log.t[np.argmax(thrust)]) if thrust.any() else None,
             'mean_cut_n': float(np.mean(cut)), 'max_cut_n': float(np.max(cut)),
             'nominal_end_n': float(log.u_nom[-1, 0]), 'safe_end_n': float(log.u_safe[-1, 0]),
             'z_max_m': float(log.state[:, 2].max())}
@@ -84,6 +120,10 @@ def write_results(m, reg, path):
         '| --- | --- | --- | --- |',
         f"| spiral: filter first acts | about 45 s | {fmt(s['first_active_s'], ' s')} | "
         f"{fmt(so['first_active_s'], ' s')} |",
+        f"| spiral: torques first changed (x, y faces) | - | {fmt(r['first_torque_s'], ' s')} | "
+        f"{fmt(ro['first_torque_s'], ' s')} |",
+        f"| spiral: thrust first cut by > 1 mN (ceiling) | - | {fmt(r['first_thrust_s'], ' s')} | "
+        f"{fmt(ro['first_thrust_s'], ' s')} |",
         '| spiral: largest distance outside the box | never outside | '
         f"{fmt(s['max_violation_m'] * 1e3, ' mm', 3)} | "
         f"{fmt(so['max_violation_m'] * 1e3, ' mm', 3)} |",
@@ -112,7 +152,8 @@ def write_results(m, reg, path):
             f"| {label}: relaxed steps (of {mm['steps']}) | - | {mm['relaxed_steps']} | "
             f"{mo['relaxed_steps']} |",
         ]
-    lines += ['', '## Figures (ROS backend)', '']
+    lines += ['', '## Where we disagree with the paper, and why', '', DISAGREE.strip(),
+              '', '## Figures (ROS backend)', '']
     for name in SCENARIOS:
         lines += [f'### {name}', '']
         for fig in FIGURES:
@@ -133,11 +174,18 @@ def main(argv=None):
     """Run everything and write docs/."""
     p = argparse.ArgumentParser(description='Reproduce the paper into docs/.')
     p.add_argument('--out', default=os.path.join(ROOT, 'out', 'docs_runs'))
+    p.add_argument('--reuse', action='store_true',
+                   help='reuse runs already in --out (only rewrite docs/)')
     args = p.parse_args(argv)
     metrics, reg = {}, {}
     for backend in ('ros', 'offline'):
         for name in SCENARIOS:
             out = os.path.join(args.out, f'{name}_{backend}')
+            done = os.path.join(out, 'metrics.json')
+            if args.reuse and os.path.exists(done):
+                with open(done, encoding='utf-8') as fh:
+                    metrics[(backend, name)] = json.load(fh)
+                continue
             print(f'running {name} ({backend}) ...', flush=True)
             metrics[(backend, name)] = run(name, backend, out)
         reg[backend] = thrust_regulation(os.path.join(args.out, f'spiral_{backend}'))
