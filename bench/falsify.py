@@ -65,12 +65,17 @@ import time
 
 import numpy as np
 
-from quad_cbf_ros.core.barriers import BarrierGains, BarrierModel, FACES, SafeBox
-from quad_cbf_ros.core.controllers import PDGains, PDTracker
-from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
-from quad_cbf_ros.core.rotation import normalize_quaternion, quaternion_from_rotvec
-from quad_cbf_ros.core.vehicle import IF750A, VehicleParams
-from scipy.optimize import linprog
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from quad_cbf_ros.core.barriers import (  # noqa: E402
+    BarrierGains, BarrierModel, FACES, SafeBox)
+from quad_cbf_ros.core.controllers import PDGains, PDTracker  # noqa: E402
+from quad_cbf_ros.core.filter import (  # noqa: E402
+    FilterConfig, FilterStatus, SafetyFilter)
+from quad_cbf_ros.core.rotation import (  # noqa: E402
+    normalize_quaternion, quaternion_from_rotvec)
+from quad_cbf_ros.core.vehicle import IF750A, VehicleParams  # noqa: E402
+from scipy.optimize import linprog  # noqa: E402
 
 CONTROL_RATE_HZ = 200.0
 SUBSTEPS = 5                       # RK4 at 1 kHz

@@ -48,9 +48,11 @@ import warnings
 
 import numpy as np
 
-from quad_cbf_ros.core.filter import FilterStatus, SafetyFilter
-from quad_cbf_ros.core.scenario import load_scenario
-from quad_cbf_ros.core.simulation import run_offline
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from quad_cbf_ros.core.filter import FilterStatus, SafetyFilter  # noqa: E402
+from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
+from quad_cbf_ros.core.simulation import run_offline  # noqa: E402
 
 #: Solver configurations: name -> FilterConfig overrides.
 CONFIGS = {

@@ -109,11 +109,12 @@ def run_latency(rate_hz, duration_s, states):
         wall0 = time.monotonic()
         for k in range(n):
             due = t0 + k * period_ns
-            while True:
-                now = time.perf_counter_ns()
-                if now >= due:
-                    break
-                ex.spin_once(timeout_sec=min((due - now) * 1e-9, 0.001))
+            # pace with sleep, then take what arrived: a busy spin here would
+            # eat the core the filter needs
+            ahead = (due - time.perf_counter_ns()) * 1e-9
+            if ahead > 0.0:
+                time.sleep(ahead)
+            ex.spin_once(timeout_sec=0.0)
             stamp = 1_000_000_000 + k * period_ns
             x, u = states[k % len(states)]
             ns_to_stamp(stamp, odom.header.stamp)

@@ -8,13 +8,14 @@ dataclasses. rclpy is imported here and in the node modules only.
 QoS (chosen on purpose):
 
 * Commands (``wrench_nominal``, ``wrench_safe``) and the per-step status:
-  reliable, keep-last 50, volatile. A command must not be dropped silently
+  reliable, keep-last 200, volatile. A command must not be dropped silently
   (the lockstep simulator waits for it, and every command is accounted for),
-  and the depth rides out a scheduling hiccup of 50 ms at 1 kHz without a
-  loss; it is shallow on the time scale of the vehicle (a longer backlog
-  is answered late, never replayed from a deep store). Volatile: a command
-  from before a node (re)started is stale by definition.
-* Odometry: reliable, keep-last 50, for the same reasons; the filter only
+  and the depth rides out a scheduling stall of 0.2 s at 1 kHz without a
+  loss (with 50, a 1 kHz stream on two shared cores lost messages); it is
+  shallow on the time scale of the vehicle and only fills when the filter
+  falls behind. Volatile: a command from before a node (re)started is stale
+  by definition.
+* Odometry: reliable, keep-last 200, for the same reasons; the filter only
   uses the newest state or the one whose stamp matches the command.
   Reliable rather than best-effort because in lockstep every tick's state
   must arrive; on one host the cost is negligible. (A reliable subscription
@@ -34,10 +35,10 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
 
 from ..core.rotation import rotation_matrix
 
-COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
+ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
