@@ -312,7 +312,7 @@ def test_nan_and_malformed_inputs_are_rejected_never_published(ctx):
         h.close()
 
 
-def test_no_odometry_gives_the_hover_fallback(ctx):
+def test_no_odometry_gives_the_hover_fallback_and_it_recovers(ctx):
     h = Harness(ctx)
     try:
         n = len(h.safe)
@@ -320,8 +320,74 @@ def test_no_odometry_gives_the_hover_fallback(ctx):
         h.spin_until(lambda: len(h.safe) > n)
         assert np.allclose(as_u(h.safe[-1]), [HOVER, 0, 0, 0])
         assert h.filter.counts['stale'] == 1
+        # odometry returns: normal filtering, no operator action needed
+        u = [HOVER, 0.01, 0.0, 0.0]
+        out = h.step(State(position_m=(0, 0, 4)), u, 2_000_000)
+        assert np.array_equal(as_u(out), u)
+        assert h.filter.counts['pass_through'] == 1
     finally:
         h.close()
+
+
+def test_stamps_going_backwards_are_rejected(ctx):
+    h = Harness(ctx)
+    try:
+        x = State(position_m=(0, 0, 4))
+        h.step(x, [HOVER, 0, 0, 0], 5_000_000)
+        n = len(h.safe)
+        h.odom_pub.publish(h.odom(x, 4_000_000))
+        h.cmd_pub.publish(h.command([HOVER, 0, 0, 0], 4_000_000))
+        h.spin(0.3)
+        assert h.filter.counts['rejected_odom'] == 1
+        assert h.filter.counts['rejected_command'] == 1
+        assert len(h.safe) == n
+    finally:
+        h.close()
+
+
+def test_free_running_simulator_applies_the_newest_command(ctx):
+    """quad_sim without lockstep: real time (x5 here), hovering on commands."""
+    pytest.importorskip('pybullet')
+    from quad_cbf_ros.nodes import quad_sim_node
+    sim = quad_sim_node.make_node(context=ctx, parameter_overrides=[
+        Parameter('lockstep', value=False), Parameter('duration_s', value=1.0),
+        Parameter('real_time_factor', value=5.0),
+        Parameter('initial_state.position_m', value=[0.0, 0.0, 4.0])])
+    io = rclpy.create_node('sim_probe', context=ctx)
+    odom = []
+    cmd = io.create_publisher(WrenchStamped, 'wrench_safe', 10)
+
+    def answer(m):
+        odom.append(m)
+        w = WrenchStamped()
+        w.header = m.header
+        w.wrench.force.z = HOVER
+        cmd.publish(w)
+
+    io.create_subscription(Odometry, 'odom', answer, 500)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(sim)
+    ex.add_node(io)
+    try:
+        import time
+        end = time.monotonic() + 10
+        while io.count_publishers('odom') < 1 or sim.count_publishers('wrench_safe') < 1:
+            assert time.monotonic() < end
+            ex.spin_once(timeout_sec=0.05)
+        t0 = time.monotonic()
+        sim.spin(ex)
+        wall = time.monotonic() - t0
+        assert sim.counts['odom'] == 200 and sim.counts['misses'] == 0
+        assert 0.15 < wall < 5.0      # paced: 1 s of simulation at x5 is 0.2 s
+        for _ in range(50):                 # take what is still queued
+            ex.spin_once(timeout_sec=0.01)
+        z = [m.pose.pose.position.z for m in odom]
+        assert len(z) >= 190 and abs(z[-1] - 4.0) < 0.05    # it hovered
+        assert sim.counts['commands'] >= 150
+    finally:
+        sim.close()
+        sim.destroy_node()
+        io.destroy_node()
 
 
 def test_config_file_matches_the_node_defaults():

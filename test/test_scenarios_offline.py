@@ -106,3 +106,11 @@ def test_a_start_outside_the_safe_set_is_driven_back_inside(start, expect_relaxe
     assert viol[-200:].max() == 0.0                  # back inside, and stays
     assert viol.max() <= box.violation(start['position_m']) + 0.15
     assert ('relaxed' in set(log.status)) == expect_relaxed
+
+
+def test_a_new_control_rate_keeps_a_whole_number_of_physics_steps():
+    sc = load_scenario('barrel_roll_paper')
+    assert sc.with_overrides(control_rate_hz=400.0).physics_rate_hz == 1200.0
+    assert sc.with_overrides(control_rate_hz=100.0).physics_rate_hz == 1000.0
+    with pytest.raises(ValueError, match='control_rate_hz'):
+        sc.with_overrides(control_rate_hz=0.0)

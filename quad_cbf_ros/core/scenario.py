@@ -156,13 +156,24 @@ class Scenario:
         return int(math.floor(self.duration_s * self.control_rate_hz + 1e-9))
 
     def with_overrides(self, duration_s=None, control_rate_hz=None):
-        """Copy with a new duration and/or control rate."""
+        """
+        Copy with a new duration and/or control rate.
+
+        A control rate that the physics rate is not a multiple of raises
+        the physics rate to the nearest multiple above it.
+        """
         from dataclasses import replace
         kw = {}
         if duration_s is not None:
             kw['duration_s'] = duration_s
         if control_rate_hz is not None:
-            kw['control_rate_hz'] = control_rate_hz
+            rate = _scalar('control_rate_hz', control_rate_hz)
+            if rate <= 0.0:
+                raise ValueError(f'control_rate_hz: expected a value > 0, got {rate!r}')
+            kw['control_rate_hz'] = rate
+            ratio = self.physics_rate_hz / rate
+            if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+                kw['physics_rate_hz'] = rate * max(1, math.ceil(ratio))
         return replace(self, **kw) if kw else self
 
 

@@ -188,7 +188,7 @@ def make_node(**node_kwargs):
             if need <= 0:
                 return True
             deadline = time.monotonic() + self._s['startup_timeout_s']
-            while self._rclpy.ok() and time.monotonic() < deadline:
+            while self._rclpy.ok(context=self.context) and time.monotonic() < deadline:
                 subs = self.count_subscribers(self._odom_pub.topic_name)
                 pubs = self.count_publishers('wrench_safe')
                 if subs >= need and (pubs >= 1 or not self._s['lockstep']):
@@ -214,10 +214,14 @@ def make_node(**node_kwargs):
                 self._spin_free(executor)
             self.finished = True
 
+        def _running(self):
+            return self._rclpy.ok(context=self.context) and (
+                self._steps is None or self._k < self._steps)
+
         def _spin_lockstep(self, executor):
             period = self._s['period_ns']
             timeout = self._s['lockstep_timeout_s']
-            while self._rclpy.ok() and (self._steps is None or self._k < self._steps):
+            while self._running():
                 t_ns = self._k * period
                 self._publish(t_ns)
                 deadline = time.monotonic() + timeout
@@ -227,7 +231,7 @@ def make_node(**node_kwargs):
                         got = self._latest[1]
                         break
                     left = deadline - time.monotonic()
-                    if left <= 0.0 or not self._rclpy.ok():
+                    if left <= 0.0 or not self._rclpy.ok(context=self.context):
                         break
                     executor.spin_once(timeout_sec=min(left, 0.1))
                 if got is None:
@@ -247,7 +251,7 @@ def make_node(**node_kwargs):
             period = self._s['period_ns']
             wall_period = period * 1e-9 / self._s['real_time_factor']
             next_t = time.monotonic()
-            while self._rclpy.ok() and (self._steps is None or self._k < self._steps):
+            while self._running():
                 self._publish(self._k * period)
                 next_t += wall_period
                 while True:
