@@ -70,7 +70,10 @@ The step, cheapest first:
 3. **relaxed**: no command meets every true row. **The CBF guarantee is
    off for that step** (``guarantee`` is False) and ``slack_m`` reports the
    largest true-row violation of the returned command in metres (row
-   divided by Q_k).
+   divided by Q_k). If the least relaxation cuts the thrust to zero, no
+   row depends on the torque any more; the filter then returns a righting
+   torque (an attitude PD toward upright) instead of the nominal's, so an
+   inverted vehicle does not fall inverted.
 4. **fallback**: the solver failed (error, iteration limit). The filter
    returns the candidate with the smallest true-row violation among the
    last returned command, ``clip(u0)``, hover thrust with zero torque and
@@ -611,11 +614,47 @@ class SafetyFilter:
             status = FilterStatus.RELAXED      # the box holds, a helper not
         elif cmd is not None and converged:
             status = FilterStatus.RELAXED      # the least relaxation
+            if cmd[0] <= 1e-9:
+                # The least relaxation cut the thrust: then no box row
+                # depends on the torque, and the nominal's torque can hold
+                # an inverted vehicle inverted while it falls. Use that
+                # freedom to turn the thrust back up (rows unchanged).
+                cmd = cmd.copy()
+                cmd[1:3] = self._righting_torque(x)
+                message = f'{message}; righting torque at zero thrust'
         else:
             cmd, g = self._fallback(c, a, u0, cmd)
             status = FilterStatus.FALLBACK
         self._last_command = cmd
         return self._result(x, cmd, status, g, t0, iters, message, rescued)
+
+    #: natural frequency (rad/s) and damping of the righting torque
+    _RIGHTING_WN = 8.0
+    _RIGHTING_ZETA = 0.9
+
+    def _righting_torque(self, x):
+        """
+        Return (tau_x, tau_y) (N m) that turn z_B back toward the world z.
+
+        An attitude PD on the tilt about the axis ``z_B x z_I`` (any body
+        horizontal axis when upside down), rate damping and the gyroscopic
+        term, ``J (w_n^2 theta a - 2 zeta w_n omega) + omega x J omega``,
+        clipped to the torque box of the step.
+        """
+        from .rotation import rotation_matrix
+        R = rotation_matrix(x[6:10])
+        z_b = R[:, 2]
+        axis = np.array((z_b[1], -z_b[0], 0.0))          # z_B x z_I (world)
+        s = float(np.linalg.norm(axis))
+        tilt = math.atan2(s, float(z_b[2]))
+        axis_b = R.T @ axis / s if s > 1e-9 else np.array((1.0, 0.0, 0.0))
+        j = np.asarray(self.config.vehicle.inertia_kgm2)
+        w = np.asarray(x[10:13], dtype=float)
+        wn, zeta = self._RIGHTING_WN, self._RIGHTING_ZETA
+        tau = j * (wn * wn * tilt * axis_b - 2.0 * zeta * wn * w) + np.cross(w, j * w)
+        lo, hi = self._tbox
+        return (min(max(float(tau[0]), lo[1]), hi[1]),
+                min(max(float(tau[1]), lo[2]), hi[2]))
 
     def _solve_rows(self, c, a, a_s, u0):
         """
