@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import platform
-import signal
 import subprocess
 import sys
 import tempfile
@@ -64,7 +63,8 @@ def run_latency(rate_hz, duration_s, states):
     from nav_msgs.msg import Odometry
     from quad_cbf_ros.nodes.common import (COMMAND_QOS, make_executor, ns_to_stamp,
                                            ODOM_QOS, state_to_odometry)
-    from quad_cbf_ros.orchestrator import resolve_executable, ros_environment
+    from quad_cbf_ros.orchestrator import (resolve_executable, ros_environment,
+                                           stop_process_group)
 
     env = ros_environment()
     params = os.path.join(ROOT, 'config', 'cbf_filter.yaml')
@@ -135,12 +135,7 @@ def run_latency(rate_hz, duration_s, states):
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
+        stop_process_group(proc)
     stamps = [s for s, _ in received]
     lat = np.array([(t - sent[s]) * 1e-6 for s, t in received if s in sent])
     reordered = int(np.sum(np.diff(stamps) <= 0)) if len(stamps) > 1 else 0

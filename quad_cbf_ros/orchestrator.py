@@ -239,6 +239,18 @@ class Child:
             return None
 
 
+def stop_process_group(proc, grace_s=10.0):
+    """SIGINT a process started with ``start_new_session``, SIGKILL if it stays."""
+    if proc.poll() is not None:
+        return
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
 def stop_children(children, grace_s=5.0):
     """SIGINT everyone, then SIGTERM, then SIGKILL; wait for all."""
     for sig, wait in ((signal.SIGINT, grace_s), (signal.SIGTERM, 3.0),

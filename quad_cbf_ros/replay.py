@@ -21,7 +21,6 @@ Examples::
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -108,7 +107,7 @@ def _fill_odom(msg, raw):
 
 def replay_node(rec, params_path, timeout_s=5.0, log_path=None):
     """Feed the recorded ticks into a fresh cbf_filter process; return {stamp: u}."""
-    from .orchestrator import resolve_executable, ros_environment
+    from .orchestrator import resolve_executable, ros_environment, stop_process_group
     env = ros_environment()
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE',
                                            'ROS_DOMAIN_ID', 'RMW_IMPLEMENTATION')})
@@ -173,12 +172,7 @@ def replay_node(rec, params_path, timeout_s=5.0, log_path=None):
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
+        stop_process_group(proc)
         log.close()
     return got
 

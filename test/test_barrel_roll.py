@@ -6,7 +6,7 @@ from math import factorial, radians
 import numpy as np
 import pytest
 from quad_cbf_ros.core.barriers import BarrierGains, BarrierModel, SafeBox
-from quad_cbf_ros.core.dynamics import rk4_step, State
+from quad_cbf_ros.core.dynamics import State
 from quad_cbf_ros.core.extra_barriers import BodyRateBarrier
 from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
 from quad_cbf_ros.core.metrics import compute_metrics
@@ -18,8 +18,8 @@ import yaml
 
 BOX = SafeBox((-4.0, -4.0, 2.0), (4.0, 4.0, 13.0))
 TOL = 1e-6
-H = 2e-3          # sample spacing of the finite differences, s
-DT = 1e-4         # RK4 step inside each sample, s
+# the finite-difference trajectories of the box-row tests (H = 2 ms samples)
+from test_barriers import H, trajectory  # noqa: E402, I100
 SOLVERS = ['osqp'] + (['daqp'] if 'daqp' in available_backends() else [])
 
 
@@ -30,18 +30,6 @@ def roll_config(**kw):
 
 def gate_of(cfg):
     return SafetyFilter(cfg)._gate
-
-
-def trajectory(x, u, n_side=4):
-    """States at t = -n_side*H .. n_side*H, u held (RK4 forward/backward)."""
-    fwd, bwd = [x], [x]
-    for _ in range(n_side):
-        for seq, sign in ((fwd, 1.0), (bwd, -1.0)):
-            s = seq[-1]
-            for _ in range(int(round(H / DT))):
-                s = rk4_step(s, u, sign * DT, IF750A)
-            seq.append(s)
-    return np.array(bwd[::-1] + fwd[1:])
 
 
 def rate_of_change(values):

@@ -26,8 +26,8 @@ import numpy as np
 from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str,
                      COMMAND_QOS, command_to_wrench, declare_all, InputRejected,
                      ns_to_stamp, ODOM_QOS, odometry_to_state, ParameterError,
-                     run_node,
-                     stamp_to_ns, wrench_to_command, write_stats)
+                     run_node, stamp_to_ns, vehicle_from_parameters,
+                     wrench_to_command, write_stats)
 from ..core.barriers import BarrierGains, SafeBox
 from ..core.controllers import HoverController, open_loop_hover
 from ..core.filter import FilterConfig, FilterStatus, SafetyFilter
@@ -95,19 +95,6 @@ _LEVEL = {'pass_through': b'\x00', 'active': b'\x00', 'disabled': b'\x01',
           'relaxed': b'\x01', 'fallback': b'\x02', 'stale': b'\x02',
           'no_command': b'\x02'}
 
-_CORE_NAMES = {'mass_kg': 'vehicle.mass', 'inertia_kgm2': 'vehicle.inertia',
-               'u_min': 'limits.u_min', 'u_max': 'limits.u_max'}
-
-
-def _core_error(exc):
-    """Translate a core ValueError into the ROS parameter names."""
-    text = str(exc)
-    for core, ros in _CORE_NAMES.items():
-        if text.startswith(core):
-            text = ros + text[len(core):]
-            break
-    return ParameterError(f'parameter {text}')
-
 
 def in_safe_set(result):
     """
@@ -164,11 +151,7 @@ def settings_from_parameters(values):
     """
     v = values
     try:
-        vehicle = VehicleParams(
-            mass_kg=as_float('vehicle.mass', v['vehicle.mass']),
-            inertia_kgm2=as_floats('vehicle.inertia', v['vehicle.inertia'], 3),
-            u_min=as_floats('limits.u_min', v['limits.u_min'], 4),
-            u_max=as_floats('limits.u_max', v['limits.u_max'], 4))
+        vehicle = vehicle_from_parameters(v)
         box = SafeBox(as_floats('safe_box.min', v['safe_box.min'], 3),
                       as_floats('safe_box.max', v['safe_box.max'], 3))
         gains = BarrierGains(as_floats('gains.p_xy', v['gains.p_xy'], 4),
@@ -196,7 +179,9 @@ def settings_from_parameters(values):
     except ParameterError:
         raise
     except ValueError as exc:
-        raise _core_error(exc) from None
+        # FilterConfig, SafeBox and BarrierGains name their fields as the
+        # parameters are named (the vehicle's are translated above)
+        raise ParameterError(f'parameter {exc}') from None
     node = {
         'state_timeout_s': as_float('state_timeout_s', v['state_timeout_s']),
         'odom_match_timeout_s': as_float('odom_match_timeout_s',

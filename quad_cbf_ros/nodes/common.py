@@ -210,6 +210,31 @@ def as_int(name, value):
     return value
 
 
+def vehicle_from_parameters(v):
+    """Build VehicleParams from the vehicle.* and limits.* parameters."""
+    from ..core.vehicle import VehicleParams
+    try:
+        return VehicleParams(
+            mass_kg=as_float('vehicle.mass', v['vehicle.mass']),
+            inertia_kgm2=as_floats('vehicle.inertia', v['vehicle.inertia'], 3),
+            u_min=as_floats('limits.u_min', v['limits.u_min'], 4),
+            u_max=as_floats('limits.u_max', v['limits.u_max'], 4))
+    except ParameterError:
+        raise
+    except ValueError as exc:
+        text = str(exc)          # the core names its fields; say the ROS names
+        for core, ros in VEHICLE_PARAMETER_NAMES.items():
+            if text.startswith(core):
+                text = ros + text[len(core):]
+                break
+        raise ParameterError(f'parameter {text}') from None
+
+
+#: VehicleParams field -> ROS parameter name, for error messages
+VEHICLE_PARAMETER_NAMES = {'mass_kg': 'vehicle.mass', 'inertia_kgm2': 'vehicle.inertia',
+                           'u_min': 'limits.u_min', 'u_max': 'limits.u_max'}
+
+
 def declare_all(node, spec):
     """
     Declare every parameter of ``spec`` and refuse unknown overrides.

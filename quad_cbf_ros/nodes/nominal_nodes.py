@@ -13,7 +13,7 @@ stamp in seconds (simulation time starts at 0).
 from .common import (as_float, as_floats, as_list, as_str, COMMAND_QOS,
                      command_to_wrench, declare_all, InputRejected, ODOM_QOS,
                      odometry_to_state, ParameterError, run_node, stamp_to_ns,
-                     write_stats)
+                     vehicle_from_parameters, write_stats)
 from ..core.controllers import (BARREL_ROLL_COMMAND, ConstantCommand, PDGains,
                                 PDTracker, SpiralReference)
 from ..core.vehicle import VehicleParams
@@ -44,20 +44,6 @@ BARREL_PARAMETERS = dict(VEHICLE_PARAMETERS, **{
     'command': (as_list(BARREL_ROLL_COMMAND),
                 'Constant command [f_T N, tau_x, tau_y, tau_z N m].'),
 })
-
-
-def vehicle_from_parameters(v):
-    """Build VehicleParams from the vehicle.* and limits.* parameters."""
-    try:
-        return VehicleParams(
-            mass_kg=as_float('vehicle.mass', v['vehicle.mass']),
-            inertia_kgm2=as_floats('vehicle.inertia', v['vehicle.inertia'], 3),
-            u_min=as_floats('limits.u_min', v['limits.u_min'], 4),
-            u_max=as_floats('limits.u_max', v['limits.u_max'], 4))
-    except ParameterError:
-        raise
-    except ValueError as exc:
-        raise ParameterError(f'parameter {exc}') from None
 
 
 def pd_controller_from_parameters(v):

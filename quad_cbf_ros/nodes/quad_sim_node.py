@@ -28,8 +28,8 @@ import time
 from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str,
                      CLOCK_QOS, COMMAND_QOS, declare_all, InputRejected,
                      ns_to_stamp, ODOM_QOS, ParameterError, run_node,
-                     stamp_to_ns, state_to_odometry, wrench_to_command,
-                     write_stats)
+                     stamp_to_ns, state_to_odometry, vehicle_from_parameters,
+                     wrench_to_command, write_stats)
 from ..core.dynamics import State
 from ..core.vehicle import VehicleParams
 
@@ -62,11 +62,7 @@ PARAMETERS = {
 def settings_from_parameters(v):
     """Validate the simulator's parameters; return a settings dict."""
     try:
-        vehicle = VehicleParams(
-            mass_kg=as_float('vehicle.mass', v['vehicle.mass']),
-            inertia_kgm2=as_floats('vehicle.inertia', v['vehicle.inertia'], 3),
-            u_min=as_floats('limits.u_min', v['limits.u_min'], 4),
-            u_max=as_floats('limits.u_max', v['limits.u_max'], 4))
+        vehicle = vehicle_from_parameters(v)
         state = State.from_euler(
             as_floats('initial_state.position_m', v['initial_state.position_m'], 3),
             as_floats('initial_state.velocity_mps', v['initial_state.velocity_mps'], 3),
