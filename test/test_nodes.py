@@ -346,12 +346,13 @@ def test_stamps_going_backwards_are_rejected(ctx):
 
 
 def test_free_running_simulator_applies_the_newest_command(ctx):
-    """quad_sim without lockstep: real time (x5 here), hovering on commands."""
+    """quad_sim without lockstep: real time (x5 here), climbing on the commands."""
     pytest.importorskip('pybullet')
     from quad_cbf_ros.nodes import quad_sim_node
     sim = quad_sim_node.make_node(context=ctx, parameter_overrides=[
         Parameter('lockstep', value=False), Parameter('duration_s', value=1.0),
         Parameter('real_time_factor', value=5.0),
+        Parameter('initial_command', value=[HOVER, 0.0, 0.0, 0.0]),
         Parameter('initial_state.position_m', value=[0.0, 0.0, 4.0])])
     io = rclpy.create_node('sim_probe', context=ctx)
     odom = []
@@ -361,7 +362,7 @@ def test_free_running_simulator_applies_the_newest_command(ctx):
         odom.append(m)
         w = WrenchStamped()
         w.header = m.header
-        w.wrench.force.z = HOVER
+        w.wrench.force.z = HOVER + 1.5          # 1 m/s^2 upward
         cmd.publish(w)
 
     io.create_subscription(Odometry, 'odom', answer, 500)
@@ -382,8 +383,10 @@ def test_free_running_simulator_applies_the_newest_command(ctx):
         for _ in range(50):                 # take what is still queued
             ex.spin_once(timeout_sec=0.01)
         z = [m.pose.pose.position.z for m in odom]
-        assert len(z) >= 190 and abs(z[-1] - 4.0) < 0.05    # it hovered
+        assert len(z) >= 190
+        # it climbed on the commands (0.5 m in 1 s if applied from the start)
         assert sim.counts['commands'] >= 150
+        assert 4.2 < z[-1] < 4.55
     finally:
         sim.close()
         sim.destroy_node()
