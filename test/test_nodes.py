@@ -380,8 +380,11 @@ def test_free_running_simulator_applies_the_newest_command(ctx):
         wall = time.monotonic() - t0
         assert sim.counts['odom'] == 200 and sim.counts['misses'] == 0
         assert 0.15 < wall < 5.0      # paced: 1 s of simulation at x5 is 0.2 s
-        for _ in range(50):                 # take what is still queued
+        quiet = 0
+        while quiet < 20:                   # take what is still queued
+            n = len(odom)
             ex.spin_once(timeout_sec=0.01)
+            quiet = quiet + 1 if len(odom) == n else 0
         z = [m.pose.pose.position.z for m in odom]
         assert len(z) >= 190
         # it climbed on the commands (0.5 m in 1 s if applied from the start)
