@@ -129,11 +129,6 @@ class FilterStatus(enum.Enum):
     FALLBACK = 'fallback'
 
 
-#: Numeric codes for logs and messages, in the order of severity.
-STATUS_CODE = {FilterStatus.PASS_THROUGH: 0, FilterStatus.ACTIVE: 1,
-               FilterStatus.RELAXED: 2, FilterStatus.FALLBACK: 3}
-
-
 @dataclass(frozen=True)
 class FilterConfig:
     """
