@@ -215,6 +215,11 @@ def main(argv=None):
     p.add_argument('--tolerance', type=float, default=1e-9)
     p.add_argument('--json', default=None, metavar='FILE', help='write the report here')
     args = p.parse_args(argv)
+    # both replays import rclpy: keep DDS on this machine unless told otherwise
+    from .orchestrator import ros_environment
+    env = ros_environment()
+    for key in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID'):
+        os.environ.setdefault(key, env[key])
     params = args.params or default_params(args.bag)
     if not os.path.isfile(params):
         print(f'quad_cbf_replay: no parameter file {params}', file=sys.stderr)
