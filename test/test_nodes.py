@@ -284,7 +284,8 @@ def test_runtime_set_is_validated_and_a_new_box_takes_effect(ctx):
 
 
 def test_nan_and_malformed_inputs_are_rejected_never_published(ctx):
-    h = Harness(ctx)
+    # a long diagnostics period: the window checked below is not reset meanwhile
+    h = Harness(ctx, [Parameter('diagnostics_period_s', value=600.0)])
     try:
         good = State(position_m=(0, 0, 4))
         h.step(good, [HOVER, 0, 0, 0], 1_000_000)
@@ -305,6 +306,9 @@ def test_nan_and_malformed_inputs_are_rejected_never_published(ctx):
         h.odom_pub.publish(h.odom(good, 3_000_000, frame='map'))
         h.spin(0.2)
         assert h.filter.counts['rejected_odom'] == 2
+        # rejections raise the level of the next /diagnostics (WARN)
+        level, text = cbf_filter_node.diagnostic_level(h.filter._window, True)
+        assert level == 1 and 'rejected 2 odometry and 3 command' in text
         for m in h.safe:
             assert all(math.isfinite(v) for v in as_u(m))
         assert len(h.safe) == 1

@@ -315,6 +315,15 @@ def make_node(**node_kwargs):
             if expected and got != expected:
                 raise InputRejected(f'{what} is {got!r}, expected {expected!r}')
 
+        @staticmethod
+        def _check_stamp(msg, last, what):
+            """Return the stamp (ns); reject one older than ``last``."""
+            stamp = stamp_to_ns(msg.header.stamp)
+            if last is not None and stamp < last:
+                raise InputRejected(f'{what} stamp went backwards ({stamp} ns < '
+                                    f'{last} ns)')
+            return stamp
+
         def _on_odom(self, msg):
             try:
                 self._check_frame(msg.header.frame_id,
@@ -322,14 +331,10 @@ def make_node(**node_kwargs):
                                   'odometry header.frame_id')
                 self._check_frame(msg.child_frame_id, self._settings['body_frame'],
                                   'odometry child_frame_id')
-                stamp = stamp_to_ns(msg.header.stamp)
-                if self._last_odom_stamp is not None and stamp < self._last_odom_stamp:
-                    raise InputRejected(
-                        f'odometry stamp went backwards ({stamp} ns < '
-                        f'{self._last_odom_stamp} ns)')
+                stamp = self._check_stamp(msg, self._last_odom_stamp, 'odometry')
                 x = odometry_to_state(msg)
             except InputRejected as exc:
-                self.counts['rejected_odom'] += 1
+                self._bump('rejected_odom')
                 self._warn('odom', f'rejected odometry: {exc}; keeping the last '
                                    'valid state')
                 return
@@ -347,14 +352,10 @@ def make_node(**node_kwargs):
             try:
                 self._check_frame(msg.header.frame_id, self._settings['body_frame'],
                                   'command header.frame_id')
-                stamp = stamp_to_ns(msg.header.stamp)
-                if self._last_cmd_stamp is not None and stamp < self._last_cmd_stamp:
-                    raise InputRejected(
-                        f'command stamp went backwards ({stamp} ns < '
-                        f'{self._last_cmd_stamp} ns)')
+                stamp = self._check_stamp(msg, self._last_cmd_stamp, 'command')
                 u0 = wrench_to_command(msg)
             except InputRejected as exc:
-                self.counts['rejected_command'] += 1
+                self._bump('rejected_command')
                 self._warn('cmd', f'rejected nominal command: {exc}')
                 return
             self._last_cmd_stamp = stamp
