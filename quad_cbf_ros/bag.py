@@ -526,6 +526,12 @@ def read_bag_raw(path, topics=None):
         If a requested topic is not in the bag.
 
     """
+    for conn, timestamp, data in _messages(path, topics):
+        yield conn.topic, timestamp, bytes(data)
+
+
+def _messages(path, topics):
+    """Yield (connection, timestamp_ns, data) of the wanted topics, one pass."""
     from rosbags.rosbag2 import Reader
     wanted = _topic_filter(topics)
     with Reader(pathlib.Path(path)) as reader:
@@ -535,8 +541,7 @@ def read_bag_raw(path, topics=None):
             if missing:
                 raise KeyError(f'{path}: no topic {sorted(missing)} in the bag')
             conns = [c for c in conns if c.topic in wanted]
-        for conn, timestamp, data in reader.messages(connections=conns):
-            yield conn.topic, timestamp, bytes(data)
+        yield from reader.messages(connections=conns)
 
 
 def read_bag(path, topics=None):
@@ -558,12 +563,9 @@ def read_bag(path, topics=None):
         arrays as numpy arrays).
 
     """
-    from rosbags.rosbag2 import Reader
     store = typestore()
-    with Reader(pathlib.Path(path)) as reader:
-        types = {c.topic: c.msgtype for c in reader.connections}
-    for topic, timestamp, data in read_bag_raw(path, topics):
-        yield topic, timestamp, store.deserialize_cdr(data, types[topic])
+    for conn, timestamp, data in _messages(path, topics):
+        yield conn.topic, timestamp, store.deserialize_cdr(data, conn.msgtype)
 
 
 def topic_counts(path):
