@@ -1,4 +1,9 @@
-"""The safety filter: exactness, bounds, statuses, failures, properties."""
+"""
+The safety filter with the paper's input box: exactness, bounds, statuses.
+
+These run ``input_model='box'`` (Table I's box, the paper's formulation);
+test_rotor_filter.py covers the rotor input set, the default.
+"""
 
 from dataclasses import replace
 
@@ -23,6 +28,7 @@ TOL = 1e-6      # largest accepted true-row violation (row units)
 
 
 def make_filter(**kw):
+    kw.setdefault('input_model', 'box')
     return SafetyFilter(FilterConfig(box=BOX, **kw))
 
 
@@ -39,7 +45,7 @@ def lp_margin(x, box=BOX):
 
     > 0: some u meets every true row strictly; < 0: no u meets them all.
     """
-    filt = SafetyFilter(FilterConfig(box=box))
+    filt = SafetyFilter(FilterConfig(box=box, input_model='box'))
     c, a = filt.model.lifted_rows(x)
     s = filt._inv_scale
     lo, hi = filt.model.row_lower, filt.model.row_upper

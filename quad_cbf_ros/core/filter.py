@@ -117,7 +117,14 @@ import numpy as np
 from .barriers import BarrierGains, BarrierModel, FACES, SafeBox
 from .extra_barriers import BodyRateBarrier, FlipGate
 from .qp import available_backends, INF, make_backend, QPStatus
+from .rotor_set import RotorInputSet
 from .vehicle import _scalar, _vec, VehicleParams
+
+
+#: the filter's input sets, see FilterConfig.input_model
+INPUT_MODELS = ('rotors', 'box')
+#: a nominal passes through unchanged only with its rotors in range to this, N
+PASS_THROUGH_ROTOR_N = 1e-9
 
 
 class FilterStatus(enum.Enum):
@@ -141,7 +148,11 @@ class FilterConfig:
     gains : BarrierGains
         ECBF gains p_1..p_4 per axis.
     vehicle : VehicleParams
-        Mass, inertia and the input box u_min, u_max.
+        Mass, inertia, the input box u_min, u_max and the rotors.
+    input_model : str
+        'rotors' (default): every command is one the vehicle's four rotors
+        can make (``f_min <= (A^-1 u)_i <= f_max``) and inside the input
+        box. 'box': the input box alone, as in the paper (Table I).
     weights : tuple of 4 floats > 0
         W of the objective for (f_T, tau_x, tau_y, tau_z).
     slack_penalty : float > 0
@@ -194,6 +205,7 @@ class FilterConfig:
     box: SafeBox = field(default_factory=SafeBox)
     gains: BarrierGains = field(default_factory=BarrierGains)
     vehicle: VehicleParams = field(default_factory=VehicleParams)
+    input_model: str = 'rotors'
     weights: tuple = (1.0, 1.0, 1.0, 1.0)
     slack_penalty: float = 1.0e5
     margin_m: float = 0.0
@@ -225,6 +237,9 @@ class FilterConfig:
             raise ValueError(f'weights: expected four values > 0, got '
                              f'{list(w)!r}')
         object.__setattr__(self, 'weights', w)
+        if self.input_model not in INPUT_MODELS:
+            raise ValueError(f'input_model: expected one of {list(INPUT_MODELS)}, '
+                             f'got {self.input_model!r}')
         for name in ('slack_penalty', 'row_tolerance', 'thrust_floor_n'):
             val = _scalar(name, getattr(self, name))
             if val <= 0.0:
@@ -359,6 +374,10 @@ class FilterResult:
     rescued : bool
         True when OSQP gave no verified answer and the exact dense solver
         (DAQP) supplied the command instead.
+    rotor_violation_n : float
+        How far (N) the command's rotor thrusts ``A^-1 u`` lie outside the
+        rotors' range: at most 1e-6 with ``input_model='rotors'``; with
+        'box' it tells whether the rotors could make the command.
     state : ndarray (13,)
         The state the command was computed for.
 
@@ -376,6 +395,7 @@ class FilterResult:
     qp_iterations: int
     solver_message: str
     rescued: bool
+    rotor_violation_n: float
     state: np.ndarray
     _rows: np.ndarray = field(repr=False)
     _filter: object = field(repr=False)
@@ -469,8 +489,31 @@ class SafetyFilter:
         #: Q_k of each of the 9 rows: row / Q_k is in metres
         self.row_scale = self.model.q[np.repeat(np.arange(3), 3), orders]
         self._inv_scale = 1.0 / self.row_scale
+        self._rotors = None
+        #: thrust range of the step (the box's; with rotors, also theirs)
+        self._thrust_limits = (veh.u_min[0], veh.u_max[0])
+        #: the torque rows the QP carries: (tau_x, tau_y), and with rotors
+        #: tau_z; with rotors whose set lies inside the torque box, the box
+        #: rows are left open unless the rate barrier tightens them
+        self._torque_rows_open = False
+        if cfg.input_model == 'rotors':
+            self._rotors = RotorInputSet(veh)
+            lo_r, hi_r = self._rotors.thrust_range
+            self._thrust_limits = (max(veh.u_min[0], lo_r),
+                                   min(veh.u_max[0], hi_r))
+            if self._thrust_limits[0] > self._thrust_limits[1]:
+                raise ValueError(
+                    f'input_model: the rotors make {lo_r:g}..{hi_r:g} N of '
+                    f'thrust, outside the input box {veh.u_min[0]:g}..'
+                    f'{veh.u_max[0]:g} N')
+            self._torque_rows_open = self._rotors.implies_torque_box(
+                veh.u_min, veh.u_max)
+            #: the thrust region of the rotor rows' secant (see rotor_set)
+            self._region = self._thrust_limits
+        #: reports rotor_violation_n in either input model
+        self._rotor_check = self._rotors or RotorInputSet(veh)
         self._build_problem()
-        self._f_interval = (veh.u_min[0], veh.u_max[0])
+        self._f_interval = self._thrust_limits
         self._last_command = self.hover_command()
 
     # -- set-up ----------------------------------------------------------
@@ -478,20 +521,22 @@ class SafetyFilter:
         """
         Set up the QP in (f_T, v_x, v_y, sigma_1..3), s = k_s * sigma.
 
-        Rows (14)::
+        Rows (14 with ``input_model='box'``)::
 
             0-2   order-4 rows - k_s sigma <= u
             3-5   order-4 rows + k_s sigma >= l
-            6     F_lo <= f_T <= F_hi       (thrust interval)
+            6     F_lo <= f_T <= F_hi       (thrust interval / region)
             7-10  v - (tau_max / f_ref) f_T <= 0 ;  v - (tau_min / f_ref) f_T >= 0
-            11-13 sigma >= 0
+            rotors only: the projected rotor rows G (f_T, v) <= h
+                  (:meth:`RotorInputSet.lifted_rows`, 12 for a '+' frame)
+            then  sigma >= 0 (3 rows)
 
         With ``k_s = sqrt(1 mm / rho)`` the quadratic slack cost is
         ``sigma^2`` and the linear one ``rho k_s sigma``.
 
         With the flip gate, one more row, without slack::
 
-            14    lin f_T / f_ref + c . v >= rhs / f_ref
+            last  lin f_T / f_ref + c . v >= rhs / f_ref
 
         (the gate's torque row ``c0 + c_f f_T + c . tau >= 0`` times
         f_T / f_ref, see :meth:`_fill_gate_row`). It is written only when
@@ -501,29 +546,43 @@ class SafetyFilter:
         rho = self.config.slack_penalty
         k_s = math.sqrt(self._SLACK_QUAD_M / rho)
         gate = self._gate is not None
+        n_rot = self._rotors.rows if self._rotors is not None else 0
         n = 6
-        a_qp = np.zeros((14 + gate, n))
+        i_rot = 11                               # first rotor row
+        i_sl = i_rot + n_rot                     # first slack row
+        m = i_sl + 3 + gate
+        self._i_gate = i_sl + 3
+        a_qp = np.zeros((m, n))
         eye = np.eye(3)
         a_qp[0:3, 3:6] = -k_s * eye
         a_qp[3:6, 3:6] = k_s * eye
         a_qp[6, 0] = 1.0
         a_qp[7, 1] = a_qp[8, 1] = 1.0
         a_qp[9, 2] = a_qp[10, 2] = 1.0
-        a_qp[11:14, 3:6] = eye
+        a_qp[i_sl:i_sl + 3, 3:6] = eye
         mask = a_qp != 0.0
         mask[0:6, 0:3] = True                   # filled on every step
         mask[7:11, 0] = True
+        mask[i_rot:i_sl, 0:3] = True
         if gate:
-            mask[14, 0:3] = True
+            mask[m - 1, 0:3] = True
         self._a_qp = a_qp
         self._l_qp = np.array([-INF] * 3 + [0.0] * 3 + [0.0]
-                              + [-INF, 0.0, -INF, 0.0] + [0.0] * 3
-                              + [-INF] * gate)
+                              + [-INF, 0.0, -INF, 0.0] + [-INF] * n_rot
+                              + [0.0] * 3 + [-INF] * gate)
         self._u_qp = np.array([0.0] * 3 + [INF] * 3 + [0.0]
-                              + [0.0, INF, 0.0, INF] + [INF] * 3
-                              + [INF] * gate)
+                              + [0.0, INF, 0.0, INF] + [INF] * n_rot
+                              + [INF] * 3 + [INF] * gate)
         self._p_qp = np.full(n, 2.0)
         self._q_qp = np.array([0.0] * 3 + [rho * k_s] * 3)
+        if n_rot:
+            # views: RotorInputSet.lifted_rows writes the rows in place
+            self._rot_rows = (a_qp[i_rot:i_sl, 0:3], self._u_qp[i_rot:i_sl])
+            if self._torque_rows_open and self._rate is None:
+                # the rotor set lies inside the torque box: its rows are
+                # redundant (kept, open, so the layout does not change)
+                self._l_qp[7:11] = -INF
+                self._u_qp[7:11] = INF
         iters = self.config.max_iterations
         self._qp = make_backend(self.config.solver, n, mask, max_iter=iters)
         self._rescue = None
@@ -532,9 +591,19 @@ class SafetyFilter:
             self._rescue = make_backend('daqp', n, mask, max_iter=iters)
 
     def hover_command(self):
-        """Hover thrust m G (clipped to the box) with zero torque, shape (4,)."""
-        return self.config.vehicle.clip(
-            [self.config.vehicle.hover_thrust_n, 0.0, 0.0, 0.0])
+        """
+        Hover thrust m G with zero torque, shape (4,), clipped to the inputs.
+
+        With rotors: clipped to their thrust range too (and then what the
+        rotors make of it).
+        """
+        veh = self.config.vehicle
+        u = veh.clip([veh.hover_thrust_n, 0.0, 0.0, 0.0])
+        if self._rotors is not None:
+            lo, hi = self._thrust_limits
+            u[0] = min(max(u[0], lo), hi)
+            u = veh.clip(self._rotors.saturate(u))
+        return u
 
     # -- the step --------------------------------------------------------
     def step(self, x, u_nominal):
@@ -579,7 +648,9 @@ class SafetyFilter:
         if gate is not None:
             self._set_gate_row(x)
         extra = rate is not None or gate is not None
-        if (u0 >= self._u_min).all() and (u0 <= self._u_max).all():
+        if (u0 >= self._u_min).all() and (u0 <= self._u_max).all() and (
+                self._rotors is None
+                or self._rotors.violation(u0) <= PASS_THROUGH_ROTOR_N):
             g = self._rows_at(c, a, u0)
             if (g >= lo).all() and (g <= hi).all() and (
                     not extra or self._extra_residual(u0) == 0.0):
@@ -609,7 +680,7 @@ class SafetyFilter:
             status = FilterStatus.RELAXED      # the box holds, a helper not
         elif cmd is not None and converged:
             status = FilterStatus.RELAXED      # the least relaxation
-            if cmd[0] <= 1e-9:
+            if cmd[0] <= 1e-9 and self._rotors is None:
                 # The least relaxation cut the thrust: then no box row
                 # depends on the torque, and the nominal's torque can hold
                 # an inverted vehicle inverted while it falls. Use that
@@ -711,8 +782,11 @@ class SafetyFilter:
         f_ref = max(min(max(float(u0[0]), f_lo), f_hi),
                     self.config.thrust_floor_n)
         tol = self.config.row_tolerance
-        cmd, converged, iters, message = self._solve(self._qp, a_snap, u0,
-                                                     f_ref)
+        solve = self._solve
+        if self._rotors is not None:
+            solve = self._solve_rotors
+            self._step_rows = (c, a)
+        cmd, converged, iters, message = solve(self._qp, a_snap, u0, f_ref)
         g = None
         verified = False
         if cmd is not None:
@@ -723,8 +797,8 @@ class SafetyFilter:
             # OSQP stopped short, or its answer fails the check: the exact
             # solver decides between a verified command and a relaxation.
             # (Without a rescue a verified iterate is still a safe answer.)
-            cmd_r, conv_r, it_r, msg_r = self._solve(self._rescue, a_snap,
-                                                     u0, f_ref)
+            cmd_r, conv_r, it_r, msg_r = solve(self._rescue, a_snap, u0,
+                                               f_ref)
             iters += it_r
             message = f'{message}; exact rescue: {msg_r}'
             if cmd_r is not None:
@@ -771,6 +845,126 @@ class SafetyFilter:
             tau = (float(cmd[1]), float(cmd[2]))
         return cmd, True, iters, sol.message
 
+    #: half-width of the rotor rows' first thrust region, fraction of f_ref
+    _REGION_FRACTION = 0.2
+    #: ... and at least this, N
+    _REGION_MIN_N = 0.5
+    #: a rotor within this of its range (N) makes the region shrink
+    _ROTOR_ACTIVE_N = 1e-3
+    #: thrust segments searched when the rows cannot be met near the start
+    _SEGMENTS = 8
+
+    def _solve_rotors(self, backend, a_snap, u0, f_ref):
+        """
+        Solve the QP with the rotor rows, refining them around the answer.
+
+        The rotor rows (:meth:`RotorInputSet.lifted_rows`) are sufficient
+        on a thrust region ``[s_lo, s_hi]`` (within the thrust interval), to
+        which the QP's thrust is restricted, with the tangent at the
+        region's centre. The first region is ``f_ref +- 20 %``. If the rows
+        cannot be met there, the thrust interval is searched in
+        ``_SEGMENTS`` regions (the feasible thrusts can be a narrow sliver
+        far from the nominal's, and a single loose region misses it); the
+        best candidate is then refined: each re-solve moves the region and
+        the objective's torque guess to the last answer, and shrinks the
+        region by 4 while the answer stays inside it or a rotor is at its
+        range (which makes the rows exact there). Every candidate is checked
+        on the true rows; the best checked one is returned: meeting the rows
+        first, then the true objective, else the least violation. Returns
+        what :meth:`_solve` returns.
+        """
+        f_lo, f_hi = self._f_interval
+        if f_hi <= 1e-9 and self._rotors.f_min == 0.0:
+            # thrust pinned at zero: the rotors are off and there is no
+            # torque; nothing to solve (and a degenerate QP for the solvers)
+            return (self._realizable(np.zeros(4)), True, 0,
+                    'thrust pinned at zero: rotors off')
+        floor = self.config.thrust_floor_n
+        lo, hi = self._tbox
+        tau0 = tuple(min(max(float(u0[i]), lo[i]), hi[i]) for i in (1, 2))
+        half = max(self._REGION_MIN_N, self._REGION_FRACTION * f_ref)
+        # f_ref is at least thrust_floor_n; the region is centred on the
+        # thrust the solve starts from, inside the interval
+        centre = min(max(f_ref, f_lo), f_hi)
+        region = (max(f_lo, centre - half), min(f_hi, centre + half))
+        best = self._rotor_try(backend, a_snap, u0, f_ref, tau0, region, None)
+        iters = best[4]
+        if not best[2] and region != (f_lo, f_hi):
+            edges = np.linspace(f_lo, f_hi, self._SEGMENTS + 1).tolist()
+            for s_lo, s_hi in zip(edges[:-1], edges[1:]):
+                mid = 0.5 * (s_lo + s_hi)
+                cand = self._rotor_try(backend, a_snap, u0, max(mid, floor),
+                                       tau0, (s_lo, s_hi), best)
+                iters += cand[4]
+                best = cand
+            half = 0.5 * (f_hi - f_lo) / self._SEGMENTS
+        # refine around the best candidate
+        for _ in range(1 + self.config.objective_refinements):
+            cmd, conv = best[1], best[3]
+            if cmd is None or not conv:
+                break
+            new_ref = max(float(cmd[0]), floor)
+            moved = abs(new_ref - f_ref) > 1e-4 * f_ref or max(
+                abs(float(cmd[i + 1]) - best[6][i]) for i in range(2)) > 1e-4
+            thrusts = self._rotors.thrusts(cmd)
+            at_range = (thrusts.max() > self._rotors.f_max - self._ROTOR_ACTIVE_N
+                        or thrusts.min() < self._rotors.f_min + self._ROTOR_ACTIVE_N)
+            reg = best[7]
+            interior = reg[0] < cmd[0] < reg[1] or reg == (f_lo, f_hi)
+            if not moved and not (at_range and half > 1e-3 * f_ref):
+                break
+            if not moved or interior:
+                half *= 0.25
+            f_ref = new_ref
+            centre = min(max(float(cmd[0]), f_lo), f_hi)
+            region = (max(f_lo, centre - half), min(f_hi, centre + half))
+            nxt = self._rotor_try(backend, a_snap, u0, f_ref,
+                                  (float(cmd[1]), float(cmd[2])), region, best)
+            iters += nxt[4]
+            if nxt is best:         # no better candidate: stop here
+                break
+            best = nxt
+        if best[1] is None:
+            return None, False, iters, best[5]
+        return best[1], best[3], iters, best[5]
+
+    def _rotor_try(self, backend, a_snap, u0, f_ref, tau, region, best):
+        """
+        Solve once on a thrust region; return the better of it and ``best``.
+
+        A candidate is ``(rank, cmd, ok, converged, iterations, message,
+        torque guess, region)``; rank orders commands meeting the rows by
+        the true objective before the others by their violation. The
+        iterations of the returned tuple are this solve's.
+        """
+        c, a = self._step_rows
+        self._region = region
+        self._tangent = 0.5 * (region[0] + region[1]) if best is not None \
+            else min(max(f_ref, region[0]), region[1])
+        self._fill(a_snap, u0, f_ref, tau)
+        sol = backend.solve(self._p_qp, self._q_qp, self._a_qp, self._l_qp,
+                            self._u_qp)
+        cand = None
+        if sol.x is not None:
+            cmd = self._recover(sol.x, u0, f_ref)
+            viol = self._violation(self._rows_at(c, a, cmd))
+            ok = viol <= self.config.row_tolerance
+            rank = (0, self._cost(cmd, u0)) if ok else (1, viol)
+            cand = (rank, cmd, ok, sol.status is QPStatus.SOLVED,
+                    sol.iterations, sol.message, tau, region)
+        if best is None:
+            return cand or ((2, 0.0), None, False, False, sol.iterations,
+                            sol.message, tau, region)
+        if cand is not None and cand[0] < best[0]:
+            return cand
+        return best[:4] + (sol.iterations,) + best[5:]
+
+    def _cost(self, u, u0):
+        """Return the QP's objective at u (4,): weighted squares of f_T, tau_x, tau_y."""
+        w0, w1, w2 = self._wt[:3]
+        return (w0 * (u[0] - u0[0]) ** 2 + w1 * (u[1] - u0[1]) ** 2
+                + w2 * (u[2] - u0[2]) ** 2)
+
     # -- helpers ---------------------------------------------------------
     def _thrust_interval(self, a_f, lo, hi):
         """
@@ -782,7 +976,7 @@ class SafetyFilter:
         ``sum_i violation_i(f)`` (convex, piecewise linear, so its
         minimisers form an interval between breakpoints).
         """
-        f_lo, f_hi = self._limits[0][0], self._limits[1][0]
+        f_lo, f_hi = self._thrust_limits
         rows = list(zip(a_f.tolist(), lo.tolist(), hi.tolist()))
         ok = True
         for ai, li, hi_ in rows:          # plain floats: 6 rows, no numpy
@@ -796,7 +990,7 @@ class SafetyFilter:
                 ok = False
         if ok and f_lo <= f_hi:
             return f_lo, f_hi, True
-        f_min, f_max = self._limits[0][0], self._limits[1][0]
+        f_min, f_max = self._thrust_limits
         pts = {f_min, f_max}
         for ai, li, hi_ in rows:
             if ai != 0.0:
@@ -827,7 +1021,7 @@ class SafetyFilter:
         p[0] = 2.0 * w0
         p[1] = 2.0 * w1
         p[2] = 2.0 * w2
-        tx, ty = tau
+        tx, ty = tau[0], tau[1]
         q[0] = -2.0 * w0 * u0[0] - 2.0 * (w1 * (tx - u0[1]) * tx
                                           + w2 * (ty - u0[2]) * ty) / f_ref
         q[1] = -2.0 * w1 * u0[1]
@@ -841,11 +1035,22 @@ class SafetyFilter:
         a_qp[8, 0] = -lo[1] * inv
         a_qp[9, 0] = -hi[2] * inv
         a_qp[10, 0] = -lo[2] * inv
+        if self._rotors is not None:
+            self._fill_rotors(f_ref)
         if self._gate is not None:
             if self._gate_active and self._gate_tau:
                 self._fill_gate_row(inv)
             else:
-                self._l_qp[14] = -INF
+                self._l_qp[self._i_gate] = -INF
+
+    def _fill_rotors(self, f_ref):
+        """Write the thrust region and the rotor rows of this solve."""
+        s_lo, s_hi = self._region
+        self._l_qp[6] = s_lo
+        self._u_qp[6] = s_hi
+        # the tangent touches at the region's centre (f_ref has a floor)
+        self._rotors.lifted_rows(f_ref, self._tangent, s_lo, s_hi,
+                                 *self._rot_rows)
 
     def _fill_gate_row(self, inv):
         """
@@ -871,14 +1076,15 @@ class SafetyFilter:
             lin, rhs = c0 + c_f * (f_lo + f_hi), c_f * f_lo * f_hi
         lo, hi = self._tbox
         best = (max(c_x * lo[1], c_x * hi[1]) + max(c_y * lo[2], c_y * hi[2]))
+        i = self._i_gate
         if c0 + min(c_f, 0.0) * f_lo + best < 0.0:
-            self._l_qp[14] = -INF
+            self._l_qp[i] = -INF
             return
         a_qp = self._a_qp
-        a_qp[14, 0] = lin * inv
-        a_qp[14, 1] = c_x
-        a_qp[14, 2] = c_y
-        self._l_qp[14] = rhs * inv
+        a_qp[i, 0] = lin * inv
+        a_qp[i, 1] = c_x
+        a_qp[i, 2] = c_y
+        self._l_qp[i] = rhs * inv
 
     def _recover(self, z, u0, f_ref):
         """Command (4,) in the input box from a solution (f_T, v_x, v_y)."""
@@ -887,6 +1093,8 @@ class SafetyFilter:
         # the order-2 and order-3 rows exact whatever the solver tolerance.
         f_lo, f_hi = self._f_interval
         f = min(max(float(z[0]), f_lo, lo[0]), f_hi, hi[0])
+        if self._rotors is not None:
+            return self._recover_rotors(f, z, u0, f_ref)
         if f > 1e-9:
             k = f_ref / f
             tx, ty = float(z[1]) * k, float(z[2]) * k
@@ -897,6 +1105,44 @@ class SafetyFilter:
         return np.array((f, min(max(tx, lo[1]), hi[1]),
                          min(max(ty, lo[2]), hi[2]),
                          min(max(float(u0[3]), lo[3]), hi[3])))
+
+    def _recover_rotors(self, f, z, u0, f_ref):
+        """
+        Command (4,) the rotors can make, from a solution (f_T, v_x, v_y).
+
+        tau = v f_ref / f_T (zero at zero thrust: with f_min = 0 the rotors
+        have no torque then); tau_z is then the nominal's clipped into the
+        interval the rotors leave it (:meth:`RotorInputSet.yaw_interval`).
+        Solver tolerance can leave a rotor a hair outside its range: the
+        rotors' own saturation (``A clip(A^-1 u)``) takes it back.
+        """
+        lo, hi = self._tbox
+        rot = self._rotors
+        if f > 1e-9:
+            k = f_ref / f
+            tx, ty = float(z[1]) * k, float(z[2]) * k
+        else:
+            tx = ty = 0.0
+        tx = min(max(tx, lo[1]), hi[1])
+        ty = min(max(ty, lo[2]), hi[2])
+        z_lo, z_hi = rot.yaw_interval(f, tx, ty)
+        z_lo, z_hi = max(z_lo, lo[3]), min(z_hi, hi[3])
+        if z_lo <= z_hi:
+            tz = min(max(float(u0[3]), z_lo), z_hi)
+        else:                      # solver tolerance: saturated below
+            tz = min(max(float(u0[3]), lo[3]), hi[3])
+        cmd = np.array((f, tx, ty, tz))
+        if rot.violation(cmd) > 0.0:
+            cmd = np.minimum(np.maximum(rot.saturate(cmd), lo), hi)
+        return cmd
+
+    def _realizable(self, u):
+        """Return u (4,) clipped to the inputs (with rotors: what they make)."""
+        veh = self.config.vehicle
+        u = veh.clip(u)
+        if self._rotors is not None and self._rotors.violation(u) > 0.0:
+            u = veh.clip(self._rotors.saturate(u))
+        return u
 
     @staticmethod
     def _rows_at(c, a, u):
@@ -910,14 +1156,15 @@ class SafetyFilter:
 
     def _fallback(self, c, a, u0, iterate=None):
         """Least-violating (in metres) of a few always-available commands."""
-        veh = self.config.vehicle
-        cands = [self._last_command, veh.clip(u0), self.hover_command(),
-                 veh.clip([0.0, 0.0, 0.0, 0.0])]
+        cands = [self._last_command, self._realizable(u0),
+                 self.hover_command(), self._realizable([0.0, 0.0, 0.0, 0.0])]
         if iterate is not None:
             cands.insert(0, iterate)
         if self._rate is not None:     # torques into this step's torque box
             lo, hi = self._tbox
             cands = [np.minimum(np.maximum(u, lo), hi) for u in cands]
+            if self._rotors is not None:
+                cands = [self._realizable(u) for u in cands]
         best = None
         for u in cands:
             g = self._rows_at(c, a, u)
@@ -1034,6 +1281,7 @@ class SafetyFilter:
             guarantee = status is not FilterStatus.RELAXED
         slack = 0.0 if guarantee else max(float((d * self._inv_scale).max()),
                                           0.0)
+        rotor = self._rotor_check.violation(cmd)
         return FilterResult(cmd, status, guarantee, slack, max_res,
                             time.perf_counter() - t0, iters, message, rescued,
-                            x, g, self)
+                            rotor, x, g, self)

@@ -1,0 +1,225 @@
+r"""
+The rotor input set: the commands four fixed-pitch rotors can make.
+
+With the allocation ``u = A f`` of :mod:`.vehicle` (eq. 3) the rotor thrusts
+of a command ``u = [f_T, tau]`` are ``f = A^-1 u``; write row i of ``A^-1``
+as ``f_i = alpha_i f_T + beta_i . tau`` (``alpha_i`` N/N, ``beta_i`` (3,)
+1/m). The command is realizable when every ``f_min <= f_i <= f_max``.
+
+In the filter's lifted variables
+--------------------------------
+The filter works in ``(f_T, w)`` with ``w = f_T tau`` (every CBF row is
+affine in them, see :mod:`.filter`). Multiplying a rotor bound by
+``f_T >= 0`` gives, exactly::
+
+    f_min f_T  <=  alpha_i f_T^2 + beta_i . w  <=  f_max f_T
+
+Both sides are quadratic in f_T. For ``alpha_i > 0`` (every rotor carries a
+share of the thrust: the centre of mass lies inside the rotors' hull) the
+upper bound is a convex set (a convex function below a linear one), the
+lower bound is not. Both are replaced by *sufficient* affine rows, valid for
+f_T in a region ``[s_lo, s_hi]`` that the QP's thrust is restricted to:
+
+* upper: ``f_T^2 <= (s_lo + s_hi) f_T - s_lo s_hi`` on the region (the
+  secant of a convex function lies above it), so
+  ``alpha_i ((s_lo + s_hi) f_T - s_lo s_hi) + beta_i . w <= f_max f_T``
+  implies the true upper bound;
+* lower: ``f_T^2 >= 2 t f_T - t^2`` for every f_T (the tangent at t lies
+  below), so ``alpha_i (2 t f_T - t^2) + beta_i . w >= f_min f_T`` implies
+  the true lower bound.
+
+(For ``alpha_i < 0`` the roles of secant and tangent swap; ``alpha_i = 0``
+is exact.) Every point meeting these rows is realizable; the rows lose
+``alpha_i (f_T - s_lo)(s_hi - f_T) / f_T`` N of rotor thrust (secant) and
+``alpha_i (f_T - t)^2 / f_T`` (tangent), both zero at the point the filter
+refines them around. At ``f_T = 0`` the rows force ``w = 0``: with
+``f_min = 0`` a quadrotor at zero thrust has no torque either.
+
+The yaw torque is the first to give up, exactly: tau_z enters no CBF row,
+so the filter solves for ``(f_T, tau_x, tau_y)`` on the *projection* of the
+rotor set onto them (tau_z eliminated by Fourier-Motzkin: every pair of a
+lower and an upper bound on tau_z gives one inequality in
+``(f_T, tau_x, tau_y)``; for the '+' frame, ``f_i + f_j`` in
+``[2 f_min, 2 f_max]`` for opposite-spinning pairs and ``|tau_x|, |tau_y| <=
+L (f_max - f_min)``). Roll and pitch then get the rotors' whole authority,
+and tau_z is the nominal's clipped into the interval the rotors leave it
+(:meth:`RotorInputSet.yaw_interval`), which the projection makes non-empty.
+This is a mixer with yaw priority last, as PX4's.
+"""
+
+import math
+
+import numpy as np
+
+
+class RotorInputSet:
+    """
+    The rotor set of one vehicle, in plain floats for the filter's hot path.
+
+    Attributes
+    ----------
+    alpha : tuple of 4 floats
+        Thrust share of each rotor, ``(A^-1)[i, 0]``.
+    beta : tuple of 4 (3,) tuples
+        ``(A^-1)[i, 1:4]``: rotor thrust per N m of body torque, 1/m.
+    f_min, f_max : float
+        Rotor thrust range, N.
+    thrust_range : (float, float)
+        Collective thrusts the rotors can make, ``(4 f_min, 4 f_max)``, N.
+
+    """
+
+    def __init__(self, vehicle):
+        """Take the allocation and the rotor range of ``vehicle``."""
+        inv = vehicle.allocation_inverse()
+        self.vehicle = vehicle
+        self.alpha = tuple(float(v) for v in inv[:, 0])
+        self.beta = tuple(tuple(float(v) for v in row) for row in inv[:, 1:4])
+        self._inv = inv
+        self._a = vehicle.allocation_matrix()
+        self.f_min = vehicle.rotor_thrust_min_n
+        self.f_max = vehicle.rotor_thrust_max_n
+        # f_T is the sum of the rotor thrusts (first row of A is ones)
+        self.thrust_range = (4.0 * self.f_min, 4.0 * self.f_max)
+        #: the projection onto (f_T, tau_x, tau_y): g[k] . (f, tx, ty) <= c[k]
+        self.proj_g, self.proj_c = self._project(vehicle.u_min[3],
+                                                 vehicle.u_max[3])
+        #: number of projected rows
+        self.rows = len(self.proj_c)
+
+    def _project(self, tz_min, tz_max):
+        """
+        Eliminate tau_z from the rotor bounds (and its box) by Fourier-Motzkin.
+
+        Returns ``(g (m, 3), c (m,))``: ``(f_T, tau_x, tau_y)`` admits a
+        tau_z with every rotor in range exactly when ``g @ (f, tx, ty) <= c``.
+        Trivial rows (no variable) are checked and dropped, duplicates
+        removed.
+        """
+        ineq = []                     # (g (3,), h, c): g . x + h tz <= c
+        for a, (bx, by, bz) in zip(self.alpha, self.beta):
+            g = np.array((a, bx, by))
+            ineq.append((g, bz, self.f_max))
+            ineq.append((-g, -bz, -self.f_min))
+        lo_z, hi_z = self.torque_extremes()
+        if tz_max < hi_z[2]:
+            ineq.append((np.zeros(3), 1.0, tz_max))
+        if tz_min > lo_z[2]:
+            ineq.append((np.zeros(3), -1.0, -tz_min))
+        scale = max(abs(h) for _, h, _ in ineq)
+        pos = [e for e in ineq if e[1] > 1e-12 * scale]
+        neg = [e for e in ineq if e[1] < -1e-12 * scale]
+        out = [(g, c) for g, h, c in ineq if abs(h) <= 1e-12 * scale]
+        for gp, hp, cp in pos:
+            for gn, hn, cn in neg:
+                g = (-hn) * gp + hp * gn
+                c = (-hn) * cp + hp * cn
+                n = float(np.abs(g).max())
+                if n <= 1e-12 * max(1.0, abs(c)):
+                    if c < -1e-9:
+                        raise ValueError('rotor_thrust_min_n: the rotors and '
+                                         'the yaw torque box leave no command')
+                    continue
+                out.append((g / n, c / n))
+        rows = []
+        for g, c in out:
+            if not any(np.allclose(g, g2, atol=1e-12) and abs(c - c2) <= 1e-12
+                       for g2, c2 in rows):
+                rows.append((g, c))
+        return (np.array([g for g, _ in rows]),
+                np.array([c for _, c in rows]))
+
+    # -- checks -----------------------------------------------------------
+    def thrusts(self, u):
+        """Return the rotor thrusts A^-1 u (4,) of a command u (4,), N."""
+        return self._inv @ np.asarray(u, dtype=float)
+
+    def violation(self, u):
+        """Largest rotor-thrust violation of u, N (0 when realizable)."""
+        f0, tx, ty, tz = (float(v) for v in u)
+        out = 0.0
+        for a, (bx, by, bz) in zip(self.alpha, self.beta):
+            fi = a * f0 + bx * tx + by * ty + bz * tz
+            out = max(out, self.f_min - fi, fi - self.f_max)
+        return out
+
+    def saturate(self, u):
+        """Return ``A clip(A^-1 u)``: what the rotors make of u (4,)."""
+        f = np.clip(self._inv @ np.asarray(u, dtype=float), self.f_min,
+                    self.f_max)
+        return self._a @ f
+
+    def torque_extremes(self):
+        """
+        Range of each body torque over the whole rotor set, N m.
+
+        Returns ``(lo, hi)``, each (3,): the smallest and largest tau_i any
+        realizable command has.
+        """
+        a = self._a[1:4]
+        lo = np.minimum(a * self.f_min, a * self.f_max).sum(axis=1)
+        hi = np.maximum(a * self.f_min, a * self.f_max).sum(axis=1)
+        return lo, hi
+
+    def implies_torque_box(self, u_min, u_max):
+        """Tell whether every realizable command has tau in the box (u_min, u_max)."""
+        lo, hi = self.torque_extremes()
+        return bool((lo >= np.asarray(u_min[1:4]) - 1e-12).all()
+                    and (hi <= np.asarray(u_max[1:4]) + 1e-12).all())
+
+    # -- the filter's rows --------------------------------------------------
+    def yaw_interval(self, f_t, tx, ty):
+        """
+        Return the tau_z (N m) that keep every rotor in range at (f_T, tau_x, tau_y).
+
+        Returns ``(lo, hi)``; ``lo > hi`` when no tau_z does.
+        """
+        lo, hi = -math.inf, math.inf
+        for a, (bx, by, bz) in zip(self.alpha, self.beta):
+            base = a * f_t + bx * tx + by * ty
+            if bz > 0.0:
+                lo = max(lo, (self.f_min - base) / bz)
+                hi = min(hi, (self.f_max - base) / bz)
+            elif bz < 0.0:
+                lo = max(lo, (self.f_max - base) / bz)
+                hi = min(hi, (self.f_min - base) / bz)
+            elif not self.f_min <= base <= self.f_max:
+                return math.inf, -math.inf
+        return lo, hi
+
+    def lifted_rows(self, f_ref, tangent_n, s_lo, s_hi, out_g, out_h):
+        """
+        Write the sufficient affine rows of the projected rotor set.
+
+        The QP's variables are ``(f_T, v_x, v_y)`` with ``v = w / f_ref``
+        (N m). Projected row k, ``g0 f + gx tx + gy ty <= c``, times f_T:
+        ``g0 f^2 + gx w_x + gy w_y <= c f``; ``f^2`` is bounded by its secant
+        over ``[s_lo, s_hi]`` (when ``g0 > 0``) or its tangent at
+        ``tangent_n`` (``g0 < 0``), see the module docstring. Written as
+        ``out_g[k] . (f_T, v_x, v_y) <= out_h[k]``, divided by f_ref.
+
+        Parameters
+        ----------
+        f_ref : float
+            Thrust scaling of the torque variables, N, > 0.
+        tangent_n : float
+            Where the tangent of f_T^2 touches, N.
+        s_lo, s_hi : float
+            The thrust region of the secant, N.
+        out_g : ndarray (rows, 3)
+            Written in place.
+        out_h : ndarray (rows,)
+            Written in place.
+
+        """
+        inv = 1.0 / f_ref
+        sec_a, sec_b = s_lo + s_hi, s_lo * s_hi       # f^2 <= sec_a f - sec_b
+        tan_a, tan_b = 2.0 * tangent_n, tangent_n * tangent_n  # f^2 >= ...
+        g, c = self.proj_g, self.proj_c
+        g0 = g[:, 0]
+        # g0 f^2 <= g0 (k_a f - k_b) with the secant for g0 > 0, tangent else
+        k_a = np.where(g0 > 0.0, sec_a, tan_a)
+        k_b = np.where(g0 > 0.0, sec_b, tan_b)
+        out_g[:, 0] = (g0 * k_a - c) * inv
+        out_g[:, 1:3] = g[:, 1:3]
+        out_h[:] = g0 * k_b * inv
