@@ -9,12 +9,19 @@ import pytest
 from quad_cbf_ros.core.dynamics import OMEGA, POS, QUAT, rk4_step, State, VEL
 from quad_cbf_ros.core.rotation import (quaternion_conjugate, quaternion_multiply,
                                         rotation_matrix, rotvec_from_quaternion)
-from quad_cbf_ros.core.vehicle import IF750A, VehicleParams
+from quad_cbf_ros.core.vehicle import IF750A, quad_layout, VehicleParams
 
 pytest.importorskip('pybullet')
 
-from quad_cbf_ros.sim.pybullet_sim import PyBulletQuadSim  # noqa: E402, I100
+from quad_cbf_ros.sim.pybullet_sim import PyBulletQuadSim as _Sim  # noqa: E402, I100
 from quad_cbf_ros.sim.urdf import is_physical_inertia, quadrotor_urdf  # noqa: E402, I100
+
+
+def PyBulletQuadSim(*args, **kw):  # noqa: N802 - stands in for the class
+    """Return the simulator with the ideal wrench actuator (this file's subject)."""
+    kw.setdefault('actuator', 'wrench')
+    return _Sim(*args, **kw)
+
 
 RATE_HZ = 1000.0
 DT_S = 1.0 / RATE_HZ
@@ -25,7 +32,8 @@ OTHER = VehicleParams(mass_kg=2.345678901234567,
                       inertia_kgm2=(0.0123456789012345, 0.0234567890123456,
                                     0.0301234567890123),
                       u_min=(0.0, -3.0, -3.0, -0.05), u_max=(50.0, 3.0, 3.0, 0.05),
-                      gravity_mps2=9.80665, arm_length_m=0.3)
+                      gravity_mps2=9.80665,
+                      rotor_positions_m=quad_layout('x', 0.3)[0])
 
 
 def _attitude_error_rad(q_a, q_b):
@@ -59,9 +67,8 @@ def _rk4_and_sim(u, state, duration_s=1.0, rate_hz=RATE_HZ, vehicle=IF750A):
 # ---------------------------------------------------------------------------
 
 @pytest.mark.parametrize('vehicle', [IF750A, OTHER])
-@pytest.mark.parametrize('frame', ['+', 'x'])
-def test_urdf_inertial_is_exactly_the_vehicles(vehicle, frame):
-    root = ET.fromstring(quadrotor_urdf(vehicle, frame=frame))
+def test_urdf_inertial_is_exactly_the_vehicles(vehicle):
+    root = ET.fromstring(quadrotor_urdf(vehicle))
     links = root.findall('link')
     assert len(links) == 1 and not root.findall('joint')
     inertial = links[0].find('inertial')

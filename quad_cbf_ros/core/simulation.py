@@ -3,13 +3,16 @@ Offline (ROS-free) simulation of a scenario: RK4 physics, ZOH control.
 
 Each control step k at ``t_k = k / control_rate``: the nominal controller
 and the filter see the state x_k, the safe command is held for
-``substeps`` RK4 steps of ``1 / physics_rate`` each.
+``substeps`` RK4 steps of ``1 / physics_rate`` each, through the scenario's
+actuator (:mod:`.actuator`: four lagging, saturating rotors, or the ideal
+wrench); each RK4 step holds the wrench of its physics step.
 """
 
 import time
 
 import numpy as np
 
+from .actuator import make_actuator
 from .dynamics import rk4_step
 from .filter import SafetyFilter
 from .runlog import RunLog
@@ -44,6 +47,7 @@ def run_offline(scenario, progress=None, safety_filter=None):
     status = np.empty(n, dtype=object)
     ftime = np.empty(n)
     x = scenario.initial_state.to_array()
+    actuator = make_actuator(scenario.actuator, veh, dt_p)
     every = max(1, n // 100)
     for k in range(n):
         u0 = nominal(t[k], x)
@@ -54,8 +58,8 @@ def run_offline(scenario, progress=None, safety_filter=None):
         slack[k] = res.slack_m
         status[k] = res.status.value
         ftime[k] = res.solve_time_s
-        for _ in range(sub):
-            x = rk4_step(x, res.command, dt_p, veh)
+        for wrench in actuator.wrenches(res.command, sub):
+            x = rk4_step(x, wrench, dt_p, veh)
         if progress is not None and (k % every == 0 or k == n - 1):
             progress((k + 1) * dt_c, scenario.duration_s)
     return RunLog(t, states, u_nom, u_safe, slack, status, ftime)

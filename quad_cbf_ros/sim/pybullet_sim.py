@@ -9,10 +9,17 @@ joints) whose inertial frame is the body frame of
 so expect ``O(dt)`` differences from the RK4 model of the core. What it
 takes to make PyBullet simulate exactly eq. (1):
 
-* Wrench: on every physics step (PyBullet clears external forces after each
-  ``stepSimulation``) the collective thrust ``u[0]`` along the body z axis
-  and the body torques ``u[1:4]`` are rotated into the world frame here and
-  applied with ``WORLD_FRAME`` at the centre of mass. ``LINK_FRAME`` torques
+* Actuation (``actuator='rotors'``, the default): the command goes through
+  the rotors of :class:`quad_cbf_ros.core.actuator.RotorActuator` (allocation
+  inverse, first-order lag, thrust range), and on every physics step
+  (PyBullet clears external forces after each ``stepSimulation``) each
+  rotor's thrust is applied along body z *at its arm position* and the
+  rotors' drag torque ``sum_i d_i (k_M/k_F) f_i`` about body z; the torque
+  of the thrusts comes from PyBullet's own ``r x F``. With
+  ``actuator='wrench'`` (the paper's idealisation) the collective thrust
+  ``u[0]`` along the body z axis and the body torques ``u[1:4]`` are
+  applied as they are, at the centre of mass. Both are rotated into the
+  world frame here and applied with ``WORLD_FRAME``. ``LINK_FRAME`` torques
   on the base were applied in the world frame by older PyBullet releases
   (bullet3 issue #1949, fixed by pull request #3950); rotating ourselves
   works with every release.
@@ -38,6 +45,7 @@ import numpy as np
 import pybullet as p
 
 from .urdf import is_physical_inertia, write_quadrotor_urdf
+from ..core.actuator import make_actuator
 from ..core.dynamics import OMEGA, POS, QUAT, State, STATE_SIZE, VEL
 from ..core.rotation import rotation_matrix
 
@@ -68,6 +76,10 @@ class PyBulletQuadSim:
         Start state in the layout of :mod:`quad_cbf_ros.core.dynamics`.
     physics_rate_hz : float
         Physics steps per second; the step is ``1 / physics_rate_hz`` s.
+    actuator : str
+        'rotors' (default: four lagging, saturating rotors, each force at
+        its arm) or 'wrench' (the command, clipped to the input box, at the
+        centre of mass).
 
     Notes
     -----
@@ -76,13 +88,15 @@ class PyBulletQuadSim:
 
     """
 
-    def __init__(self, vehicle, initial_state, physics_rate_hz=1000.0):
+    def __init__(self, vehicle, initial_state, physics_rate_hz=1000.0,
+                 actuator='rotors'):
         """Connect a DIRECT physics client and load the vehicle."""
         rate = float(physics_rate_hz)
         if not math.isfinite(rate) or rate <= 0.0:
             raise ValueError('physics_rate_hz: expected a finite value > 0, '
                              f'got {physics_rate_hz!r}')
         x0 = _as_state_array(initial_state)
+        self._actuator = make_actuator(actuator, vehicle, 1.0 / rate)
         self._client = None
         self._vehicle = vehicle
         self._rate_hz = rate
@@ -134,6 +148,11 @@ class PyBulletQuadSim:
                 f'{vehicle.mass_kg!r} and {inertia!r}')
 
     @property
+    def actuator(self):
+        """Return the actuator the commands go through (see core.actuator)."""
+        return self._actuator
+
+    @property
     def vehicle(self):
         """Return the VehicleParams of the simulated body."""
         return self._vehicle
@@ -162,6 +181,8 @@ class PyBulletQuadSim:
         """
         Set pose and velocities to ``state`` and restart the clock at 0.
 
+        The rotors (if any) restart at hover thrust.
+
         Parameters
         ----------
         state : State or array_like of shape (13,)
@@ -169,6 +190,7 @@ class PyBulletQuadSim:
             velocity that PyBullet expects.
 
         """
+        self._actuator.reset()
         cid = self._cid()
         x = _as_state_array(state)
         q = x[QUAT]
@@ -187,7 +209,8 @@ class PyBulletQuadSim:
         ----------
         u : array_like of shape (4,)
             ``[f_T (N) along body z, tau_x, tau_y, tau_z (N m, body frame)]``;
-            must be finite (it is not clipped to the input box).
+            must be finite. The actuator decides what the vehicle gets
+            (rotors: their saturation and lag; wrench: the input box).
         n_steps : int
             Number of physics steps, >= 0.
 
@@ -197,7 +220,7 @@ class PyBulletQuadSim:
             The state after the last step.
 
         """
-        cid = self._cid()
+        self._cid()                       # raises once closed
         u = np.asarray(u, dtype=float)
         if u.shape != (4,):
             raise ValueError(f'u: expected shape (4,), got {u.shape}')
@@ -205,20 +228,45 @@ class PyBulletQuadSim:
             raise ValueError(f'u: expected finite values, got {u.tolist()!r}')
         if isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 0:
             raise ValueError(f'n_steps: expected an integer >= 0, got {n_steps!r}')
-        body = self._body
-        force_b = np.array([0.0, 0.0, u[0]])
-        torque_b = u[1:4]
-        for _ in range(int(n_steps)):
+        n = int(n_steps)
+        if self._actuator.kind == 'rotors':
+            self._step_rotors(self._actuator.thrusts(u, n))
+        else:
+            self._step_wrench(self._actuator.wrenches(u, n))
+        return self.state()
+
+    def _step_wrench(self, wrenches):
+        """Apply each row [f_T, tau] (body) at the centre of mass for a step."""
+        cid, body = self._client, self._body
+        for w in wrenches:
             pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=cid)
             rot = rotation_matrix(quat)
             # External forces are cleared after every stepSimulation.
-            p.applyExternalForce(body, -1, (rot @ force_b).tolist(), pos,
+            p.applyExternalForce(body, -1, (rot[:, 2] * w[0]).tolist(), pos,
                                  p.WORLD_FRAME, physicsClientId=cid)
-            p.applyExternalTorque(body, -1, (rot @ torque_b).tolist(),
+            p.applyExternalTorque(body, -1, (rot @ w[1:4]).tolist(),
                                   p.WORLD_FRAME, physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
             self._steps += 1
-        return self.state()
+
+    def _step_rotors(self, thrusts):
+        """Apply each rotor's thrust at its arm, plus the drag torque, per step."""
+        cid, body = self._client, self._body
+        veh = self._vehicle
+        arms = np.array([(x, y, 0.0) for x, y in veh.rotor_positions_m])
+        drag = np.array(veh.rotor_directions, dtype=float) * veh.km_over_kf_m
+        for f in thrusts:
+            pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+            rot = rotation_matrix(quat)
+            z_b = rot[:, 2]
+            points = np.asarray(pos) + arms @ rot.T
+            for fi, point in zip(f.tolist(), points.tolist()):
+                p.applyExternalForce(body, -1, (z_b * fi).tolist(), point,
+                                     p.WORLD_FRAME, physicsClientId=cid)
+            p.applyExternalTorque(body, -1, (z_b * float(drag @ f)).tolist(),
+                                  p.WORLD_FRAME, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+            self._steps += 1
 
     def state(self):
         """

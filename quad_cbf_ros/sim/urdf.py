@@ -4,8 +4,10 @@ URDF of an IF750A-shaped quadrotor built from :class:`VehicleParams`.
 The robot is a single link whose ``<inertial>`` carries exactly the
 vehicle's mass and diagonal inertia, with its origin at the centre of mass
 (the link frame *is* the body frame of the dynamics). Everything else is
-cosmetic: a central box, four arms of length ``vehicle.arm_length_m`` and a
-rotor disc at the end of each arm, all as visuals. The collision shape is a
+cosmetic: a central box, an arm from the centre to each of the vehicle's
+rotor positions (``vehicle.rotor_positions_m``) and a rotor disc at its end,
+all as visuals (the simulator applies each rotor's force at its position
+itself). The collision shape is a
 small sphere; nothing in the simulator collides.
 
 This module needs no pybullet; :mod:`quad_cbf_ros.sim.pybullet_sim` is the
@@ -15,8 +17,6 @@ only module that uses it.
 import math
 import os
 import tempfile
-
-FRAMES = ('+', 'x')
 
 _BODY_SIZE_M = (0.20, 0.20, 0.08)
 _ARM_WIDTH_M = 0.03
@@ -32,15 +32,6 @@ def _num(value):
 
 def _xyz(*values):
     return ' '.join(_num(v) for v in values)
-
-
-def _arm_yaws_rad(frame):
-    """Return the yaw of the four arms, rotor 1..4 order of eq. (3)."""
-    # '+': rotors on the -x, +y, +x, -y arms (core.vehicle docstring).
-    plus = (math.pi, 0.5 * math.pi, 0.0, -0.5 * math.pi)
-    if frame == '+':
-        return plus
-    return tuple(a + 0.25 * math.pi for a in plus)
 
 
 def is_physical_inertia(inertia_kgm2, rel_margin=1e-9):
@@ -74,7 +65,7 @@ def is_physical_inertia(inertia_kgm2, rel_margin=1e-9):
     return a <= k * (b + c) and b <= k * (a + c) and c <= k * (a + b)
 
 
-def quadrotor_urdf(vehicle, frame='+', name='if750a', inertia_kgm2=None):
+def quadrotor_urdf(vehicle, name='if750a', inertia_kgm2=None):
     """
     Return the URDF text of a quadrotor with the vehicle's mass properties.
 
@@ -82,9 +73,7 @@ def quadrotor_urdf(vehicle, frame='+', name='if750a', inertia_kgm2=None):
     ----------
     vehicle : VehicleParams
         Supplies ``mass_kg``, ``inertia_kgm2`` (written verbatim, with
-        ``ixy = ixz = iyz = 0``) and ``arm_length_m`` (visual geometry).
-    frame : {'+', 'x'}
-        Arm layout of the visuals. The dynamics do not depend on it.
+        ``ixy = ixz = iyz = 0``) and ``rotor_positions_m`` (visual geometry).
     name : str
         Robot name.
     inertia_kgm2 : sequence of 3 floats or None
@@ -98,8 +87,6 @@ def quadrotor_urdf(vehicle, frame='+', name='if750a', inertia_kgm2=None):
         The URDF document.
 
     """
-    if frame not in FRAMES:
-        raise ValueError(f'frame: expected one of {FRAMES!r}, got {frame!r}')
     arm_m = vehicle.arm_length_m
     if inertia_kgm2 is None:
         inertia_kgm2 = vehicle.inertia_kgm2
@@ -125,20 +112,21 @@ def quadrotor_urdf(vehicle, frame='+', name='if750a', inertia_kgm2=None):
         '      <material name="grey"/>',
         '    </visual>',
     ]
-    for yaw in _arm_yaws_rad(frame):
-        c, s = math.cos(yaw), math.sin(yaw)
-        # The front (+x) arm of the '+' frame, or the two of the 'x', is red.
-        colour = 'red' if c > 0.5 else 'grey'
+    for px, py in vehicle.rotor_positions_m:
+        length = math.hypot(px, py)
+        yaw = math.atan2(py, px)
+        # arms pointing forward (+x) are red
+        colour = 'red' if px > 0.5 * length else 'grey'
         lines += [
             '    <visual>',
-            f'      <origin xyz="{_xyz(0.5 * arm_m * c, 0.5 * arm_m * s, 0.0)}" '
+            f'      <origin xyz="{_xyz(0.5 * px, 0.5 * py, 0.0)}" '
             f'rpy="0 0 {_num(yaw)}"/>',
-            f'      <geometry><box size="{_xyz(arm_m, _ARM_WIDTH_M, _ARM_WIDTH_M)}"/>'
+            f'      <geometry><box size="{_xyz(length, _ARM_WIDTH_M, _ARM_WIDTH_M)}"/>'
             '</geometry>',
             f'      <material name="{colour}"/>',
             '    </visual>',
             '    <visual>',
-            f'      <origin xyz="{_xyz(arm_m * c, arm_m * s, body_top_m)}" rpy="0 0 0"/>',
+            f'      <origin xyz="{_xyz(px, py, body_top_m)}" rpy="0 0 0"/>',
             f'      <geometry><cylinder radius="{_num(rotor_radius_m)}" '
             f'length="{_num(_ROTOR_THICKNESS_M)}"/></geometry>',
             '      <material name="rotor"/>',
@@ -156,8 +144,7 @@ def quadrotor_urdf(vehicle, frame='+', name='if750a', inertia_kgm2=None):
     return '\n'.join(lines)
 
 
-def write_quadrotor_urdf(vehicle, path=None, frame='+', name='if750a',
-                         inertia_kgm2=None):
+def write_quadrotor_urdf(vehicle, path=None, name='if750a', inertia_kgm2=None):
     """
     Write :func:`quadrotor_urdf` to a file and return its path.
 
@@ -168,8 +155,6 @@ def write_quadrotor_urdf(vehicle, path=None, frame='+', name='if750a',
     path : str or None
         Destination; None creates a new temporary ``.urdf`` file that the
         caller must delete.
-    frame : {'+', 'x'}
-        See :func:`quadrotor_urdf`.
     name : str
         See :func:`quadrotor_urdf`.
     inertia_kgm2 : sequence of 3 floats or None
@@ -181,8 +166,7 @@ def write_quadrotor_urdf(vehicle, path=None, frame='+', name='if750a',
         Path of the written file.
 
     """
-    text = quadrotor_urdf(vehicle, frame=frame, name=name,
-                          inertia_kgm2=inertia_kgm2)
+    text = quadrotor_urdf(vehicle, name=name, inertia_kgm2=inertia_kgm2)
     if path is None:
         fd, path = tempfile.mkstemp(prefix='quad_cbf_', suffix='.urdf')
         with os.fdopen(fd, 'w') as f:
