@@ -74,7 +74,8 @@ from quad_cbf_ros.core.filter import (  # noqa: E402
     FilterConfig, FilterStatus, SafetyFilter)
 from quad_cbf_ros.core.rotation import (  # noqa: E402
     normalize_quaternion, quaternion_from_rotvec)
-from quad_cbf_ros.core.vehicle import IF750A, VehicleParams  # noqa: E402
+from quad_cbf_ros.core.vehicle import (  # noqa: E402
+    IF750A, quad_layout, VehicleParams)
 from scipy.optimize import linprog  # noqa: E402
 
 CONTROL_RATE_HZ = 200.0
@@ -129,7 +130,8 @@ def draw_vehicle(rng):
     return VehicleParams(
         mass_kg=mass, inertia_kgm2=tuple(inertia),
         u_min=(0.0, *(-tau)), u_max=(f_max, *tau),
-        arm_length_m=tau[0] / (f_max / 4.0))
+        rotor_positions_m=quad_layout('+', tau[0] / (f_max / 4.0))[0],
+        rotor_thrust_max_n=f_max / 4.0, km_over_kf_m=tau[2] / (f_max / 2.0))
 
 
 def _random_unit(rng):
@@ -465,7 +467,7 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None):
     wall0 = time.perf_counter()
     tr = build_trial(seed, duration_s, kind)
     box, vehicle, model = tr['box'], tr['vehicle'], tr['model']
-    filt = SafetyFilter(FilterConfig(box=box, gains=tr['gains'],
+    filt = SafetyFilter(FilterConfig(box=box, gains=tr['gains'], input_model='box',
                                      vehicle=vehicle, solver=solver))
     nominal = tr['nominal']
     # Q_k of every (face, order): barriers / q_fo are in metres

@@ -3,13 +3,13 @@
 # Topics: odom in; wrench_nominal out.
 barrel_roll:
   ros__parameters:
-    # Vehicle mass, kg.
+    # Vehicle mass, kg (> 0).
     vehicle.mass: 1.5
-    # Body inertia diagonal, kg m^2.
+    # Diagonal of the body inertia, kg m^2 (> 0).
     vehicle.inertia: [0.039, 0.051, 0.102]
-    # Output lower bounds [f_T, tau_x, tau_y, tau_z].
+    # Input lower bounds [f_T N, tau_x, tau_y, tau_z N m].
     limits.u_min: [0.0, -5.13, -5.13, -0.024]
-    # Output upper bounds [f_T, tau_x, tau_y, tau_z].
+    # Input upper bounds [f_T N, tau_x, tau_y, tau_z N m].
     limits.u_max: [39.0, 5.13, 5.13, 0.024]
     # frame_id of the published command.
     body_frame: 'base_link'

@@ -7,6 +7,7 @@ scenario:
   duration_s: 20.0
   control_rate_hz: 200.0
   physics_rate_hz: 1000.0
+  actuator: wrench          # ideal actuation: the commanded wrench (paper)
   vehicle:
     mass_kg: 1.5
     inertia_kgm2: [0.039, 0.051, 0.102]
@@ -24,6 +25,7 @@ scenario:
     gains:
       p_xy: [1.0, 4.0, 5.0, 5.0]
       p_z: [1.0, 5.0, 10.0, 10.0]
+    input_model: box          # the input box of Table I (paper)
     weights: [1.0, 1.0, 1.0, 1.0]
   nominal:
     type: constant

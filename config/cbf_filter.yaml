@@ -19,6 +19,20 @@ cbf_filter:
     limits.u_min: [0.0, -5.13, -5.13, -0.024]
     # Input upper bounds [f_T N, tau_x, tau_y, tau_z N m].
     limits.u_max: [39.0, 5.13, 5.13, 0.024]
+    # Rotor positions in the body x-y plane, m: [x1, y1, x2, y2, x3, y3, x4, y4] (default: the '+' frame of eq. (3)).
+    vehicle.rotor_positions_m: [0.5261538461538462, 0.0, 0.0, 0.5261538461538462, -0.5261538461538462, 0.0, 0.0, -0.5261538461538462]
+    # Sign of each rotor's drag torque about body z, +1 or -1.
+    vehicle.rotor_directions: [1, -1, 1, -1]
+    # Rotor drag torque per newton of thrust k_M/k_F, m (> 0).
+    vehicle.km_over_kf_m: 0.0012307692307692308
+    # Smallest thrust of one rotor, N (>= 0).
+    limits.rotor_thrust_min_n: 0.0
+    # Largest thrust of one rotor, N.
+    limits.rotor_thrust_max_n: 9.75
+    # First-order lag of each rotor's thrust, s (>= 0; 0: instantaneous).
+    vehicle.motor_time_constant_s: 0.0
+    # The filter's input set: 'rotors' (every command one the four rotors can make, and in the input box) or 'box' (the input box alone, as in the paper).
+    limits.input_model: 'rotors'
     # QP weights of (f_T, tau_x, tau_y, tau_z) (> 0).
     weights: [1.0, 1.0, 1.0, 1.0]
     # Cost of relaxing a row, per m of slack (> 0).

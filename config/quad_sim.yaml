@@ -3,14 +3,28 @@
 # Topics: wrench_safe in; odom, /clock out.
 quad_sim:
   ros__parameters:
-    # Vehicle mass, kg.
+    # Vehicle mass, kg (> 0).
     vehicle.mass: 1.5
-    # Body inertia diagonal, kg m^2.
+    # Diagonal of the body inertia, kg m^2 (> 0).
     vehicle.inertia: [0.039, 0.051, 0.102]
-    # Actuator lower bounds [f_T, tau_x, tau_y, tau_z].
+    # Input lower bounds [f_T N, tau_x, tau_y, tau_z N m].
     limits.u_min: [0.0, -5.13, -5.13, -0.024]
-    # Actuator upper bounds [f_T, tau_x, tau_y, tau_z].
+    # Input upper bounds [f_T N, tau_x, tau_y, tau_z N m].
     limits.u_max: [39.0, 5.13, 5.13, 0.024]
+    # Rotor positions in the body x-y plane, m: [x1, y1, x2, y2, x3, y3, x4, y4] (default: the '+' frame of eq. (3)).
+    vehicle.rotor_positions_m: [0.5261538461538462, 0.0, 0.0, 0.5261538461538462, -0.5261538461538462, 0.0, 0.0, -0.5261538461538462]
+    # Sign of each rotor's drag torque about body z, +1 or -1.
+    vehicle.rotor_directions: [1, -1, 1, -1]
+    # Rotor drag torque per newton of thrust k_M/k_F, m (> 0).
+    vehicle.km_over_kf_m: 0.0012307692307692308
+    # Smallest thrust of one rotor, N (>= 0).
+    limits.rotor_thrust_min_n: 0.0
+    # Largest thrust of one rotor, N.
+    limits.rotor_thrust_max_n: 9.75
+    # First-order lag of each rotor's thrust, s (>= 0; 0: instantaneous).
+    vehicle.motor_time_constant_s: 0.0
+    # 'rotors': the command goes through the four rotors (allocation inverse, lag, thrust range), each force at its arm; 'wrench': the command, clipped to limits.u_min/u_max, at the centre of mass (the paper).
+    actuator: 'rotors'
     # Initial position, m, world.
     initial_state.position_m: [0.0, 0.0, 3.0]
     # Initial velocity, m/s, world.

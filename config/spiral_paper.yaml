@@ -1,10 +1,13 @@
-# Paper, Section IV-A: a cascaded PD tracker follows a spiral that climbs
-# out of the box; the CBF filter must keep the IF750A inside.
+# Paper, Section IV-A, as published: a cascaded PD tracker follows a spiral
+# that climbs out of the box; the CBF filter must keep the IF750A inside.
+# Ideal actuation: thrust and torques are independent inputs in the box of
+# Table I, applied as commanded (config/spiral.yaml flies the same on rotors).
 scenario:
-  name: spiral
+  name: spiral_paper
   duration_s: 80.0          # s of simulated time
   control_rate_hz: 200.0    # nominal + filter rate (zero-order hold)
   physics_rate_hz: 1000.0   # integration / PyBullet step rate
+  actuator: wrench          # the commanded wrench is applied (paper)
   vehicle:                  # IF750A, Table I
     mass_kg: 1.5
     inertia_kgm2: [0.039, 0.051, 0.102]
@@ -22,6 +25,7 @@ scenario:
     gains:
       p_xy: [1.0, 4.0, 5.0, 5.0]
       p_z: [1.0, 5.0, 10.0, 10.0]
+    input_model: box          # the input box of Table I (paper)
     weights: [1.0, 1.0, 1.0, 1.0]   # the paper's unweighted norm
   nominal:
     type: pd_tracker

@@ -108,14 +108,14 @@ def _ros_list(values):
 
 def node_parameters(scenario):
     """Return {node name: parameter dict} for the scenario's graph."""
+    from .nodes.common import VEHICLE_BODY, vehicle_to_parameters
     veh = scenario.vehicle
     cfg = scenario.filter_config
-    vehicle = {'vehicle.mass': veh.mass_kg,
-               'vehicle.inertia': _ros_list(veh.inertia_kgm2),
-               'limits.u_min': _ros_list(veh.u_min),
-               'limits.u_max': _ros_list(veh.u_max)}
-    filt = dict(vehicle, **{
+    vehicle = vehicle_to_parameters(veh, VEHICLE_BODY)
+    rotors = vehicle_to_parameters(veh)
+    filt = dict(rotors, **{
         'use_sim_time': True,
+        'limits.input_model': cfg.input_model,
         'safe_box.min': _ros_list(cfg.box.min_m),
         'safe_box.max': _ros_list(cfg.box.max_m),
         'gains.p_xy': _ros_list(cfg.gains.p_xy),
@@ -140,7 +140,8 @@ def node_parameters(scenario):
         'command_timeout_s': 0.5,
     })
     st = scenario.initial_state
-    sim = dict(vehicle, **{
+    sim = dict(rotors, **{
+        'actuator': scenario.actuator,
         'initial_state.position_m': _ros_list(st.position_m),
         'initial_state.velocity_mps': _ros_list(st.velocity_mps),
         'initial_state.rpy_rad': _ros_list(st.euler_rpy_rad),

@@ -10,6 +10,7 @@ source of defaults). Unknown keys are errors, named with their path::
       duration_s: 80.0
       control_rate_hz: 200.0
       physics_rate_hz: 1000.0
+      actuator: rotors        # or wrench (the paper's ideal actuation)
       vehicle: {mass_kg: 1.5, inertia_kgm2: [0.039, 0.051, 0.102],
                 u_min: [...], u_max: [...]}
       initial_state: {position_m: [0, 0, 3], velocity_mps: [0, 0, 0],
@@ -19,15 +20,19 @@ source of defaults). Unknown keys are errors, named with their path::
       nominal: {type: pd_tracker, reference: {...}, gains: {...}}
              | {type: constant, command: [19.67, 0.0, -5.13, 0.0]}
 
-The paper's two simulations are ``config/spiral.yaml`` and
-``config/barrel_roll.yaml``; :func:`load_scenario` takes such a name or a
-path.
+The paper's two simulations, as published (ideal wrench actuation, the
+input box of Table I), are ``config/spiral_paper.yaml`` and
+``config/barrel_roll_paper.yaml``; ``config/spiral.yaml`` and
+``config/barrel_roll.yaml`` fly the same on the rotor-level IF750A (four
+rotors in [0, 9.75] N with a 30 ms lag, the filter's rotor input set).
+:func:`load_scenario` takes such a name or a path.
 """
 
 from dataclasses import dataclass, field, fields
 import math
 import os
 
+from .actuator import ACTUATORS
 from .barriers import BarrierGains, SafeBox
 from .controllers import ConstantCommand, PDGains, PDTracker, SpiralReference
 from .dynamics import State
@@ -35,7 +40,8 @@ from .filter import FilterConfig
 from .vehicle import _scalar, VehicleParams
 
 PACKAGE = 'quad_cbf_ros'
-BUILTIN_SCENARIOS = ('spiral', 'barrel_roll', 'barrel_roll_paper')
+BUILTIN_SCENARIOS = ('spiral', 'barrel_roll', 'spiral_paper',
+                     'barrel_roll_paper')
 
 
 def config_dir():
@@ -125,6 +131,7 @@ class Scenario:
     duration_s: float = 80.0
     control_rate_hz: float = 200.0
     physics_rate_hz: float = 1000.0
+    actuator: str = 'rotors'
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     initial_state: State = field(default_factory=lambda: State(
         position_m=(0.0, 0.0, 3.0)))
@@ -132,7 +139,10 @@ class Scenario:
     nominal: NominalSpec = field(default_factory=NominalSpec)
 
     def __post_init__(self):
-        """Validate the timing fields."""
+        """Validate the timing fields and the actuator."""
+        if self.actuator not in ACTUATORS:
+            raise ValueError(f'actuator: expected one of {list(ACTUATORS)}, '
+                             f'got {self.actuator!r}')
         for name in ('duration_s', 'control_rate_hz', 'physics_rate_hz'):
             val = _scalar(name, getattr(self, name))
             if val <= 0.0:
@@ -194,7 +204,7 @@ def _state_from(path, data):
         raise ValueError(f'{path}: {exc}') from None
 
 
-FILTER_KEYS = ('safe_box', 'gains', 'weights', 'slack_penalty', 'margin_m',
+FILTER_KEYS = ('safe_box', 'gains', 'input_model', 'weights', 'slack_penalty', 'margin_m',
                'solver', 'row_tolerance', 'thrust_floor_n',
                'objective_refinements', 'buffer_m', 'max_iterations',
                'exact_rescue', 'rate_limit_rps', 'rate_gain',
@@ -223,7 +233,7 @@ def scenario_from_dict(data, source='<dict>'):
     _check_keys(source, data, {'scenario'})
     sc = data['scenario'] or {}
     _check_keys('scenario', sc, {'name', 'duration_s', 'control_rate_hz',
-                                 'physics_rate_hz', 'vehicle',
+                                 'physics_rate_hz', 'actuator', 'vehicle',
                                  'initial_state', 'filter', 'nominal'})
     vehicle = _build(VehicleParams, 'scenario.vehicle', sc.get('vehicle'))
     state = _state_from('scenario.initial_state', sc.get('initial_state'))
@@ -247,9 +257,12 @@ def scenario_from_dict(data, source='<dict>'):
     except ValueError as exc:
         raise ValueError(f'scenario.nominal.{exc}') from None
     kw = {k: sc[k] for k in ('name', 'duration_s', 'control_rate_hz',
-                             'physics_rate_hz') if k in sc}
-    return Scenario(vehicle=vehicle, initial_state=state, filter_config=fcfg,
-                    nominal=spec, **kw)
+                             'physics_rate_hz', 'actuator') if k in sc}
+    try:
+        return Scenario(vehicle=vehicle, initial_state=state,
+                        filter_config=fcfg, nominal=spec, **kw)
+    except ValueError as exc:
+        raise ValueError(f'scenario.{exc}') from None
 
 
 def scenario_path(name_or_path):

@@ -27,15 +27,13 @@ from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str,
                      COMMAND_QOS, command_to_wrench, declare_all, InputRejected,
                      ns_to_stamp, ODOM_QOS, odometry_to_state, ParameterError,
                      run_node, stamp_to_ns, vehicle_from_parameters,
-                     wrench_to_command, write_stats)
+                     vehicle_parameters, wrench_to_command, write_stats)
 from ..core.barriers import BarrierGains, SafeBox
 from ..core.controllers import HoverController, open_loop_hover
 from ..core.filter import FilterConfig, FilterStatus, SafetyFilter
-from ..core.vehicle import VehicleParams
 
 NODE_NAME = 'cbf_filter'
 _F = FilterConfig()
-_V = VehicleParams()
 
 #: name -> (default, description); the one list of this node's parameters
 PARAMETERS = {
@@ -43,11 +41,11 @@ PARAMETERS = {
     'safe_box.max': (as_list(_F.box.max_m), 'Safe box upper corner, m, world frame [x, y, z].'),
     'gains.p_xy': (as_list(_F.gains.p_xy), 'ECBF gains p1..p4 of the x and y axes (> 0).'),
     'gains.p_z': (as_list(_F.gains.p_z), 'ECBF gains p1..p4 of the z axis (> 0).'),
-    'vehicle.mass': (_V.mass_kg, 'Vehicle mass, kg (> 0).'),
-    'vehicle.inertia': (as_list(_V.inertia_kgm2),
-                        'Diagonal of the body inertia, kg m^2 (> 0).'),
-    'limits.u_min': (as_list(_V.u_min), 'Input lower bounds [f_T N, tau_x, tau_y, tau_z N m].'),
-    'limits.u_max': (as_list(_V.u_max), 'Input upper bounds [f_T N, tau_x, tau_y, tau_z N m].'),
+    **vehicle_parameters(),
+    'limits.input_model': (_F.input_model, "The filter's input set: 'rotors' (every "
+                                           'command one the four rotors can make, and '
+                                           "in the input box) or 'box' (the input box "
+                                           'alone, as in the paper).'),
     'weights': (as_list(_F.weights), 'QP weights of (f_T, tau_x, tau_y, tau_z) (> 0).'),
     'slack_penalty': (_F.slack_penalty, 'Cost of relaxing a row, per m of slack (> 0).'),
     'margin_m': (_F.margin_m, 'Shrink the safe box by this on every face, m (>= 0).'),
@@ -158,6 +156,7 @@ def settings_from_parameters(values):
                              as_floats('gains.p_z', v['gains.p_z'], 4))
         cfg = FilterConfig(
             box=box, gains=gains, vehicle=vehicle,
+            input_model=as_str('limits.input_model', v['limits.input_model']),
             weights=as_floats('weights', v['weights'], 4),
             slack_penalty=as_float('slack_penalty', v['slack_penalty']),
             margin_m=as_float('margin_m', v['margin_m']),
@@ -180,8 +179,12 @@ def settings_from_parameters(values):
         raise
     except ValueError as exc:
         # FilterConfig, SafeBox and BarrierGains name their fields as the
-        # parameters are named (the vehicle's are translated above)
-        raise ParameterError(f'parameter {exc}') from None
+        # parameters are named (the vehicle's are translated above), but
+        # for the input model
+        text = str(exc)
+        if text.startswith('input_model'):
+            text = 'limits.' + text
+        raise ParameterError(f'parameter {text}') from None
     node = {
         'state_timeout_s': as_float('state_timeout_s', v['state_timeout_s']),
         'odom_match_timeout_s': as_float('odom_match_timeout_s',

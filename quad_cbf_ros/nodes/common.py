@@ -210,15 +210,79 @@ def as_int(name, value):
     return value
 
 
-def vehicle_from_parameters(v):
-    """Build VehicleParams from the vehicle.* and limits.* parameters."""
+#: VehicleParams field -> ROS parameter name (the one naming of both)
+VEHICLE_PARAMETER_NAMES = {
+    'mass_kg': 'vehicle.mass', 'inertia_kgm2': 'vehicle.inertia',
+    'u_min': 'limits.u_min', 'u_max': 'limits.u_max',
+    'rotor_positions_m': 'vehicle.rotor_positions_m',
+    'rotor_directions': 'vehicle.rotor_directions',
+    'km_over_kf_m': 'vehicle.km_over_kf_m',
+    'rotor_thrust_min_n': 'limits.rotor_thrust_min_n',
+    'rotor_thrust_max_n': 'limits.rotor_thrust_max_n',
+    'motor_time_constant_s': 'vehicle.motor_time_constant_s',
+}
+_VEHICLE_DESCRIPTIONS = {
+    'mass_kg': 'Vehicle mass, kg (> 0).',
+    'inertia_kgm2': 'Diagonal of the body inertia, kg m^2 (> 0).',
+    'u_min': 'Input lower bounds [f_T N, tau_x, tau_y, tau_z N m].',
+    'u_max': 'Input upper bounds [f_T N, tau_x, tau_y, tau_z N m].',
+    'rotor_positions_m': 'Rotor positions in the body x-y plane, m: '
+                         '[x1, y1, x2, y2, x3, y3, x4, y4] (default: the '
+                         "'+' frame of eq. (3)).",
+    'rotor_directions': "Sign of each rotor's drag torque about body z, "
+                        '+1 or -1.',
+    'km_over_kf_m': 'Rotor drag torque per newton of thrust k_M/k_F, m (> 0).',
+    'rotor_thrust_min_n': 'Smallest thrust of one rotor, N (>= 0).',
+    'rotor_thrust_max_n': 'Largest thrust of one rotor, N.',
+    'motor_time_constant_s': "First-order lag of each rotor's thrust, s (>= 0; "
+                             '0: instantaneous).',
+}
+#: groups of vehicle fields a node may declare
+VEHICLE_BODY = ('mass_kg', 'inertia_kgm2', 'u_min', 'u_max')
+VEHICLE_ROTORS = VEHICLE_BODY + ('rotor_positions_m', 'rotor_directions',
+                                 'km_over_kf_m', 'rotor_thrust_min_n',
+                                 'rotor_thrust_max_n', 'motor_time_constant_s')
+
+
+def vehicle_parameters(fields=VEHICLE_ROTORS):
+    """
+    Return the parameter table entries of VehicleParams ``fields``.
+
+    ``{ros name: (default, description)}`` with the core's defaults (the
+    one source of defaults); lists flattened for ROS (rotor positions as
+    8 numbers, directions as integers).
+    """
     from ..core.vehicle import VehicleParams
+    veh = VehicleParams()
+    out = {}
+    for f in fields:
+        value = getattr(veh, f)
+        if f == 'rotor_positions_m':
+            value = [float(c) for p in value for c in p]
+        elif f == 'rotor_directions':
+            value = [int(d) for d in value]
+        else:
+            value = as_list(value)
+        out[VEHICLE_PARAMETER_NAMES[f]] = (value, _VEHICLE_DESCRIPTIONS[f])
+    return out
+
+
+def vehicle_from_parameters(v):
+    """Build VehicleParams from the vehicle.* and limits.* parameters present in v."""
+    from ..core.vehicle import VehicleParams
+    kw = {}
     try:
-        return VehicleParams(
-            mass_kg=as_float('vehicle.mass', v['vehicle.mass']),
-            inertia_kgm2=as_floats('vehicle.inertia', v['vehicle.inertia'], 3),
-            u_min=as_floats('limits.u_min', v['limits.u_min'], 4),
-            u_max=as_floats('limits.u_max', v['limits.u_max'], 4))
+        for field, name in VEHICLE_PARAMETER_NAMES.items():
+            if name not in v:
+                continue
+            if field in ('inertia_kgm2', 'u_min', 'u_max', 'rotor_directions'):
+                kw[field] = as_floats(name, v[name],
+                                      3 if field == 'inertia_kgm2' else 4)
+            elif field == 'rotor_positions_m':
+                kw[field] = as_floats(name, v[name], 8)
+            else:
+                kw[field] = as_float(name, v[name])
+        return VehicleParams(**kw)
     except ParameterError:
         raise
     except ValueError as exc:
@@ -230,9 +294,19 @@ def vehicle_from_parameters(v):
         raise ParameterError(f'parameter {text}') from None
 
 
-#: VehicleParams field -> ROS parameter name, for error messages
-VEHICLE_PARAMETER_NAMES = {'mass_kg': 'vehicle.mass', 'inertia_kgm2': 'vehicle.inertia',
-                           'u_min': 'limits.u_min', 'u_max': 'limits.u_max'}
+def vehicle_to_parameters(vehicle, fields=VEHICLE_ROTORS):
+    """Return {ros name: value} of a VehicleParams (the inverse of the above)."""
+    out = {}
+    for f in fields:
+        value = getattr(vehicle, f)
+        if f == 'rotor_positions_m':
+            value = [float(c) for p in value for c in p]
+        elif f == 'rotor_directions':
+            value = [int(d) for d in value]
+        elif isinstance(value, tuple):
+            value = [float(c) for c in value]
+        out[VEHICLE_PARAMETER_NAMES[f]] = value
+    return out
 
 
 def declare_all(node, spec):

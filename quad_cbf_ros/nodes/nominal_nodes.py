@@ -13,20 +13,16 @@ stamp in seconds (simulation time starts at 0).
 from .common import (as_float, as_floats, as_list, as_str, COMMAND_QOS,
                      command_to_wrench, declare_all, InputRejected, ODOM_QOS,
                      odometry_to_state, ParameterError, run_node, stamp_to_ns,
-                     vehicle_from_parameters, write_stats)
+                     VEHICLE_BODY, vehicle_from_parameters, vehicle_parameters,
+                     write_stats)
 from ..core.controllers import (BARREL_ROLL_COMMAND, ConstantCommand, PDGains,
                                 PDTracker, SpiralReference)
-from ..core.vehicle import VehicleParams
 
-_V = VehicleParams()
 _R = SpiralReference()
 _G = PDGains()
 
 VEHICLE_PARAMETERS = {
-    'vehicle.mass': (_V.mass_kg, 'Vehicle mass, kg.'),
-    'vehicle.inertia': (as_list(_V.inertia_kgm2), 'Body inertia diagonal, kg m^2.'),
-    'limits.u_min': (as_list(_V.u_min), 'Output lower bounds [f_T, tau_x, tau_y, tau_z].'),
-    'limits.u_max': (as_list(_V.u_max), 'Output upper bounds [f_T, tau_x, tau_y, tau_z].'),
+    **vehicle_parameters(VEHICLE_BODY),
     'body_frame': ('base_link', 'frame_id of the published command.'),
 }
 PD_PARAMETERS = dict(VEHICLE_PARAMETERS, **{

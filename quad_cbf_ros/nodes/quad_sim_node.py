@@ -4,8 +4,13 @@
 Publishes ``odom`` (nav_msgs/Odometry, REP 105: pose in ``world_frame``,
 twist in ``body_frame``) at ``control_rate_hz`` and ``/clock`` with the
 simulation time; applies ``wrench_safe`` (geometry_msgs/WrenchStamped, body
-frame: force.z = collective thrust, torque = body torques), clipped to the
-input limits as real actuators saturate, on every physics step.
+frame: force.z = collective thrust, torque = body torques) through the
+vehicle's actuator on every physics step: by default four rotors (the
+allocation inverse of eq. (3), a first-order thrust lag
+``vehicle.motor_time_constant_s``, each rotor clipped to
+``limits.rotor_thrust_min_n..max_n`` and its force applied at its arm), or
+with ``actuator: wrench`` the command clipped to the input box (the paper's
+idealisation). A command the rotors cannot make is counted (``clipped``).
 
 Modes
 -----
@@ -25,22 +30,23 @@ exits with code 0.
 
 import time
 
-from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str,
-                     CLOCK_QOS, COMMAND_QOS, declare_all, InputRejected,
-                     ns_to_stamp, ODOM_QOS, ParameterError, run_node,
-                     stamp_to_ns, state_to_odometry, vehicle_from_parameters,
-                     wrench_to_command, write_stats)
+from .common import (as_bool, as_float, as_floats, as_int, as_str, CLOCK_QOS,
+                     COMMAND_QOS, declare_all, InputRejected, ns_to_stamp,
+                     ODOM_QOS, ParameterError, run_node, stamp_to_ns,
+                     state_to_odometry, vehicle_from_parameters,
+                     vehicle_parameters, VEHICLE_ROTORS, wrench_to_command,
+                     write_stats)
+from ..core.actuator import ACTUATORS
 from ..core.dynamics import State
-from ..core.vehicle import VehicleParams
 
 NODE_NAME = 'quad_sim'
-_V = VehicleParams()
 
 PARAMETERS = {
-    'vehicle.mass': (_V.mass_kg, 'Vehicle mass, kg.'),
-    'vehicle.inertia': (as_list(_V.inertia_kgm2), 'Body inertia diagonal, kg m^2.'),
-    'limits.u_min': (as_list(_V.u_min), 'Actuator lower bounds [f_T, tau_x, tau_y, tau_z].'),
-    'limits.u_max': (as_list(_V.u_max), 'Actuator upper bounds [f_T, tau_x, tau_y, tau_z].'),
+    **vehicle_parameters(VEHICLE_ROTORS),
+    'actuator': ('rotors', "'rotors': the command goes through the four rotors (allocation "
+                           'inverse, lag, thrust range), each force at its arm; '
+                           "'wrench': the command, clipped to limits.u_min/u_max, "
+                           'at the centre of mass (the paper).'),
     'initial_state.position_m': ([0.0, 0.0, 3.0], 'Initial position, m, world.'),
     'initial_state.velocity_mps': ([0.0, 0.0, 0.0], 'Initial velocity, m/s, world.'),
     'initial_state.rpy_rad': ([0.0, 0.0, 0.0], 'Initial Z-Y-X roll, pitch, yaw, rad.'),
@@ -99,6 +105,10 @@ def settings_from_parameters(v):
                                           v['start_after_subscribers'])
     s['initial_command'] = vehicle.clip(
         as_floats('initial_command', v['initial_command'], 4))
+    s['actuator'] = as_str('actuator', v['actuator'])
+    if s['actuator'] not in ACTUATORS:
+        raise ParameterError(f'parameter actuator: expected one of {list(ACTUATORS)}, '
+                             f"got {s['actuator']!r}")
     s['world_frame'] = as_str('world_frame', v['world_frame'])
     s['body_frame'] = as_str('body_frame', v['body_frame'])
     return s
@@ -123,7 +133,8 @@ def make_node(**node_kwargs):
             values = declare_all(self, PARAMETERS)
             s = self._s = settings_from_parameters(values)
             self._sim = PyBulletQuadSim(s['vehicle'], s['state'],
-                                        physics_rate_hz=s['physics_rate_hz'])
+                                        physics_rate_hz=s['physics_rate_hz'],
+                                        actuator=s['actuator'])
             self._odom_pub = self.create_publisher(Odometry, 'odom', ODOM_QOS)
             self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
             self.create_subscription(WrenchStamped, 'wrench_safe', self._on_cmd,
@@ -173,11 +184,18 @@ def make_node(**node_kwargs):
             self.counts['clock'] += 1
 
         def _apply(self, u):
-            clipped = self._s['vehicle'].clip(u)
-            if not self._np.array_equal(clipped, u):
-                self.counts['clipped'] += 1
-            self._u = clipped
-            self._sim.step(clipped, self._s['substeps'])
+            veh = self._s['vehicle']
+            if self._s['actuator'] == 'rotors':
+                # the rotors saturate (in the actuator); count it
+                if not veh.is_realizable(u):
+                    self.counts['clipped'] += 1
+                self._u = u
+            else:
+                clipped = veh.clip(u)
+                if not self._np.array_equal(clipped, u):
+                    self.counts['clipped'] += 1
+                self._u = clipped
+            self._sim.step(self._u, self._s['substeps'])
 
         def _wait_for_graph(self, executor):
             need = self._s['start_after_subscribers']

@@ -3,20 +3,20 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 1494699085
+    nanoseconds: 1294333930
   files:
   - duration:
-      nanoseconds: 1494699085
+      nanoseconds: 1294333930
     message_count: 2000
     path: bag.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797065404556151667
+      nanoseconds_since_epoch: 1797444777210130191
   message_count: 2000
   relative_file_paths:
   - bag.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1797065404556151667
+    nanoseconds_since_epoch: 1797444777210130191
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 500
