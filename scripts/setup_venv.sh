@@ -10,9 +10,28 @@ python="${PYTHON:-python3}"
 if [ ! -x "$venv/bin/python" ]; then
   "$python" -m venv "$venv"
 fi
-# the marker holds a hash of the requirement files that were installed
+# Print a requirements file and, recursively, every file it includes with
+# -r/--requirement (relative to its own directory, as pip reads them).
+req_files() {
+  local file="$1" dir line inc
+  dir="$(dirname "$file")"
+  echo "$file"
+  while IFS= read -r line || [ -n "$line" ]; do
+    case "$line" in
+      -r\ *|--requirement\ *|--requirement=*)
+        inc="${line#-r }"; inc="${inc#--requirement }"; inc="${inc#--requirement=}"
+        inc="${inc%%#*}"; inc="${inc%"${inc##*[![:space:]]}"}"
+        case "$inc" in /*) ;; *) inc="$dir/$inc" ;; esac
+        req_files "$inc" ;;
+    esac
+  done < "$file"
+}
+# the marker holds a hash of the requirement files that were installed: the
+# given file and everything it includes, so that a change to any of them
+# re-installs
 stamp="$venv/.installed-$(basename "$req")"
-hash="$(cat "$root/requirements.txt" "$root/requirements-test.txt" "$req" | sha256sum | cut -c1-16)"
+mapfile -t files < <(req_files "$req")
+hash="$(cat "${files[@]}" | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$hash" ]; then
   "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$req"
   echo "$hash" > "$stamp"
