@@ -43,6 +43,17 @@ Usage::
     PYTHONPATH=. python bench/falsify.py --seed 1 --only 17   # the same way
     PYTHONPATH=. python bench/falsify.py --trials 300 --seed 1 --kind hover
 
+On a Dask cluster (``pip install -r requirements-bench.txt``; the
+scheduler and every worker started from the same checkout and venv, with
+``PYTHONPATH`` set to the checkout, see the README)::
+
+    python bench/falsify.py --trials 100000 --seed 1 \
+        --dask-scheduler tcp://10.0.0.5:8786 --json /tmp/falsify.json
+
+one task per trial with the same per-trial seeds: the summary and the
+records are those of a local run of the same ``--trials/--seed`` except
+:data:`RUN_FIELDS` and :data:`RECORD_TIMING_FIELDS`.
+
 ``--kind`` forces one nominal kind on every trial (same boxes, vehicles and
 initial states as without it); ``hover`` (hover thrust, no torque) is a
 benign baseline that tells apart what the adversary causes from what the
@@ -56,12 +67,20 @@ filter had verified the rows at the sample instant.
 """
 
 import argparse
+import functools
+import hashlib
+import importlib.metadata
+import importlib.util
+import itertools
 import json
 import math
 import multiprocessing
 import os
+import platform
+import signal
 import sys
 import time
+import uuid
 
 import numpy as np
 
@@ -582,6 +601,11 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None):
     return record
 
 
+def _ignore_sigint():
+    """Pool initializer: Ctrl-C is the parent's to handle (it terminates)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _run_indexed(args):
     """Pool entry point: (index, seed, duration, solver, kind) -> (i, record)."""
     index, seed, duration_s, solver, kind = args
@@ -591,41 +615,296 @@ def _run_indexed(args):
 
 
 # -- the campaign ----------------------------------------------------------
+#: summary fields that say where and how fast a campaign ran, not what it
+#: found: a Dask campaign's summary equals the local one's without them
+RUN_FIELDS = ('elapsed_s', 'workers', 'engine')
+#: per-trial record fields that are wall-clock times (the rest is a function
+#: of the trial's seed, duration, solver and kind)
+RECORD_TIMING_FIELDS = ('wall_s', 'max_step_time_s')
+#: trials submitted to a Dask cluster ahead of the results (bounds the
+#: scheduler's and the client's memory in campaigns of 10^5-10^6 trials)
+DASK_IN_FLIGHT = 4096
+
+
 def run_campaign(trials, seed, workers=None, duration_s=None, solver='osqp',
-                 progress=None, kind=None):
+                 progress=None, kind=None, dask_scheduler=None,
+                 dask_timeout_s=10.0):
     """
     Run trials 0..trials-1 of campaign ``seed``; return (summary, records).
 
-    ``workers`` processes (default os.cpu_count()) with the 'spawn' start
-    method; workers <= 1 runs in this process. ``progress(done, total)`` is
-    called after every trial; ``kind`` forces the nominal's kind.
+    Parameters
+    ----------
+    trials, seed : int
+        Trial i runs with the seed ``trial_seed(seed, i)``.
+    workers : int, optional
+        Local processes (default os.cpu_count()) with the 'spawn' start
+        method; <= 1 runs in this process. Ignored with ``dask_scheduler``.
+    duration_s, solver, kind
+        As :func:`run_trial`.
+    progress : callable, optional
+        ``progress(done, total)``, called after every finished trial.
+    dask_scheduler : str, optional
+        Address of a running Dask scheduler (``tcp://host:8786``): the
+        trials run on its workers instead (see :func:`_dask_trials`).
+    dask_timeout_s : float
+        How long to wait for the scheduler, and for a first worker.
+
+    Returns
+    -------
+    (dict, list of dict)
+        The summary (:func:`summarize`) and the records, in trial order.
+        Both are the same, except :data:`RUN_FIELDS` and
+        :data:`RECORD_TIMING_FIELDS`, whatever runs the trials.
+
+    Raises
+    ------
+    DaskCampaignError
+        The Dask campaign cannot run (no scheduler, no worker, workers
+        that differ from this process, a trial that killed its workers).
+
     """
-    workers = (os.cpu_count() or 1) if workers is None else int(workers)
     jobs = [(i, trial_seed(seed, i), duration_s, solver, kind)
             for i in range(trials)]
     records = [None] * trials
     t0 = time.perf_counter()
-    if workers <= 1 or trials <= 1:
-        results = map(_run_indexed, jobs)
-        pool = None
+    pool = None
+    if dask_scheduler is not None:
+        engine = {'kind': 'dask', 'scheduler': dask_scheduler}
+        results = _dask_trials(jobs, dask_scheduler, dask_timeout_s, engine)
     else:
-        pool = multiprocessing.get_context('spawn').Pool(min(workers, trials))
-        results = pool.imap_unordered(_run_indexed, jobs, chunksize=1)
+        workers = (os.cpu_count() or 1) if workers is None else int(workers)
+        engine = {'kind': 'local', 'processes': max(1, min(workers, trials))}
+        if workers <= 1 or trials <= 1:
+            results = map(_run_indexed, jobs)
+        else:
+            pool = multiprocessing.get_context('spawn').Pool(
+                min(workers, trials), initializer=_ignore_sigint)
+            results = pool.imap_unordered(_run_indexed, jobs, chunksize=1)
     try:
         for done, (i, rec) in enumerate(results, 1):
             records[i] = rec
             if progress is not None:
                 progress(done, trials)
+    except BaseException:
+        if pool is not None:           # Ctrl-C or a failed trial: stop now
+            pool.terminate()
+            pool.join()
+            pool = None
+        raise
     finally:
+        if hasattr(results, 'close'):  # the Dask generator: cancel, close
+            results.close()
         if pool is not None:
             pool.close()
             pool.join()
     elapsed = time.perf_counter() - t0
-    return summarize(records, seed, workers, elapsed, duration_s, solver), records
+    if dask_scheduler is not None:
+        workers = engine.get('threads', 0)
+    summary = summarize(records, seed, workers, elapsed, duration_s, solver,
+                        engine)
+    return summary, records
 
 
-def summarize(records, seed, workers, elapsed_s, duration_s, solver):
-    """Return the campaign summary (a JSON-able dict) of the records."""
+# -- campaigns on a Dask cluster ------------------------------------------
+class DaskCampaignError(RuntimeError):
+    """A campaign cannot run on the Dask cluster (the message says why)."""
+
+
+class WorkerMismatch(DaskCampaignError):
+    """A Dask worker runs other code or library versions than the client."""
+
+
+@functools.lru_cache(maxsize=None)
+def fingerprint():
+    """
+    Return what a trial's result depends on besides its arguments.
+
+    Returns
+    -------
+    dict
+        Python (major.minor) and machine architecture, the versions of
+        numpy, scipy, osqp and daqp, and SHA-256 digests (16 hex digits) of
+        this file and of the sources of ``quad_cbf_ros.core``. A Dask worker
+        runs a trial only if its fingerprint equals the client's.
+
+    """
+    import quad_cbf_ros.core as core
+
+    def digest(paths, root):
+        h = hashlib.sha256()
+        for path in paths:
+            h.update(os.path.relpath(path, root).encode())
+            with open(path, 'rb') as fh:
+                h.update(hashlib.sha256(fh.read()).digest())
+        return h.hexdigest()[:16]
+
+    core_dir = os.path.dirname(os.path.abspath(core.__file__))
+    core_files = sorted(os.path.join(core_dir, name)
+                        for name in os.listdir(core_dir)
+                        if name.endswith('.py'))
+    here = os.path.abspath(__file__)
+    out = {'python': '.'.join(platform.python_version_tuple()[:2]),
+           'machine': platform.machine()}
+    for name in ('numpy', 'scipy', 'osqp', 'daqp'):
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    out['falsify.py'] = digest([here], os.path.dirname(here))
+    out['quad_cbf_ros.core'] = digest(core_files, core_dir)
+    return out
+
+
+def _run_on_worker(job, expected):
+    """
+    Dask task: check the worker's :func:`fingerprint`, then run the trial.
+
+    Raises :class:`WorkerMismatch` (no retry: it would fail again) naming
+    the worker and what differs from the client.
+    """
+    mine = fingerprint()
+    if mine != expected:
+        try:
+            from distributed import get_worker
+            where = get_worker().address
+        except (ImportError, ValueError):
+            where = platform.node()
+        raise WorkerMismatch(_mismatch(where, expected, mine))
+    return _run_indexed(job)
+
+
+def _mismatch(worker, expected, theirs):
+    """Return the message: how ``worker``'s fingerprint differs."""
+    diff = ', '.join(f'{key}: client {expected.get(key)!r}, worker '
+                     f'{theirs.get(key)!r}'
+                     for key in sorted(set(theirs) | set(expected))
+                     if theirs.get(key) != expected.get(key))
+    return (f'worker {worker} differs from the client ({diff}); run every '
+            'worker from the same checkout and venv as the client')
+
+
+def _campaign_module():
+    """
+    Return this file as the module ``falsify``, as the workers import it.
+
+    Run as a script this file is ``__main__``; the tasks must name
+    functions of a module the workers can import, and
+    ``Client.upload_file`` makes this file importable there as ``falsify``.
+    """
+    path = os.path.abspath(__file__)
+    mod = sys.modules.get('falsify')
+    if mod is not None and os.path.abspath(mod.__file__) == path:
+        return mod
+    spec = importlib.util.spec_from_file_location('falsify', path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules['falsify'] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _dask_trials(jobs, address, timeout_s, engine):
+    """
+    Run ``jobs`` on the Dask cluster at ``address``; yield (index, record).
+
+    Connects to the scheduler (``timeout_s``), waits up to ``timeout_s``
+    for a first worker, uploads this file to the workers (and to those that
+    join later), then keeps up to :data:`DASK_IN_FLIGHT` trials submitted,
+    one task per trial, and yields each as it finishes. Every task checks
+    that its worker's :func:`fingerprint` is the client's. A worker that
+    dies loses only its running trials: the scheduler runs them again
+    elsewhere (a trial that killed ``distributed.scheduler.allowed-failures``
+    + 1 workers stops the campaign). Closing the generator (the end,
+    Ctrl-C, an error) cancels what is still pending and closes the client.
+    ``engine`` receives the number of workers and threads at the start.
+    """
+    try:
+        from distributed import as_completed, Client, KilledWorker
+    except ImportError as exc:
+        raise DaskCampaignError(
+            f'--dask-scheduler needs dask.distributed ({exc}); install '
+            'requirements-bench.txt') from None
+    from distributed.comm.addressing import get_address_host_port
+    try:                               # a bad address, before any client
+        get_address_host_port(address)
+    except ValueError as exc:
+        raise DaskCampaignError(f'bad Dask scheduler address {address!r}: '
+                                f'{exc}') from None
+    except NotImplementedError:        # a scheme without host:port
+        pass
+    mod = _campaign_module()
+    try:
+        client = Client(address, timeout=timeout_s, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise DaskCampaignError(f'cannot reach the Dask scheduler at '
+                                f'{address}: {exc}') from None
+    pending = {}
+    try:
+        try:
+            client.wait_for_workers(1, timeout=timeout_s)
+        except (OSError, TimeoutError) as exc:
+            raise DaskCampaignError(f'no Dask worker joined the scheduler at '
+                                    f'{address} within {timeout_s:g} s '
+                                    f'({exc})') from None
+        nthreads = client.nthreads()
+        engine['workers'] = len(nthreads)
+        engine['threads'] = sum(nthreads.values())
+        if max(nthreads.values()) > 1:
+            print('falsify.py: note: workers with several threads run trials '
+                  'side by side in one process (one core, the GIL); start '
+                  'them with --nthreads 1 --nworkers N', file=sys.stderr)
+        try:
+            client.upload_file(mod.__file__)
+            fingerprints = client.run(mod.fingerprint)
+        except Exception as exc:  # noqa: BLE001 - the worker's error, named
+            raise DaskCampaignError(
+                f'the Dask scheduler or workers cannot import {mod.__file__} '
+                f'({type(exc).__name__}: {exc}); start the scheduler and every '
+                'worker from the same checkout and venv as the client, with '
+                'PYTHONPATH=<checkout>') from None
+        expected = mod.fingerprint()
+        for worker, theirs in sorted(fingerprints.items()):
+            if theirs != expected:
+                raise DaskCampaignError(_mismatch(worker, expected, theirs))
+        token = uuid.uuid4().hex[:8]
+        todo = iter(jobs)
+        done = as_completed(loop=client.loop)
+
+        def submit(job):
+            fut = client.submit(mod._run_on_worker, job, expected,
+                                key=f'falsify-{token}-{job[0]}', pure=False)
+            pending[fut.key] = (fut, job)
+            done.add(fut)
+
+        for job in itertools.islice(todo, DASK_IN_FLIGHT):
+            submit(job)
+        for fut in done:
+            _, job = pending.pop(fut.key)
+            try:
+                index, record = fut.result()
+            except KilledWorker as exc:
+                raise DaskCampaignError(
+                    f'trial {job[0]} (seed {job[1]}) killed the workers that '
+                    f'ran it ({exc}); replay it here with --replay '
+                    f'{job[1]}') from None
+            except mod.DaskCampaignError as exc:
+                raise DaskCampaignError(str(exc)) from None
+            for nxt in itertools.islice(todo, 1):
+                submit(nxt)
+            yield index, record
+    finally:
+        if pending:
+            client.cancel([fut for fut, _ in pending.values()], force=True)
+        client.close()
+
+
+def summarize(records, seed, workers, elapsed_s, duration_s, solver,
+              engine=None):
+    """
+    Return the campaign summary (a JSON-able dict) of the records.
+
+    ``workers``, ``elapsed_s`` and ``engine`` (what ran the trials, a dict)
+    are recorded as given: they are the :data:`RUN_FIELDS`.
+    """
     viol = [r for r in records if r['max_violation_m'] > VIOLATION_THRESHOLD_M]
     viol_nr = [r for r in viol if not r['relaxed']]
     relaxed = [r for r in records if r['relaxed']]
@@ -687,6 +966,7 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver):
         'by_kind': kinds,
         'elapsed_s': elapsed_s,
         'workers': workers,
+        'engine': engine if engine is not None else {'kind': 'local'},
     }
 
 
@@ -713,9 +993,12 @@ def print_summary(summary, out=None):
     out = sys.stdout if out is None else out
     s = summary
     smp = s['sampling']
+    engine = s.get('engine') or {}
+    where = (f" on the Dask cluster at {engine['scheduler']}"
+             if engine.get('kind') == 'dask' else '')
     lines = [
         f"{s['trials']} trials (seed {s['seed']}, solver {s['solver']}, "
-        f"{s['workers']} workers) in {s['elapsed_s']:.1f} s",
+        f"{s['workers']} workers{where}) in {s['elapsed_s']:.1f} s",
         f"  violating (> {s['violation_threshold_m'] * 1e3:g} mm outside): "
         f"{s['violating_trials']}, of which never relaxed: "
         f"{s['violating_without_relaxation']}",
@@ -803,6 +1086,35 @@ def _print_record(record, out=None):
             print(f'{key}: {json.dumps(val)}', file=out)
 
 
+class Progress:
+    """
+    Print a campaign's progress to stderr as trials finish.
+
+    A line every 5 % of the trials, and at least every ``every_s`` seconds,
+    with the rate and the estimated time left.
+    """
+
+    def __init__(self, every_s=30.0, out=None):
+        """Print to ``out`` (default stderr), at least every ``every_s`` s."""
+        self.every_s = every_s
+        self.out = out
+        self.t0 = time.perf_counter()
+        self.last = self.t0
+
+    def __call__(self, done, total):
+        """Report that ``done`` of ``total`` trials have finished."""
+        now = time.perf_counter()
+        if (done % max(1, total // 20) and done != total
+                and now - self.last < self.every_s):
+            return
+        self.last = now
+        rate = done / max(now - self.t0, 1e-9)
+        left = f', {(total - done) / rate:.0f} s left' if done < total else ''
+        print(f'  {done}/{total} trials ({rate:.2f}/s{left})',
+              file=self.out if self.out is not None else sys.stderr,
+              flush=True)
+
+
 def main(argv=None):
     """Command-line entry point."""
     ap = argparse.ArgumentParser(
@@ -810,7 +1122,15 @@ def main(argv=None):
     ap.add_argument('--trials', type=int, default=100)
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--json', help='write summary and records to this file')
-    ap.add_argument('--workers', type=int, default=os.cpu_count() or 1)
+    ap.add_argument('--workers', type=int, default=None,
+                    help='local processes (default: one per core)')
+    ap.add_argument('--dask-scheduler', metavar='ADDRESS',
+                    help='run the trials on the Dask cluster of this running '
+                    'scheduler (e.g. tcp://10.0.0.5:8786) instead of local '
+                    'processes; the summary is that of a local run')
+    ap.add_argument('--dask-timeout', type=float, default=10.0, metavar='S',
+                    help='seconds to wait for the scheduler and for a first '
+                    'worker (default 10)')
     ap.add_argument('--duration-s', type=float, default=None,
                     help='trial duration (default: drawn per trial, 5..10 s);'
                     ' pass the same value to a replay')
@@ -824,6 +1144,9 @@ def main(argv=None):
     ap.add_argument('--only', type=int, metavar='I',
                     help='re-run trial I of --seed and print details')
     args = ap.parse_args(argv)
+    if args.dask_scheduler is not None and args.workers is not None:
+        ap.error('--workers and --dask-scheduler exclude each other (the '
+                 "cluster's worker threads run the trials)")
     if args.replay is not None or args.only is not None:
         seed = args.replay if args.replay is not None else \
             trial_seed(args.seed, args.only)
@@ -833,15 +1156,21 @@ def main(argv=None):
         diagnose(rec)
         return 0
 
-    def progress(done, total):
-        if done % max(1, total // 20) == 0 or done == total:
-            print(f'  {done}/{total} trials', file=sys.stderr, flush=True)
-
-    summary, records = run_campaign(args.trials, args.seed, args.workers,
-                                    args.duration_s, args.solver, progress,
-                                    args.kind)
+    try:
+        summary, records = run_campaign(
+            args.trials, args.seed, args.workers, args.duration_s, args.solver,
+            Progress(), args.kind, dask_scheduler=args.dask_scheduler,
+            dask_timeout_s=args.dask_timeout)
+    except DaskCampaignError as exc:
+        print(f'falsify.py: error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print('falsify.py: interrupted; the pending trials were cancelled',
+              file=sys.stderr)
+        return 130
     print_summary(summary)
     if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, 'w') as fh:
             json.dump({'summary': summary, 'trials': records}, fh, indent=1)
         print(f'wrote {args.json}')
