@@ -456,6 +456,7 @@ def print_summary(report):
 def main(argv=None):
     """Run the benchmark and write the JSON report."""
     args = parse_args(argv)
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     report = {'command_line': shlex.join([sys.executable] + sys.argv),
               'machine': machine_info(), 'source': source_info()}
     t_start = time.perf_counter()
