@@ -115,7 +115,9 @@ import time
 import numpy as np
 
 from .barriers import BarrierGains, BarrierModel, FACES, SafeBox
+from .controllers import BackupController
 from .extra_barriers import BodyRateBarrier, FlipGate
+from .observer import DisturbanceObserver
 from .qp import available_backends, INF, make_backend, QPStatus
 from .rotor_set import RotorInputSet
 from .vehicle import _scalar, _vec, VehicleParams
@@ -123,8 +125,12 @@ from .vehicle import _scalar, _vec, VehicleParams
 
 #: the filter's input sets, see FilterConfig.input_model
 INPUT_MODELS = ('rotors', 'box')
+#: what relaxed steps return, see FilterConfig.recovery
+RECOVERIES = ('backup', 'least_violation')
 #: a nominal passes through unchanged only with its rotors in range to this, N
 PASS_THROUGH_ROTOR_N = 1e-9
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
 
 
 class FilterStatus(enum.Enum):
@@ -199,6 +205,29 @@ class FilterConfig:
         below the torque authority.
     flip_gains : tuple of 2 floats > 0
         alpha of the brake and of the flip-budget conditions (1/s).
+    disturbance_observer : bool
+        Estimate the external force (:mod:`.observer`) from the states and
+        commands, shift the rows by it and tighten them by its error bound.
+        Needs the state's time: ``SafetyFilter.step(x, u, t_s)``; without
+        ``t_s`` the filter behaves as without the observer.
+    disturbance_bandwidth_rps : float > 0
+        L of the observer, rad/s (its estimate follows d with ``1 / L``).
+    disturbance_rate_bound_nps : float >= 0
+        Assumed bound on |d'| per axis, N/s; adds ``b_d / L`` to the bound.
+    disturbance_initial_bound_n : float >= 0
+        Assumed bound on |d| per axis when the observer (re)starts, N.
+    disturbance_timeout_s : float > 0
+        A gap between states longer than this restarts the observer, s.
+    disturbance_noise_sigmas : float >= 0
+        The bound's noise term is this many standard deviations of the
+        estimate's noise (estimated online from the innovations).
+    recovery : str
+        What a relaxed step returns when no command meets the rows:
+        'backup' (default) the QP's least relaxation, but never less thrust
+        than attitude control needs at the vehicle's tilt (the floor of
+        :class:`.controllers.BackupController`), and then the backup's
+        levelling torques; 'least_violation' the least relaxation alone
+        (and, at zero thrust with the input box, a righting torque).
 
     """
 
@@ -224,6 +253,13 @@ class FilterConfig:
     flip_commit_accel_rps2: float = 60.0
     flip_brake_decel_rps2: float = 60.0
     flip_gains: tuple = (10.0, 10.0)
+    disturbance_observer: bool = True
+    disturbance_bandwidth_rps: float = 3.0
+    disturbance_rate_bound_nps: float = 0.0
+    disturbance_initial_bound_n: float = 2.0
+    disturbance_timeout_s: float = 0.1
+    disturbance_noise_sigmas: float = 3.0
+    recovery: str = 'backup'
 
     def __post_init__(self):
         """Validate every field; raise ValueError naming the first bad one."""
@@ -278,6 +314,22 @@ class FilterConfig:
             raise ValueError(f'rate_gain: expected a value > 0, got {gain!r}')
         object.__setattr__(self, 'rate_gain', gain)
         self._validate_flip_gate()
+        if self.recovery not in RECOVERIES:
+            raise ValueError(f'recovery: expected one of {list(RECOVERIES)}, got '
+                             f'{self.recovery!r}')
+        if not isinstance(self.disturbance_observer, bool):
+            raise ValueError('disturbance_observer: expected true or false, got '
+                             f'{self.disturbance_observer!r}')
+        for name, positive in (('disturbance_bandwidth_rps', True),
+                               ('disturbance_rate_bound_nps', False),
+                               ('disturbance_initial_bound_n', False),
+                               ('disturbance_timeout_s', True),
+                               ('disturbance_noise_sigmas', False)):
+            val = _scalar(name, getattr(self, name))
+            if val < 0.0 or (positive and val == 0.0):
+                raise ValueError(f'{name}: expected a value {">" if positive else ">="}'
+                                 f' 0, got {val!r}')
+            object.__setattr__(self, name, val)
 
     def _validate_flip_gate(self):
         """Validate the flip_* fields; raise ValueError naming the field."""
@@ -378,6 +430,18 @@ class FilterResult:
         How far (N) the command's rotor thrusts ``A^-1 u`` lie outside the
         rotors' range: at most 1e-6 with ``input_model='rotors'``; with
         'box' it tells whether the rotors could make the command.
+    disturbance_n : ndarray (3,)
+        The observer's force estimate the rows used (world frame, N); zeros
+        without the observer or without ``t_s``.
+    disturbance_bound_n : ndarray (3,)
+        Its error bound per world axis (N) by which the rows were tightened.
+    tightening_m : float
+        The largest row tightening in force this step, m (rows divided by
+        Q_k): how much of the box the uncertainty costs.
+    disturbance_beyond_authority : bool
+        True when holding the vehicle against the estimate would take more
+        thrust than the rotors have (``|m G z_I - d_hat| > f_T,max``): the
+        observer sees a force the vehicle cannot reject.
     state : ndarray (13,)
         The state the command was computed for.
 
@@ -396,18 +460,24 @@ class FilterResult:
     solver_message: str
     rescued: bool
     rotor_violation_n: float
+    disturbance_n: np.ndarray
+    disturbance_bound_n: np.ndarray
+    tightening_m: float
+    disturbance_beyond_authority: bool
     state: np.ndarray
     _rows: np.ndarray = field(repr=False)
     _filter: object = field(repr=False)
+    _bounds: tuple = field(repr=False)
 
     @cached_property
     def barriers(self):
         """v_0..v_4 per face at ``command``, shape (6, 5), FACES order."""
         model = self._filter.model
+        lo, hi = self._bounds
         out = np.empty((6, 5))
         out[:, 0:2] = model.state_barriers(self.state)
-        out[0::2, 2:5] = (self._rows - model.row_lower).reshape(3, 3)
-        out[1::2, 2:5] = (model.row_upper - self._rows).reshape(3, 3)
+        out[0::2, 2:5] = (self._rows - lo).reshape(3, 3)
+        out[1::2, 2:5] = (hi - self._rows).reshape(3, 3)
         return out
 
     @property
@@ -424,13 +494,13 @@ class FilterResult:
         10 * row_tolerance of it.
         """
         filt = self._filter
-        model = filt.model
+        row_lo, row_hi = self._bounds
         # the QP aims buffer_m inside the rows: count that as "at the bound"
         near = -(filt.config.buffer_m * filt.row_scale
                  + 10.0 * filt.config.row_tolerance)
         axis = np.repeat(np.arange(3), 3)
-        lo = axis[(model.row_lower - self._rows) >= near] * 2
-        hi = axis[(self._rows - model.row_upper) >= near] * 2 + 1
+        lo = axis[(row_lo - self._rows) >= near] * 2
+        hi = axis[(self._rows - row_hi) >= near] * 2 + 1
         return tuple(FACES[i] for i in sorted(set(lo.tolist())
                                               | set(hi.tolist())))
 
@@ -512,6 +582,22 @@ class SafetyFilter:
             self._region = self._thrust_limits
         #: reports rotor_violation_n in either input model
         self._rotor_check = self._rotors or RotorInputSet(veh)
+        self._observer = None
+        if cfg.disturbance_observer:
+            self._observer = DisturbanceObserver(
+                veh, cfg.disturbance_bandwidth_rps, cfg.disturbance_rate_bound_nps,
+                cfg.disturbance_initial_bound_n, cfg.disturbance_timeout_s,
+                cfg.disturbance_noise_sigmas)
+        #: per row, Gamma_k2 / m: the row moves by this per N of force on
+        #: its axis (the force enters r'' only, held over the horizon)
+        self._force_gain = (self.model.gamma[np.repeat(np.arange(3), 3),
+                                             orders, 2] / veh.mass_kg)
+        #: the rows' bounds of this step (tightened by the observer's bound)
+        self._row_lo, self._row_hi = self.model.row_lower, self.model.row_upper
+        self._est = None
+        self._backup = None
+        if cfg.recovery == 'backup':
+            self._backup = BackupController(veh, self.box)
         self._build_problem()
         self._f_interval = self._thrust_limits
         self._last_command = self.hover_command()
@@ -606,7 +692,7 @@ class SafetyFilter:
         return u
 
     # -- the step --------------------------------------------------------
-    def step(self, x, u_nominal):
+    def step(self, x, u_nominal, t_s=None):
         """
         Filter one nominal command.
 
@@ -617,6 +703,11 @@ class SafetyFilter:
             quaternion.
         u_nominal : array (4,)
             Nominal [f_T (N), tau_x, tau_y, tau_z (N m, body)], finite.
+        t_s : float or None
+            The time of the state x, s (any epoch). With it the disturbance
+            observer (if configured) takes x and the last returned command,
+            and the rows use its estimate and bound; without it the filter
+            works on its own model alone.
 
         Returns
         -------
@@ -639,8 +730,14 @@ class SafetyFilter:
         if not math.isfinite(float(x.sum()) + float(u0.sum())):
             raise ValueError('filter: state or nominal command is not finite')
         c, a = self.model.lifted_rows(x)
-        lo = self.model.row_lower
-        hi = self.model.row_upper
+        est = None
+        if t_s is not None and self._observer is not None:
+            est = self._observer.update(t_s, x, self._last_command)
+            c, lo, hi = self._robust_rows(c, est)
+        else:
+            lo, hi = self.model.row_lower, self.model.row_upper
+        self._row_lo, self._row_hi = lo, hi
+        self._est = est
         rate = self._rate
         if rate is not None:
             self._set_rate_box(x)
@@ -680,7 +777,18 @@ class SafetyFilter:
             status = FilterStatus.RELAXED      # the box holds, a helper not
         elif cmd is not None and converged:
             status = FilterStatus.RELAXED      # the least relaxation
-            if cmd[0] <= 1e-9 and self._rotors is None:
+            backup = None if self._backup is None else self._backup(0.0, x)
+            if backup is not None and cmd[0] < self._backup.last_floor_n:
+                # The least relaxation cuts the thrust below what attitude
+                # control needs (rotors make no torque without thrust): an
+                # inverted vehicle would fall inverted. Keep that thrust and
+                # level with the backup's torques (the rows barely depend
+                # on torque at such a thrust).
+                cmd = self._admissible(np.array((
+                    self._backup.last_floor_n, *backup[1:4])))
+                g = self._rows_at(c, a, cmd)
+                message = f'{message}; recovery: thrust floor and backup torques'
+            elif cmd[0] <= 1e-9 and self._rotors is None:
                 # The least relaxation cut the thrust: then no box row
                 # depends on the torque, and the nominal's torque can hold
                 # an inverted vehicle inverted while it falls. Use that
@@ -691,8 +799,14 @@ class SafetyFilter:
         else:
             cmd, g = self._fallback(c, a, u0, cmd)
             status = FilterStatus.FALLBACK
-        self._last_command = cmd
         return self._result(x, cmd, status, g, t0, iters, message, rescued)
+
+    def _admissible(self, u):
+        """Return u (4,) made admissible: the priority mixer with rotors."""
+        veh = self.config.vehicle
+        if self._rotors is not None:
+            return self._rotors.allocate(u, veh.u_min, veh.u_max)
+        return veh.clip(u)
 
     #: natural frequency (rad/s) and damping of the righting torque
     _RIGHTING_WN = 8.0
@@ -722,6 +836,26 @@ class SafetyFilter:
         return (min(max(float(tau[0]), lo[1]), hi[1]),
                 min(max(float(tau[1]), lo[2]), hi[2]))
 
+    def _robust_rows(self, c, est):
+        """
+        Shift the rows by the force estimate, tighten them by its bound.
+
+        Returns ``(c, lo, hi)`` (9,) each: ``c + G d_hat`` and the bounds
+        moved inwards by ``|G| e_bar`` per row, ``G = Gamma_k2 / m`` of the
+        row's axis.
+        """
+        axis = np.repeat(np.arange(3), 3)
+        gain = self._force_gain
+        c = c + gain * est.force_n[axis]
+        tight = np.abs(gain) * est.bound_n[axis]
+        lo = self.model.row_lower + tight
+        hi = self.model.row_upper - tight
+        # a bound wider than the row's range pins the row at its middle
+        mid = 0.5 * (self.model.row_lower + self.model.row_upper)
+        lo = np.minimum(lo, mid)
+        hi = np.maximum(hi, mid)
+        return c, lo, hi
+
     def _solve_rows(self, c, a, a_s, u0):
         """
         Attempt with the buffer, then (if that fails) without it.
@@ -750,8 +884,8 @@ class SafetyFilter:
         message, rescued).
         """
         scale = self._inv_scale
-        lo_s = (self.model.row_lower - c) * scale + buf
-        hi_s = (self.model.row_upper - c) * scale - buf
+        lo_s = (self._row_lo - c) * scale + buf
+        hi_s = (self._row_hi - c) * scale - buf
         thr = self._THRUST_ROWS
         a_f, lo_t, hi_t = a_s[thr, 0], lo_s[thr], hi_s[thr]
         f_lo, f_hi, ok = self._thrust_interval(a_f, lo_t, hi_t)
@@ -904,8 +1038,10 @@ class SafetyFilter:
             if cmd is None or not conv:
                 break
             new_ref = max(float(cmd[0]), floor)
-            moved = abs(new_ref - f_ref) > 1e-4 * f_ref or max(
-                abs(float(cmd[i + 1]) - best[6][i]) for i in range(2)) > 1e-4
+            # as with the input box: a thrust that stays where the surrogate
+            # objective is exact ends the refinement (the torque guess only
+            # adds the first-order term of the objective)
+            moved = abs(new_ref - f_ref) > 1e-4 * f_ref
             thrusts = self._rotors.thrusts(cmd)
             at_range = (thrusts.max() > self._rotors.f_max - self._ROTOR_ACTIVE_N
                         or thrusts.min() < self._rotors.f_min + self._ROTOR_ACTIVE_N)
@@ -1151,8 +1287,8 @@ class SafetyFilter:
 
     def _violation(self, g):
         """Largest true-row violation (row units), <= 0 when all hold."""
-        return float(np.maximum(self.model.row_lower - g,
-                                g - self.model.row_upper).max())
+        return float(np.maximum(self._row_lo - g,
+                                g - self._row_hi).max())
 
     def _fallback(self, c, a, u0, iterate=None):
         """Least-violating (in metres) of a few always-available commands."""
@@ -1168,8 +1304,8 @@ class SafetyFilter:
         best = None
         for u in cands:
             g = self._rows_at(c, a, u)
-            viol = float((np.maximum(self.model.row_lower - g,
-                                     g - self.model.row_upper)
+            viol = float((np.maximum(self._row_lo - g,
+                                     g - self._row_hi)
                           * self._inv_scale).max())
             if best is None or viol < best[0]:
                 best = (viol, np.array(u, dtype=float), g)
@@ -1270,7 +1406,7 @@ class SafetyFilter:
         return max(bx_lo - tx, tx - bx_hi, by_lo - ty, ty - by_hi, 0.0)
 
     def _result(self, x, cmd, status, g, t0, iters, message, rescued=False):
-        d = np.maximum(self.model.row_lower - g, g - self.model.row_upper)
+        d = np.maximum(self._row_lo - g, g - self._row_hi)
         max_res = max(float(d.max()), 0.0)
         if self._rate is not None or self._gate is not None:
             max_res = max(max_res, self._extra_residual(cmd))
@@ -1282,6 +1418,19 @@ class SafetyFilter:
         slack = 0.0 if guarantee else max(float((d * self._inv_scale).max()),
                                           0.0)
         rotor = self._rotor_check.violation(cmd)
+        self._last_command = cmd
+        est = self._est
+        if est is None:
+            dist = bound = _ZERO3
+            tight, beyond = 0.0, False
+        else:
+            dist, bound = est.force_n, est.bound_n
+            tight = float(((self._row_lo - self.model.row_lower)
+                           * self._inv_scale).max())
+            veh = self.config.vehicle
+            need = np.array((-dist[0], -dist[1], veh.hover_thrust_n - dist[2]))
+            beyond = float(np.linalg.norm(need)) > self._thrust_limits[1]
         return FilterResult(cmd, status, guarantee, slack, max_res,
                             time.perf_counter() - t0, iters, message, rescued,
-                            rotor, x, g, self)
+                            rotor, dist, bound, tight, beyond, x, g, self,
+                            (self._row_lo, self._row_hi))

@@ -47,11 +47,13 @@ def run_offline(scenario, progress=None, safety_filter=None):
     status = np.empty(n, dtype=object)
     ftime = np.empty(n)
     x = scenario.initial_state.to_array()
-    actuator = make_actuator(scenario.actuator, veh, dt_p)
+    plant = scenario.plant.vehicle(veh)         # what is really flown
+    force = scenario.plant.force
+    actuator = make_actuator(scenario.actuator, plant, dt_p)
     every = max(1, n // 100)
     for k in range(n):
         u0 = nominal(t[k], x)
-        res = filt.step(x, u0)
+        res = filt.step(x, u0, t_s=t[k])
         states[k] = x
         u_nom[k] = u0
         u_safe[k] = res.command
@@ -59,7 +61,7 @@ def run_offline(scenario, progress=None, safety_filter=None):
         status[k] = res.status.value
         ftime[k] = res.solve_time_s
         for wrench in actuator.wrenches(res.command, sub):
-            x = rk4_step(x, wrench, dt_p, veh)
+            x = rk4_step(x, wrench, dt_p, plant, force)
         if progress is not None and (k % every == 0 or k == n - 1):
             progress((k + 1) * dt_c, scenario.duration_s)
     return RunLog(t, states, u_nom, u_safe, slack, status, ftime)
