@@ -167,6 +167,42 @@ class RotorInputSet:
         return bool((lo >= np.asarray(u_min[1:4]) - 1e-12).all()
                     and (hi <= np.asarray(u_max[1:4]) + 1e-12).all())
 
+    def allocate(self, u, box_min=None, box_max=None):
+        """
+        Return a realizable command close to u (4,): thrust, then roll/pitch.
+
+        A mixer with priorities (as PX4's): the thrust is clipped to what
+        the rotors (and the box ``box_min``/``box_max``, 4 each, optional)
+        allow, the roll and pitch torques are scaled down together until the
+        projected rows hold at that thrust (direction kept), and the yaw
+        torque is clipped into the interval the rotors leave it.
+        """
+        u = np.asarray(u, dtype=float)
+        f_lo, f_hi = self.thrust_range
+        t_lo = np.full(3, -np.inf) if box_min is None else np.asarray(box_min[1:4])
+        t_hi = np.full(3, np.inf) if box_max is None else np.asarray(box_max[1:4])
+        if box_min is not None:
+            f_lo = max(f_lo, box_min[0])
+        if box_max is not None:
+            f_hi = min(f_hi, box_max[0])
+        f = min(max(float(u[0]), f_lo), f_hi)
+        tx = min(max(float(u[1]), t_lo[0]), t_hi[0])
+        ty = min(max(float(u[2]), t_lo[1]), t_hi[1])
+        scale = 1.0
+        for (g0, gx, gy), c in zip(self.proj_g, self.proj_c):
+            need = gx * tx + gy * ty
+            room = c - g0 * f
+            if need > room:
+                scale = min(scale, max(room, 0.0) / need if need > 0.0 else 0.0)
+        tx, ty = tx * scale, ty * scale
+        z_lo, z_hi = self.yaw_interval(f, tx, ty)
+        z_lo, z_hi = max(z_lo, t_lo[2]), min(z_hi, t_hi[2])
+        tz = min(max(float(u[3]), z_lo), z_hi) if z_lo <= z_hi else 0.5 * (z_lo + z_hi)
+        out = np.array((f, tx, ty, tz))
+        if self.violation(out) > 0.0:          # rounding: the rotors' own clip
+            out = self.saturate(out)
+        return out
+
     # -- the filter's rows --------------------------------------------------
     def yaw_interval(self, f_t, tx, ty):
         """
