@@ -113,6 +113,7 @@ def node_parameters(scenario):
     cfg = scenario.filter_config
     vehicle = vehicle_to_parameters(veh, VEHICLE_BODY)
     rotors = vehicle_to_parameters(veh)
+    plant = vehicle_to_parameters(scenario.plant.vehicle(veh))
     filt = dict(rotors, **{
         'use_sim_time': True,
         'limits.input_model': cfg.input_model,
@@ -140,8 +141,9 @@ def node_parameters(scenario):
         'command_timeout_s': 0.5,
     })
     st = scenario.initial_state
-    sim = dict(rotors, **{
+    sim = dict(plant, **{
         'actuator': scenario.actuator,
+        'external_force_n': _ros_list(scenario.plant.external_force_n),
         'initial_state.position_m': _ros_list(st.position_m),
         'initial_state.velocity_mps': _ros_list(st.velocity_mps),
         'initial_state.rpy_rad': _ros_list(st.euler_rpy_rad),

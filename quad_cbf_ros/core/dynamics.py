@@ -92,8 +92,13 @@ class State:
         return euler_from_quaternion(self.quaternion_xyzw)
 
 
-def derivative(x, u, vehicle):
-    """Time derivative of the flat state x (13,) under input u (4,), eq. (1)."""
+def derivative(x, u, vehicle, force_world_n=None):
+    """
+    Time derivative of the flat state x (13,) under input u (4,), eq. (1).
+
+    ``force_world_n`` (3,): an external force on the centre of mass (world
+    frame, N), e.g. wind; None for none.
+    """
     q = x[QUAT]
     w = x[OMEGA]
     f_t = u[0]
@@ -104,6 +109,8 @@ def derivative(x, u, vehicle):
                     1.0 - 2.0 * (qx * qx + qy * qy)])
     acc = (f_t / vehicle.mass_kg) * z_b
     acc[2] -= vehicle.gravity_mps2
+    if force_world_n is not None:
+        acc += np.asarray(force_world_n, dtype=float) / vehicle.mass_kg
     # q_dot = 0.5 * q (x) [omega_B, 0]
     wx, wy, wz = w
     q_dot = 0.5 * np.array([
@@ -122,17 +129,18 @@ def derivative(x, u, vehicle):
     return out
 
 
-def rk4_step(x, u, dt, vehicle):
+def rk4_step(x, u, dt, vehicle, force_world_n=None):
     """
     One RK4 step of length dt (s) with u held; returns the new (13,) state.
 
+    ``force_world_n`` (3,), held too: an external force (world frame, N).
     The quaternion is renormalised after the step.
     """
     u = np.asarray(u, dtype=float)
-    k1 = derivative(x, u, vehicle)
-    k2 = derivative(x + 0.5 * dt * k1, u, vehicle)
-    k3 = derivative(x + 0.5 * dt * k2, u, vehicle)
-    k4 = derivative(x + dt * k3, u, vehicle)
+    k1 = derivative(x, u, vehicle, force_world_n)
+    k2 = derivative(x + 0.5 * dt * k1, u, vehicle, force_world_n)
+    k3 = derivative(x + 0.5 * dt * k2, u, vehicle, force_world_n)
+    k4 = derivative(x + dt * k3, u, vehicle, force_world_n)
     out = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     out[QUAT] /= np.linalg.norm(out[QUAT])
     return out

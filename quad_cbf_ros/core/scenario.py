@@ -11,6 +11,9 @@ source of defaults). Unknown keys are errors, named with their path::
       control_rate_hz: 200.0
       physics_rate_hz: 1000.0
       actuator: rotors        # or wrench (the paper's ideal actuation)
+      plant: {mass_scale: 1.15, external_force_n: [2.0, 0.0, 0.0]}
+                              # optional: the simulated vehicle is heavier
+                              # than everyone's model, and a wind blows
       vehicle: {mass_kg: 1.5, inertia_kgm2: [0.039, 0.051, 0.102],
                 u_min: [...], u_max: [...]}
       initial_state: {position_m: [0, 0, 3], velocity_mps: [0, 0, 0],
@@ -32,12 +35,14 @@ from dataclasses import dataclass, field, fields
 import math
 import os
 
+import numpy as np
+
 from .actuator import ACTUATORS
 from .barriers import BarrierGains, SafeBox
 from .controllers import ConstantCommand, PDGains, PDTracker, SpiralReference
 from .dynamics import State
 from .filter import FilterConfig
-from .vehicle import _scalar, VehicleParams
+from .vehicle import _scalar, _vec, VehicleParams
 
 PACKAGE = 'quad_cbf_ros'
 BUILTIN_SCENARIOS = ('spiral', 'barrel_roll', 'spiral_paper',
@@ -124,6 +129,48 @@ class NominalSpec:
 
 
 @dataclass(frozen=True)
+class Plant:
+    """
+    How the simulated vehicle differs from the model everyone else uses.
+
+    Attributes
+    ----------
+    mass_scale : float > 0
+        The true mass and every inertia are the vehicle's times this.
+    external_force_n : tuple of 3 floats
+        A constant external force on the vehicle (wind), world frame, N.
+
+    """
+
+    mass_scale: float = 1.0
+    external_force_n: tuple = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        """Validate the fields; raise ValueError naming them."""
+        scale = _scalar('mass_scale', self.mass_scale)
+        if scale <= 0.0:
+            raise ValueError(f'mass_scale: expected a value > 0, got {scale!r}')
+        object.__setattr__(self, 'mass_scale', scale)
+        object.__setattr__(self, 'external_force_n',
+                           _vec('external_force_n', self.external_force_n, 3))
+
+    def vehicle(self, model):
+        """Return the VehicleParams that is really flown, from the model's."""
+        from dataclasses import replace
+        if self.mass_scale == 1.0:
+            return model
+        return replace(model, mass_kg=model.mass_kg * self.mass_scale,
+                       inertia_kgm2=tuple(j * self.mass_scale
+                                          for j in model.inertia_kgm2))
+
+    @property
+    def force(self):
+        """Return the external force (3,) as an array, or None when zero."""
+        f = np.asarray(self.external_force_n, dtype=float)
+        return f if f.any() else None
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete, validated scenario (see the module docstring)."""
 
@@ -137,6 +184,7 @@ class Scenario:
         position_m=(0.0, 0.0, 3.0)))
     filter_config: FilterConfig = field(default_factory=FilterConfig)
     nominal: NominalSpec = field(default_factory=NominalSpec)
+    plant: Plant = field(default_factory=Plant)
 
     def __post_init__(self):
         """Validate the timing fields and the actuator."""
@@ -204,13 +252,11 @@ def _state_from(path, data):
         raise ValueError(f'{path}: {exc}') from None
 
 
-FILTER_KEYS = ('safe_box', 'gains', 'input_model', 'weights', 'slack_penalty', 'margin_m',
-               'solver', 'row_tolerance', 'thrust_floor_n',
-               'objective_refinements', 'buffer_m', 'max_iterations',
-               'exact_rescue', 'rate_limit_rps', 'rate_gain',
-               'flip_guard_tilt_deg', 'flip_exit_tilt_deg',
-               'flip_commit_rate_rps', 'flip_commit_accel_rps2',
-               'flip_brake_decel_rps2', 'flip_gains')
+#: the keys of a scenario's ``filter:`` block: FilterConfig's fields (the
+#: box and gains under their YAML names, the vehicle from ``vehicle:``)
+FILTER_KEYS = ('safe_box', 'gains') + tuple(
+    f.name for f in fields(FilterConfig)
+    if f.init and f.name not in ('box', 'gains', 'vehicle'))
 
 
 def filter_config_from_dict(data, vehicle, path='filter'):
@@ -233,7 +279,7 @@ def scenario_from_dict(data, source='<dict>'):
     _check_keys(source, data, {'scenario'})
     sc = data['scenario'] or {}
     _check_keys('scenario', sc, {'name', 'duration_s', 'control_rate_hz',
-                                 'physics_rate_hz', 'actuator', 'vehicle',
+                                 'physics_rate_hz', 'actuator', 'plant', 'vehicle',
                                  'initial_state', 'filter', 'nominal'})
     vehicle = _build(VehicleParams, 'scenario.vehicle', sc.get('vehicle'))
     state = _state_from('scenario.initial_state', sc.get('initial_state'))
@@ -260,7 +306,9 @@ def scenario_from_dict(data, source='<dict>'):
                              'physics_rate_hz', 'actuator') if k in sc}
     try:
         return Scenario(vehicle=vehicle, initial_state=state,
-                        filter_config=fcfg, nominal=spec, **kw)
+                        filter_config=fcfg, nominal=spec,
+                        plant=_build(Plant, 'scenario.plant', sc.get('plant')),
+                        **kw)
     except ValueError as exc:
         raise ValueError(f'scenario.{exc}') from None
 

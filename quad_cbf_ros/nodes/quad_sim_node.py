@@ -47,6 +47,8 @@ PARAMETERS = {
                            'inverse, lag, thrust range), each force at its arm; '
                            "'wrench': the command, clipped to limits.u_min/u_max, "
                            'at the centre of mass (the paper).'),
+    'external_force_n': ([0.0, 0.0, 0.0], 'A constant force on the vehicle (wind), '
+                                          'world frame, N [x, y, z].'),
     'initial_state.position_m': ([0.0, 0.0, 3.0], 'Initial position, m, world.'),
     'initial_state.velocity_mps': ([0.0, 0.0, 0.0], 'Initial velocity, m/s, world.'),
     'initial_state.rpy_rad': ([0.0, 0.0, 0.0], 'Initial Z-Y-X roll, pitch, yaw, rad.'),
@@ -105,6 +107,7 @@ def settings_from_parameters(v):
                                           v['start_after_subscribers'])
     s['initial_command'] = vehicle.clip(
         as_floats('initial_command', v['initial_command'], 4))
+    s['external_force_n'] = as_floats('external_force_n', v['external_force_n'], 3)
     s['actuator'] = as_str('actuator', v['actuator'])
     if s['actuator'] not in ACTUATORS:
         raise ParameterError(f'parameter actuator: expected one of {list(ACTUATORS)}, '
@@ -134,7 +137,8 @@ def make_node(**node_kwargs):
             s = self._s = settings_from_parameters(values)
             self._sim = PyBulletQuadSim(s['vehicle'], s['state'],
                                         physics_rate_hz=s['physics_rate_hz'],
-                                        actuator=s['actuator'])
+                                        actuator=s['actuator'],
+                                        external_force_n=s['external_force_n'])
             self._odom_pub = self.create_publisher(Odometry, 'odom', ODOM_QOS)
             self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
             self.create_subscription(WrenchStamped, 'wrench_safe', self._on_cmd,

@@ -80,6 +80,8 @@ class PyBulletQuadSim:
         'rotors' (default: four lagging, saturating rotors, each force at
         its arm) or 'wrench' (the command, clipped to the input box, at the
         centre of mass).
+    external_force_n : array_like of shape (3,)
+        A constant force on the centre of mass (wind), world frame, N.
 
     Notes
     -----
@@ -89,7 +91,7 @@ class PyBulletQuadSim:
     """
 
     def __init__(self, vehicle, initial_state, physics_rate_hz=1000.0,
-                 actuator='rotors'):
+                 actuator='rotors', external_force_n=(0.0, 0.0, 0.0)):
         """Connect a DIRECT physics client and load the vehicle."""
         rate = float(physics_rate_hz)
         if not math.isfinite(rate) or rate <= 0.0:
@@ -97,6 +99,11 @@ class PyBulletQuadSim:
                              f'got {physics_rate_hz!r}')
         x0 = _as_state_array(initial_state)
         self._actuator = make_actuator(actuator, vehicle, 1.0 / rate)
+        force = np.asarray(external_force_n, dtype=float).reshape(3)
+        if not np.all(np.isfinite(force)):
+            raise ValueError('external_force_n: expected 3 finite numbers, got '
+                             f'{force.tolist()!r}')
+        self._force = force.tolist() if force.any() else None
         self._client = None
         self._vehicle = vehicle
         self._rate_hz = rate
@@ -246,6 +253,9 @@ class PyBulletQuadSim:
                                  p.WORLD_FRAME, physicsClientId=cid)
             p.applyExternalTorque(body, -1, (rot @ w[1:4]).tolist(),
                                   p.WORLD_FRAME, physicsClientId=cid)
+            if self._force is not None:
+                p.applyExternalForce(body, -1, self._force, pos, p.WORLD_FRAME,
+                                     physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
             self._steps += 1
 
@@ -265,6 +275,9 @@ class PyBulletQuadSim:
                                      p.WORLD_FRAME, physicsClientId=cid)
             p.applyExternalTorque(body, -1, (z_b * float(drag @ f)).tolist(),
                                   p.WORLD_FRAME, physicsClientId=cid)
+            if self._force is not None:
+                p.applyExternalForce(body, -1, self._force, pos, p.WORLD_FRAME,
+                                     physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
             self._steps += 1
 
