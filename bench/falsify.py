@@ -86,9 +86,11 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from quad_cbf_ros.core.actuator import make_actuator  # noqa: E402
 from quad_cbf_ros.core.barriers import (  # noqa: E402
     BarrierGains, BarrierModel, FACES, SafeBox)
 from quad_cbf_ros.core.controllers import PDGains, PDTracker  # noqa: E402
+from quad_cbf_ros.core.feasibility import row_margin  # noqa: E402
 from quad_cbf_ros.core.filter import (  # noqa: E402
     FilterConfig, FilterStatus, SafetyFilter)
 from quad_cbf_ros.core.rotation import (  # noqa: E402
@@ -105,6 +107,10 @@ PAPER_P_Z = (1.0, 5.0, 10.0, 10.0)
 NOMINAL_KINDS = ('full_thrust', 'const_torque', 'max_torque_axis',
                  'piecewise', 'pd_point_outside', 'pd_fast_line', 'bang_bang')
 MAX_STATE_DRAWS = 100000
+#: what a trial flies (see run_trial)
+VEHICLE_MODELS = ('rotors', 'ideal')
+#: thrust segments of the rotor-set LP bound
+ROTOR_LP_SEGMENTS = 24
 #: the safe-set LP must leave at least this margin (m, scaled rows)
 LP_MARGIN_MIN = 0.0
 #: steps without the guarantee that are checked with the LP, per trial
@@ -234,7 +240,22 @@ def lp_margin(x, model, vehicle):
     return -float(res.fun)
 
 
-def draw_initial_state(rng, box, model, vehicle):
+def safe_set_margin(x, model, vehicle, vehicle_model):
+    """
+    Return the LP margin (m) of the rows at x for the trial's input set.
+
+    'ideal': :func:`lp_margin` over the input box; 'rotors': the bound of
+    :func:`quad_cbf_ros.core.feasibility.row_margin` over the rotor set
+    (checked only where the box LP, a superset, leaves a margin).
+    """
+    margin = lp_margin(x, model, vehicle)
+    if vehicle_model == 'ideal' or margin <= LP_MARGIN_MIN:
+        return margin
+    return min(margin, row_margin(x, model, vehicle, 'rotors',
+                                  segments=ROTOR_LP_SEGMENTS))
+
+
+def draw_initial_state(rng, box, model, vehicle, vehicle_model='rotors'):
     """
     Draw a state in the intersection of C_0..C_4; count the rejected draws.
 
@@ -247,7 +268,7 @@ def draw_initial_state(rng, box, model, vehicle):
         if model.state_barriers(x).min() < 0.0:
             rej_01 += 1
             continue
-        margin = lp_margin(x, model, vehicle)
+        margin = safe_set_margin(x, model, vehicle, vehicle_model)
         if margin > LP_MARGIN_MIN:
             return x, margin, rej_01, rej_lp
         rej_lp += 1
@@ -436,7 +457,7 @@ def rk4_step_fast(x, u, dt, vehicle):
 
 
 # -- one trial -------------------------------------------------------------
-def build_trial(seed, duration_s=None, kind=None):
+def build_trial(seed, duration_s=None, kind=None, vehicle_model='rotors'):
     """
     Draw everything of trial ``seed``; return a dict of its ingredients.
 
@@ -453,7 +474,7 @@ def build_trial(seed, duration_s=None, kind=None):
     duration = drawn_duration if duration_s is None else float(duration_s)
     model = BarrierModel(box, gains, vehicle)
     x0, margin, rej_01, rej_lp = draw_initial_state(r_state, box, model,
-                                                    vehicle)
+                                                    vehicle, vehicle_model)
     nominal, kind, info = draw_nominal(r_nominal, box, vehicle, duration,
                                        kind)
     return {'box': box, 'gains': gains, 'vehicle': vehicle,
@@ -474,26 +495,35 @@ def _violation(r, lo, hi):
     return math.sqrt(out), margin
 
 
-def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None):
+def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None,
+              vehicle_model='rotors'):
     """
     Simulate trial ``seed``; return its record (a JSON-able dict).
 
+    ``vehicle_model``: 'rotors' (default) flies the drawn vehicle's four
+    rotors (through ``core.actuator``) with the filter's default
+    configuration (rotor input set, disturbance observer fed the state's
+    time); 'ideal' applies the commanded wrench and filters on the input
+    box without the observer, as the paper does.
     ``kind`` forces the nominal's kind (see :func:`draw_nominal`). With
     ``trace`` the record also holds 'trace': per physics step the time,
     the control step's status and the barriers v_0..v_4 (m) of every face
     with the held command.
     """
     wall0 = time.perf_counter()
-    tr = build_trial(seed, duration_s, kind)
+    tr = build_trial(seed, duration_s, kind, vehicle_model)
     box, vehicle, model = tr['box'], tr['vehicle'], tr['model']
-    filt = SafetyFilter(FilterConfig(box=box, gains=tr['gains'], input_model='box',
-                                     vehicle=vehicle, solver=solver))
+    ideal = vehicle_model == 'ideal'
+    filt = SafetyFilter(FilterConfig(
+        box=box, gains=tr['gains'], vehicle=vehicle, solver=solver,
+        input_model='box' if ideal else 'rotors'))
     nominal = tr['nominal']
     # Q_k of every (face, order): barriers / q_fo are in metres
     q_fo = np.repeat(model.q, 2, axis=0)
     lo, hi = box.min_m, box.max_m
     dt_c = 1.0 / CONTROL_RATE_HZ
     dt_p = dt_c / SUBSTEPS
+    actuator = make_actuator('wrench' if ideal else 'rotors', vehicle, dt_p)
     n = int(round(tr['duration_s'] * CONTROL_RATE_HZ))
     x = tr['x0'].copy()
     counts = {s.value: 0 for s in FilterStatus}
@@ -515,7 +545,7 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None):
     for k in range(n):
         t = k * dt_c
         u0 = np.asarray(nominal(t, x), dtype=float)
-        res = filt.step(x, u0)
+        res = filt.step(x, u0, t_s=None if ideal else t)
         counts[res.status.value] += 1
         rescued += res.rescued
         max_solve = max(max_solve, res.solve_time_s)
@@ -530,7 +560,7 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None):
         if not res.guarantee and lp_checks < MAX_LP_CHECKS:
             # was some admissible command able to meet every row here?
             lp_checks += 1
-            m = lp_margin(x, model, vehicle)
+            m = safe_set_margin(x, model, vehicle, vehicle_model)
             if first_lost_margin is None:
                 first_lost_margin = m
             if m > FEASIBLE_MARGIN_M:
@@ -542,8 +572,8 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None):
             trace_rows.append((t, t, k, res.status.value, res.slack_m,
                                model.barrier_values(x, cmd) / q_fo, x.copy(),
                                cmd.copy(), u0))
-        for j in range(SUBSTEPS):
-            x = rk4_step_fast(x, cmd, dt_p, vehicle)
+        for j, wrench in enumerate(actuator.wrenches(cmd, SUBSTEPS)):
+            x = rk4_step_fast(x, wrench, dt_p, vehicle)
             r = x[0:3].tolist()
             viol, margin = _violation(r, lo, hi)
             min_margin = min(min_margin, margin)
@@ -561,6 +591,7 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None):
     veh = vehicle
     record = {
         'seed': int(seed),
+        'vehicle_model': vehicle_model,
         'kind': tr['kind'],
         'nominal': tr['nominal_info'],
         'duration_s': tr['duration_s'],
@@ -609,9 +640,10 @@ def _ignore_sigint():
 
 
 def _run_indexed(args):
-    """Pool entry point: (index, seed, duration, solver, kind) -> (i, record)."""
-    index, seed, duration_s, solver, kind = args
-    rec = run_trial(seed, duration_s, solver, kind=kind)
+    """Pool entry point: (index, seed, duration, solver, kind, vehicle) -> (i, record)."""
+    index, seed, duration_s, solver, kind, vehicle_model = args
+    rec = run_trial(seed, duration_s, solver, kind=kind,
+                    vehicle_model=vehicle_model)
     rec['index'] = index
     return index, rec
 
@@ -630,7 +662,7 @@ DASK_IN_FLIGHT = 4096
 
 def run_campaign(trials, seed, workers=None, duration_s=None, solver='osqp',
                  progress=None, kind=None, dask_scheduler=None,
-                 dask_timeout_s=10.0):
+                 dask_timeout_s=10.0, vehicle_model='rotors'):
     """
     Run trials 0..trials-1 of campaign ``seed``; return (summary, records).
 
@@ -641,7 +673,7 @@ def run_campaign(trials, seed, workers=None, duration_s=None, solver='osqp',
     workers : int, optional
         Local processes (default os.cpu_count()) with the 'spawn' start
         method; <= 1 runs in this process. Ignored with ``dask_scheduler``.
-    duration_s, solver, kind
+    duration_s, solver, kind, vehicle_model
         As :func:`run_trial`.
     progress : callable, optional
         ``progress(done, total)``, called after every finished trial.
@@ -665,7 +697,7 @@ def run_campaign(trials, seed, workers=None, duration_s=None, solver='osqp',
         that differ from this process, a trial that killed its workers).
 
     """
-    jobs = [(i, trial_seed(seed, i), duration_s, solver, kind)
+    jobs = [(i, trial_seed(seed, i), duration_s, solver, kind, vehicle_model)
             for i in range(trials)]
     records = [None] * trials
     t0 = time.perf_counter()
@@ -930,6 +962,7 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver,
         'trials': len(records),
         'seed': seed,
         'solver': solver,
+        'vehicle_model': sorted({r['vehicle_model'] for r in records}),
         'nominal_kinds': sorted({r['kind'] for r in records}),
         'duration_s': duration_s if duration_s is not None else 'drawn 5..10 s',
         'control_rate_hz': CONTROL_RATE_HZ,
@@ -1141,6 +1174,10 @@ def main(argv=None):
     ap.add_argument('--kind', choices=NOMINAL_KINDS + ('hover',),
                     help='force this nominal kind on every trial (hover: a '
                     'benign baseline); pass the same value to a replay')
+    ap.add_argument('--vehicle', choices=VEHICLE_MODELS, default='rotors',
+                    help="rotors (default): fly the four rotors with the "
+                    "filter's default configuration; ideal: the paper's wrench "
+                    'and input box; pass the same value to a replay')
     ap.add_argument('--replay', type=int, metavar='TRIAL_SEED',
                     help='re-run the trial with this seed and print details')
     ap.add_argument('--only', type=int, metavar='I',
@@ -1153,7 +1190,7 @@ def main(argv=None):
         seed = args.replay if args.replay is not None else \
             trial_seed(args.seed, args.only)
         rec = run_trial(seed, args.duration_s, args.solver, trace=True,
-                        kind=args.kind)
+                        kind=args.kind, vehicle_model=args.vehicle)
         _print_record(rec)
         diagnose(rec)
         return 0
@@ -1162,7 +1199,7 @@ def main(argv=None):
         summary, records = run_campaign(
             args.trials, args.seed, args.workers, args.duration_s, args.solver,
             Progress(), args.kind, dask_scheduler=args.dask_scheduler,
-            dask_timeout_s=args.dask_timeout)
+            dask_timeout_s=args.dask_timeout, vehicle_model=args.vehicle)
     except DaskCampaignError as exc:
         print(f'falsify.py: error: {exc}', file=sys.stderr)
         return 2

@@ -106,7 +106,7 @@ def test_climbing_at_the_ceiling_is_regulated(kw):
 
 @pytest.mark.parametrize('kw', SOLVERS, ids=IDS)
 def test_leaving_fast_is_relaxed_and_reported(kw):
-    f = make_filter(**kw)
+    f = make_filter(recovery='least_violation', **kw)
     x = State(position_m=(0.0, 0.0, 5.99), velocity_mps=(0.0, 0.0, 3.0)
               ).to_array()
     assert lp_margin(x) < 0.0                 # really no admissible command

@@ -4,7 +4,8 @@ The safety filter on the rotor input set (``input_model='rotors'``, default).
 Every returned command must be one the four rotors can make (thrusts in
 range to 1e-6 N, checked on ``A^-1 u``) and lie in the input box; a step is
 relaxed only when an LP over the rotor set proves that no realizable command
-meets the rows (test/rotor_lp.py); the rest as for the input box.
+meets the rows (:func:`quad_cbf_ros.core.feasibility.row_margin`); the rest
+as for the input box.
 """
 
 from dataclasses import replace
@@ -14,11 +15,11 @@ import numpy as np
 import pytest
 from quad_cbf_ros.core.barriers import BarrierGains, BarrierModel, SafeBox
 from quad_cbf_ros.core.dynamics import State
+from quad_cbf_ros.core.feasibility import row_margin
 from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
 from quad_cbf_ros.core.qp import available_backends
 from quad_cbf_ros.core.rotor_set import RotorInputSet
 from quad_cbf_ros.core.vehicle import IF750A, quad_layout, VehicleParams
-from rotor_lp import rotor_margin
 from scipy.optimize import linprog
 
 BOX = SafeBox((-1.0, -1.0, 2.0), (1.0, 1.0, 6.0))
@@ -145,7 +146,7 @@ def test_every_command_is_realizable(solver, name, x, u0):
         assert res.status is FilterStatus.RELAXED
         assert res.slack_m > 0.0
         # relaxed only when no realizable command meets the rows
-        assert rotor_margin(x, BOX, GAINS, veh) < 1e-6
+        assert row_margin(x, BarrierModel(BOX, GAINS, veh), veh) < 1e-6
     if in_box(u0, veh) and veh.rotor_violation(u0) == 0.0 and \
             true_residual(x, u0, veh) == 0.0:
         assert res.status is FilterStatus.PASS_THROUGH
@@ -181,8 +182,9 @@ def test_an_unrealizable_nominal_is_not_passed_and_yaw_gives_way():
 
 
 def test_zero_thrust_means_zero_torque():
-    # falling fast at the ceiling: the thrust is cut; the rotors are off
-    f = SafetyFilter(FilterConfig(box=BOX))
+    # leaving fast through the ceiling: the least relaxation cuts the
+    # thrust, and the rotors are off: no torque either
+    f = SafetyFilter(FilterConfig(box=BOX, recovery='least_violation'))
     x = State(position_m=(0.0, 0.0, 5.99), velocity_mps=(0.0, 0.0, 3.0)
               ).to_array()
     res = f.step(x, np.array([30.0, 2.0, -1.0, 0.01]))

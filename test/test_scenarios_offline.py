@@ -1,23 +1,60 @@
-"""The paper's two simulations on the offline (RK4) backend."""
+"""
+The scenarios on the offline (RK4) backend.
+
+``spiral_paper`` and ``barrel_roll_paper`` are the paper's two simulations
+(ideal wrench actuation, the input box); ``spiral`` flies the rotor-level
+IF750A (four rotors with a 30 ms lag, the rotor input set, the disturbance
+observer). test_barrel_roll.py covers ``barrel_roll``.
+"""
+
+from dataclasses import replace
+import hashlib
+import json
+import os
 
 import numpy as np
 import pytest
 from quad_cbf_ros.core.metrics import compute_metrics, count_rolls
 from quad_cbf_ros.core.rotation import quaternion_from_rotvec
-from quad_cbf_ros.core.scenario import load_scenario, scenario_from_dict
+from quad_cbf_ros.core.runlog import RunLog
+from quad_cbf_ros.core.scenario import (load_scenario, Plant,
+                                        scenario_from_dict)
 from quad_cbf_ros.core.simulation import run_offline
 import yaml
+
+DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data')
+
+
+def _run(name, **changes):
+    sc = load_scenario(name)
+    if changes:
+        sc = replace(sc, **changes)
+    log = run_offline(sc)
+    return sc, log, compute_metrics(log, sc.filter_config.box,
+                                    1 / sc.control_rate_hz)
+
+
+def unrealizable_rows(path, vehicle, tol_n=1e-6):
+    """Count the rows of a log.csv whose safe command the rotors cannot make."""
+    log = RunLog.read_csv(path)
+    f = log.u_safe @ vehicle.allocation_inverse().T
+    bad = (f < vehicle.rotor_thrust_min_n - tol_n) | \
+        (f > vehicle.rotor_thrust_max_n + tol_n)
+    return int(bad.any(axis=1).sum()), f
+
+
+@pytest.fixture(scope='module')
+def spiral_paper():
+    return _run('spiral_paper')
 
 
 @pytest.fixture(scope='module')
 def spiral():
-    sc = load_scenario('spiral')
-    log = run_offline(sc)
-    return sc, log, compute_metrics(log, sc.filter_config.box, 1 / sc.control_rate_hz)
+    return _run('spiral')
 
 
-def test_spiral_stays_inside_and_acts_when_the_paper_says(spiral):
-    sc, log, m = spiral
+def test_spiral_stays_inside_and_acts_when_the_paper_says(spiral_paper):
+    sc, log, m = spiral_paper
     assert len(log) == 16000
     assert m['max_violation_m'] <= 1e-3
     # paper: the CBF regulates the nominal input from about 45 s
@@ -28,8 +65,8 @@ def test_spiral_stays_inside_and_acts_when_the_paper_says(spiral):
     assert np.array_equal(log.u_safe[early], log.u_nom[early])
 
 
-def test_spiral_thrust_is_regulated_near_the_ceiling(spiral):
-    sc, log, m = spiral
+def test_spiral_thrust_is_regulated_near_the_ceiling(spiral_paper):
+    sc, log, m = spiral_paper
     late = log.t > 60.0
     z = log.state[late, 2]
     assert z.max() <= 6.0 + 1e-3 and z.min() > 5.9
@@ -39,10 +76,59 @@ def test_spiral_thrust_is_regulated_near_the_ceiling(spiral):
     assert abs(np.mean(log.u_safe[late, 0]) - sc.vehicle.hover_thrust_n) < 0.2
 
 
-def test_barrel_roll_paper_settings_stay_inside():
-    sc = load_scenario('barrel_roll_paper')
+def test_the_paper_scenarios_on_the_input_box_are_as_before():
+    """
+    With ``input_model: box`` and no observer, the filter is the one of the
+    paper reproduction before the rotors came (its commands and states over
+    both paper scenarios, hashed: test/data/box_mode_digests.json, from
+    commit 7775785 with the same numpy / OSQP / DAQP).
+    """
+    with open(os.path.join(DATA, 'box_mode_digests.json'), encoding='utf-8') as fh:
+        expected = json.load(fh)
+    for name in ('spiral_paper', 'barrel_roll_paper'):
+        sc = load_scenario(name)
+        sc = replace(sc, filter_config=replace(sc.filter_config,
+                                               disturbance_observer=False))
+        log = run_offline(sc)
+        arr = np.ascontiguousarray(np.concatenate([log.u_safe, log.state], axis=1))
+        assert hashlib.sha256(arr.tobytes()).hexdigest() == expected[name], name
+
+
+def test_rotor_spiral_is_inside_and_realizable(spiral, tmp_path):
+    sc, log, m = spiral
+    assert sc.actuator == 'rotors' and sc.filter_config.input_model == 'rotors'
+    assert sc.vehicle.motor_time_constant_s == 0.03
+    assert m['max_violation_m'] == 0.0
+    assert m['relaxed_steps'] == 0 and m['fallback_steps'] == 0
+    path = tmp_path / 'log.csv'
+    log.write_csv(str(path))
+    bad, f = unrealizable_rows(str(path), sc.vehicle)
+    assert bad == 0
+    # the rotors are used, not only near hover
+    assert f.max() > 5.0 and f.min() < 2.0
+    late = log.t > 60.0
+    assert log.state[late, 2].max() <= 6.0
+
+
+def test_disturbed_rotor_spiral_stays_inside():
+    """Mass +15 % and a 2 N wind that the filter's model does not know."""
+    sc = load_scenario('spiral')
+    sc = replace(sc, duration_s=60.0,
+                 plant=Plant(mass_scale=1.15, external_force_n=(2.0, 0.0, 0.0)))
     log = run_offline(sc)
-    m = compute_metrics(log, sc.filter_config.box, 1 / sc.control_rate_hz)
+    box = sc.filter_config.box
+    viol = max(box.violation(p) for p in log.state[:, 0:3])
+    assert viol <= 1e-3
+    assert 'fallback' not in set(log.status)
+    # without the observer the same vehicle leaves the box
+    no_obs = replace(sc, filter_config=replace(sc.filter_config,
+                                               disturbance_observer=False))
+    log0 = run_offline(no_obs)
+    assert max(box.violation(p) for p in log0.state[:, 0:3]) > 0.02
+
+
+def test_barrel_roll_paper_settings_stay_inside():
+    sc, log, m = _run('barrel_roll_paper')
     assert sc.duration_s == 20.0 and len(log) == 4000
     assert m['max_violation_m'] <= 1e-3
     assert m['fallback_steps'] == 0
@@ -94,7 +180,7 @@ def test_a_start_outside_the_safe_set_is_driven_back_inside(start, expect_relaxe
     from dataclasses import replace
     from quad_cbf_ros.core.dynamics import State
     from quad_cbf_ros.core.scenario import NominalSpec
-    sc = load_scenario('spiral')
+    sc = load_scenario('spiral_paper')
     hover = (sc.vehicle.hover_thrust_n, 0.0, 0.0, 0.0)
     sc = replace(sc, initial_state=State(**start), duration_s=6.0,
                  nominal=NominalSpec(kind='constant', command=hover))
