@@ -1,6 +1,7 @@
 # Parameters of the cbf_filter node (defaults; the paper's spiral box).
 # Run: ros2 run quad_cbf_ros cbf_filter --ros-args --params-file config/cbf_filter.yaml
-# Topics: odom, wrench_nominal in; wrench_safe, cbf_status, /diagnostics out.
+# Topics: odom, wrench_nominal in; wrench_safe, cbf_status, /diagnostics,
+#         safe_box_markers (RViz/Foxglove: the box), cbf_status_marker out.
 cbf_filter:
   ros__parameters:
     # Safe box lower corner, m, world frame [x, y, z].
@@ -67,3 +68,5 @@ cbf_filter:
     enabled: true
     # Period of /diagnostics, wall-clock s (> 0).
     diagnostics_period_s: 1.0
+    # Period of cbf_status_marker, wall-clock s (>= 0); 0 disables it.
+    status_marker_period_s: 0.2

@@ -5,8 +5,13 @@ Subscribes ``odom`` (nav_msgs/Odometry) and ``wrench_nominal``
 (geometry_msgs/WrenchStamped), publishes ``wrench_safe`` (same type, the
 stamp and frame of the nominal it answers), ``cbf_status`` (one
 diagnostic_msgs/DiagnosticArray per command: status, slack, solve time) and
-``/diagnostics`` at ``diagnostics_period_s``. All names are relative except
-``/diagnostics``, so a namespace or a remap moves the node.
+``/diagnostics`` at ``diagnostics_period_s``, ``safe_box_markers``
+(visualization_msgs/MarkerArray, transient local: the box for RViz and
+Foxglove, republished when a parameter change takes effect) and
+``cbf_status_marker`` (the worst recent status at the vehicle, every
+``status_marker_period_s``; see :mod:`quad_cbf_ros.nodes.markers`). All
+names are relative except ``/diagnostics``, so a namespace or a remap moves
+the node.
 
 Run beside any controller::
 
@@ -86,6 +91,8 @@ PARAMETERS = {
                                 "'' accepts any."),
     'enabled': (True, 'false: publish the (validated, clipped) nominal unfiltered.'),
     'diagnostics_period_s': (1.0, 'Period of /diagnostics, wall-clock s (> 0).'),
+    'status_marker_period_s': (0.2, 'Period of cbf_status_marker, wall-clock s '
+                                    '(>= 0); 0 disables it.'),
 }
 
 STALE_FALLBACKS = ('level_hover', 'zero_thrust', 'hold_last')
@@ -191,6 +198,8 @@ def settings_from_parameters(values):
         'enabled': as_bool('enabled', v['enabled']),
         'diagnostics_period_s': as_float('diagnostics_period_s',
                                          v['diagnostics_period_s']),
+        'status_marker_period_s': as_float('status_marker_period_s',
+                                           v['status_marker_period_s']),
         'command_timeout_s': as_float('command_timeout_s', v['command_timeout_s']),
         'stale_fallback': as_str('stale_fallback', v['stale_fallback']),
         'on_command_timeout': as_str('on_command_timeout', v['on_command_timeout']),
@@ -207,6 +216,9 @@ def settings_from_parameters(values):
     if node['odom_match_timeout_s'] < 0.0:
         raise ParameterError('parameter odom_match_timeout_s: expected a value '
                              f">= 0, got {node['odom_match_timeout_s']!r}")
+    if node['status_marker_period_s'] < 0.0:
+        raise ParameterError('parameter status_marker_period_s: expected a value '
+                             f">= 0, got {node['status_marker_period_s']!r}")
     return cfg, node
 
 
@@ -271,6 +283,7 @@ def make_node(**node_kwargs):
                 self._settings['diagnostics_period_s'], self._publish_diagnostics,
                 clock=wall)
             self._match_timer = self.create_timer(0.005, self._watchdog, clock=wall)
+            self._start_markers(wall)
             self.get_logger().info(
                 f'filtering with box {list(cfg.box.min_m)}..{list(cfg.box.max_m)}, '
                 f'solver {cfg.solver}, enabled {self._settings["enabled"]}')
@@ -301,7 +314,56 @@ def make_node(**node_kwargs):
                 self._diag_timer.timer_period_ns = int(
                     settings['diagnostics_period_s'] * 1e9)
             self._settings = settings
+            self._update_markers()
             return SetParametersResult(successful=True)
+
+        # -- markers (RViz, Foxglove): at start and on parameter changes ---
+        def _start_markers(self, wall):
+            from . import markers
+            self._markers = markers
+            self._box_marker_pub = self.create_publisher(
+                markers.MarkerArray, markers.BOX_MARKER_TOPIC, markers.BOX_MARKER_QOS)
+            self._status_marker_pub = self.create_publisher(
+                markers.MarkerArray, markers.STATUS_MARKER_TOPIC,
+                markers.STATUS_MARKER_QOS)
+            self._box_marker_count = 0
+            self._box_marker_key = None
+            self._marker_counts = dict(self.counts)   # counts at the last status marker
+            self._status_timer = self.create_timer(1.0, self._publish_status_marker,
+                                                   clock=wall)
+            self._status_timer.cancel()
+            self._status_period = None
+            self._update_markers()
+
+        def _update_markers(self):
+            """Republish the box and retime the status marker if they changed."""
+            cfg = self._filter.config
+            key = (cfg.box, cfg.margin_m, self._settings['world_frame'])
+            if key != self._box_marker_key:
+                self._box_marker_key = key
+                self._box_marker_pub.publish(self._markers.box_marker_array(*key))
+                self._box_marker_count += 1
+            period = self._settings['status_marker_period_s']
+            if period != self._status_period:
+                self._status_period = period
+                if period > 0.0:
+                    self._status_timer.timer_period_ns = int(period * 1e9)
+                    self._status_timer.reset()
+                else:
+                    self._status_timer.cancel()
+
+        def _publish_status_marker(self):
+            """Publish the worst status since the last one at the newest position."""
+            if not self._odom_buf:
+                return                          # nowhere to put it yet
+            from builtin_interfaces.msg import Time
+            stamp, x = self._odom_buf[-1][:2]
+            group = self._markers.worst_status(self.counts, self._marker_counts)
+            self._marker_counts = dict(self.counts)
+            self._status_marker_pub.publish(self._markers.status_marker_array(
+                group, x[0:3], ns_to_stamp(stamp, Time()),
+                self._settings['world_frame'],
+                lifetime_s=max(1.0, 3.0 * self._status_period)))
 
         # -- inputs -----------------------------------------------------
         def _warn(self, key, text):
@@ -505,7 +567,8 @@ def make_node(**node_kwargs):
             """Write the publish counts if the orchestrator asked for them."""
             write_stats(self, {self._pub.topic_name: self.counts['published'],
                                self._status_pub.topic_name: self.counts['published'],
-                               self._diag_pub.topic_name: self._diag_count})
+                               self._diag_pub.topic_name: self._diag_count,
+                               self._box_marker_pub.topic_name: self._box_marker_count})
 
         # -- diagnostics ------------------------------------------------
         def _publish_diagnostics(self):

@@ -17,7 +17,8 @@ NODE_PARAMETER_FILES = {
                         'spiral box).\n' + _RUN.format(node='cbf_filter',
                                                        file='cbf_filter.yaml')
                         + '\nTopics: odom, wrench_nominal in; wrench_safe, '
-                        'cbf_status, /diagnostics out.'),
+                        'cbf_status, /diagnostics,\n        safe_box_markers '
+                        '(RViz/Foxglove: the box), cbf_status_marker out.'),
     'quad_sim.yaml': ('quad_sim', SIM_PARAMETERS,
                       'Parameters of the quad_sim node (PyBullet, IF750A).\n'
                       + _RUN.format(node='quad_sim', file='quad_sim.yaml')
