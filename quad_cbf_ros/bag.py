@@ -13,7 +13,14 @@ so that ``ros2 bag info`` and ``ros2 bag play`` of a Jazzy install take it:
 * one ``ros2msg`` schema per type holding the full message definition with its
   dependencies, and per channel the ``offered_qos_profiles`` and the RIHS01
   ``topic_type_hash`` (as Jazzy's MCAP storage plugin does);
-* a ``rosbag2`` metadata record inside the MCAP with the serialized metadata.
+* a ``rosbag2`` metadata record inside the MCAP with the serialized metadata;
+* ``ros_distro: jazzy`` in both (rosbags itself writes ``rosbags``).
+
+Log times are whatever the caller passes to :meth:`BagRecorder.write`: the
+orchestrator passes simulation time (the ``/clock`` in force), as
+``ros2 bag record --use-sim-time`` does, so the bag's starting time and
+duration are simulation times and ``ros2 bag play --clock`` replays the run
+at its own pace.
 
 Writing is done by the pure-Python ``rosbags`` library (Jazzy type store); no
 rosbag2 C++ library is needed. Neither ``rclpy`` nor ``rosbags`` is imported
@@ -47,6 +54,10 @@ JAZZY_METADATA_VERSION = 9
 STORAGE_ID = 'mcap'
 #: Serialization format of every topic.
 SERIALIZATION_FORMAT = 'cdr'
+#: ``ros_distro`` of the metadata, as rosbag2 of ROS 2 Jazzy writes it (the
+#: messages are Jazzy's, see :func:`typestore`).
+ROS_DISTRO = 'jazzy'
+_ROS_DISTRO_RE = re.compile(r'^(\s*ros_distro:)[^\n]*$', re.M)
 
 #: Topics of a run, as they are named by the nodes (relative names take the
 #: node namespace, see :func:`resolve_topics`), to their type names.
@@ -231,18 +242,36 @@ def typestore():
 
 @functools.lru_cache(maxsize=None)
 def _writer_class():
-    """Return a rosbags ``Writer`` whose MCAP channels carry the type hash."""
+    """Return a rosbags ``Writer`` writing like rosbag2 Jazzy (type hash, distro)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     try:
         from rosbags.rosbag2 import storage_mcap as sm
         base = sm.McapWriter
         channel, write_string, write_channel = (
             sm.Channel, sm.write_string, sm.write_channel)
-    except (ImportError, AttributeError):  # other rosbags layout: stock writer
-        return Writer
+    except (ImportError, AttributeError):  # other rosbags layout: stock storage
+        base = None
+
+    class _JazzyWriter(Writer):
+        """Rosbag2 writer with the MCAP storage below and ``ros_distro: jazzy``."""
+
+        def close(self):
+            """Close, then say ``ros_distro: jazzy`` in metadata.yaml too."""
+            super().close()
+            text = self.metapath.read_text(encoding='utf-8')
+            tmp = self.metapath.with_suffix('.yaml.tmp')
+            tmp.write_text(_with_ros_distro(text), encoding='utf-8')
+            tmp.replace(self.metapath)
+
+    if base is None:
+        return _JazzyWriter
 
     class _McapWriter(base):
-        """MCAP storage writing ``topic_type_hash`` like rosbag2 Jazzy."""
+        """MCAP storage writing ``topic_type_hash`` and the distro like rosbag2 Jazzy."""
+
+        def close(self, version, metadata):
+            """Close with ``ros_distro: jazzy`` in the serialized metadata record."""
+            return super().close(version, _with_ros_distro(metadata))
 
         def add_connection(self, connection, offered_qos_profiles):
             """Add a channel with QoS profiles and RIHS01 type hash."""
@@ -260,12 +289,21 @@ def _writer_class():
             self.channel_stats[connection.id] = 0
             write_channel(self.chunk.bio, self.channels[-1], self.schemas)
 
-    class _JazzyWriter(Writer):
-        """Rosbag2 writer with the MCAP storage above."""
-
-        STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: _McapWriter}
-
+    _JazzyWriter.STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS,
+                                    StoragePlugin.MCAP: _McapWriter}
     return _JazzyWriter
+
+
+def _with_ros_distro(text):
+    """
+    Return rosbag2 metadata YAML whose ``ros_distro`` is :data:`ROS_DISTRO`.
+
+    rosbags writes ``ros_distro: rosbags``; the one ``ros_distro`` line of
+    ``metadata.yaml`` or of the MCAP record's serialized metadata is changed
+    and nothing else (a text without one is returned unchanged: the bag must
+    close whatever the metadata says).
+    """
+    return _ROS_DISTRO_RE.sub(rf'\g<1> {ROS_DISTRO}', text, count=1)
 
 
 class BagRecorder:
@@ -391,9 +429,12 @@ class BagRecorder:
         topic : str
             One of the recorded topics (fully resolved name).
         timestamp_ns : int
-            Receive time, ns since the epoch (the MCAP log time that
-            ``ros2 bag play`` paces by), e.g. ``received_timestamp`` of the
-            subscription's message info.
+            Log time, ns (the MCAP log time that ``ros2 bag play`` paces
+            by): the receive time since the epoch, e.g.
+            ``received_timestamp`` of the subscription's message info, or,
+            recording a simulation, the ``/clock`` time in force (what
+            ``ros2 bag record --use-sim-time`` writes; 0 before the first
+            ``/clock``).
         data : bytes
             The CDR message as delivered by a ``raw=True`` subscription (or
             ``rclpy.serialization.serialize_message``).

@@ -439,6 +439,7 @@ def test_metadata_and_mcap_are_what_jazzy_writes(tmp_path):
     assert info['files'][0]['message_count'] == n * len(ORDER)
     for key in ('compression_format', 'compression_mode', 'custom_data', 'ros_distro'):
         assert key in info
+    assert info['ros_distro'] == bag.ROS_DISTRO == 'jazzy'          # as rosbag2 writes
     rclpy_hashes = _rclpy_type_hashes()
     by_name = {e['topic_metadata']['name']: e for e in info['topics_with_message_count']}
     assert set(by_name) == set(TOPICS)
@@ -502,6 +503,8 @@ def test_metadata_and_mcap_are_what_jazzy_writes(tmp_path):
 
     inner = yaml.safe_load(mcap_meta['rosbag2']['serialized_metadata'])
     assert inner['version'] == 9 and inner['storage_identifier'] == 'mcap'
+    assert inner['ros_distro'] == 'jazzy'
+    assert inner == info                 # the record holds metadata.yaml's content
     assert stats[0] == n * len(ORDER)
     assert stats[-1] == {cid: n for cid in channels}
 
