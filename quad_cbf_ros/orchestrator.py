@@ -20,6 +20,7 @@ DDS stays on this machine: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
 ``ROS_DOMAIN_ID`` of its own are set unless the user set them.
 """
 
+import bisect
 import json
 import os
 import shutil
@@ -34,7 +35,7 @@ PACKAGE = 'quad_cbf_ros'
 DEFAULT_DOMAIN_ID = '42'
 #: topics recorded by default (relative names resolve in the namespace)
 DEFAULT_RECORD = ('odom', 'wrench_nominal', 'wrench_safe', 'cbf_status',
-                  '/diagnostics', '/clock')
+                  '/diagnostics', '/clock', 'safe_box_markers')
 TOPIC_TYPES = {
     'odom': 'nav_msgs/msg/Odometry',
     'wrench_nominal': 'geometry_msgs/msg/WrenchStamped',
@@ -42,6 +43,8 @@ TOPIC_TYPES = {
     'cbf_status': 'diagnostic_msgs/msg/DiagnosticArray',
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
     '/clock': 'rosgraph_msgs/msg/Clock',
+    'safe_box_markers': 'visualization_msgs/msg/MarkerArray',
+    'cbf_status_marker': 'visualization_msgs/msg/MarkerArray',
 }
 NODE_MODULES = {
     'cbf_filter': ('quad_cbf_ros.nodes.cbf_filter_node', 'main'),
@@ -251,8 +254,14 @@ def stop_process_group(proc, grace_s=10.0):
         proc.wait()
 
 
-def stop_children(children, grace_s=5.0):
-    """SIGINT everyone, then SIGTERM, then SIGKILL; wait for all."""
+def stop_children(children, grace_s=5.0, idle=None):
+    """
+    SIGINT everyone, then SIGTERM, then SIGKILL; wait for all.
+
+    ``idle(timeout_s)`` is called while waiting (default: sleep), e.g. to go
+    on taking the messages a node sends on its way out.
+    """
+    idle = idle or time.sleep
     for sig, wait in ((signal.SIGINT, grace_s), (signal.SIGTERM, 3.0),
                       (signal.SIGKILL, 3.0)):
         alive = [c for c in children if c.poll() is None]
@@ -262,11 +271,34 @@ def stop_children(children, grace_s=5.0):
             c.signal(sig)
         end = time.monotonic() + wait
         while time.monotonic() < end and any(c.poll() is None for c in alive):
-            time.sleep(0.02)
+            idle(0.02)
 
 
 class _Recorder:
-    """In-process node: raw subscriptions feeding the bag and the log."""
+    """
+    In-process node: raw subscriptions feeding the bag and the log.
+
+    Bag log times are in simulation time, as ``ros2 bag record
+    --use-sim-time`` writes them: each message is logged at the ``/clock``
+    time in force when it was sent, 0 before the first ``/clock``. "In
+    force" is decided from the messages' source timestamps (the DDS write
+    time, one host's clock): the newest ``/clock`` written before the
+    message. A message written after the newest ``/clock`` seen so far
+    waits until a later ``/clock`` (or the end of the run) settles its
+    time, so neither the order in which the executor hands messages over
+    nor a recorder falling behind can move a message into another tick.
+    With ``quad_sim`` publishing a tick's ``/clock`` before its odometry
+    and ``cbf_filter`` its status before its command, every message of
+    tick k (odometry, commands, status, all stamped t_k) is logged at t_k.
+
+    The source timestamps come with each message's MessageInfo, which the
+    EventsExecutor does not pass on and the SingleThreadedExecutor costs
+    about 170 us of CPU a message for (about 50 here): :meth:`spin_once`
+    waits on the subscriptions itself and takes every ready message.
+    """
+
+    #: /clock messages kept to place late messages (about 100 s at 200 Hz)
+    CLOCK_HISTORY = 20000
 
     def __init__(self, node, bag, bag_topics):
         """Record into ``bag`` (or None) the resolved names in bag_topics."""
@@ -276,35 +308,105 @@ class _Recorder:
         self.raw = {}
         self.sim_time_ns = -1
         self._types = {}
+        self._clock_source_ns = []     # source timestamps of the /clock messages
+        self._clock_sim_ns = []        # and their simulation times
+        self._waiting = []             # (source ns, topic, data) after the newest /clock
+        self._subs = []
 
     def subscribe(self, rel, resolved):
         """Subscribe (raw, reliable, deep queue) to a topic of TOPIC_TYPES."""
         from rclpy.qos import QoSProfile
         from .nodes.common import CLOCK_QOS, COMMAND_QOS, ODOM_QOS
-        prof = {'odom': ODOM_QOS, '/clock': CLOCK_QOS}.get(rel, COMMAND_QOS)
+        from .nodes.markers import BOX_MARKER_QOS, STATUS_MARKER_QOS
+        prof = {'odom': ODOM_QOS, '/clock': CLOCK_QOS, 'safe_box_markers': BOX_MARKER_QOS,
+                'cbf_status_marker': STATUS_MARKER_QOS}.get(rel, COMMAND_QOS)
         deep = QoSProfile(history=prof.history, depth=10000,
                           reliability=prof.reliability,
                           durability=prof.durability)
         cls = _message_class(TOPIC_TYPES[rel])
         self._types[rel] = cls
         self.raw[rel] = []
-        self.node.create_subscription(cls, resolved, self._callback(rel, resolved),
-                                      deep, raw=True)
+        self._subs.append(self.node.create_subscription(
+            cls, resolved, self._callback(rel, resolved), deep, raw=True))
+
+    def spin_once(self, timeout_sec):
+        """Wait up to ``timeout_sec`` for messages; hand every one over, with its info."""
+        import contextlib
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        context = self.node.context
+        if not self._subs:
+            time.sleep(timeout_sec)
+            return
+        with contextlib.ExitStack() as stack:
+            for sub in self._subs:
+                stack.enter_context(sub.handle)
+            stack.enter_context(context.handle)
+            wait_set = _rclpy.WaitSet(len(self._subs), 0, 0, 0, 0, 0, context.handle)
+            wait_set.clear_entities()
+            for sub in self._subs:
+                wait_set.add_subscription(sub.handle)
+            wait_set.wait(int(timeout_sec * 1e9))
+            ready = wait_set.get_ready_entities('subscription')
+            for sub in self._subs:
+                if sub.handle.pointer not in ready:
+                    continue
+                while True:
+                    taken = sub.handle.take_message(sub.msg_type, True)
+                    if taken is None:
+                        break
+                    sub.callback(*taken)
 
     def _callback(self, rel, resolved):
         store = self.raw[rel]
-        bag = self.bag if resolved in self.bag_topics else None
+        record = self.bag is not None and resolved in self.bag_topics
 
-        def cb(data):
+        def cb(data, info):
             store.append(data)
-            if bag is not None:
-                bag.write(resolved, time.time_ns(), data)
+            source_ns = info.get('source_timestamp') or info['received_timestamp']
             if rel == '/clock':
                 # CDR: 4-byte header, int32 sec, uint32 nanosec (little endian)
                 sec = int.from_bytes(data[4:8], 'little', signed=True)
                 nsec = int.from_bytes(data[8:12], 'little')
                 self.sim_time_ns = sec * 1_000_000_000 + nsec
+                if self.bag is not None:
+                    self._on_clock(source_ns, self.sim_time_ns)
+                    if record:
+                        self.bag.write(resolved, self.sim_time_ns, data)
+            elif record:
+                self._log(source_ns, resolved, data)
         return cb
+
+    def _on_clock(self, source_ns, sim_ns):
+        """Settle the messages written before this /clock, then keep it."""
+        if self._waiting:
+            before = self._clock_sim_ns[-1] if self._clock_sim_ns else 0
+            still = []
+            for item in self._waiting:
+                if item[0] < source_ns:
+                    self.bag.write(item[1], before, item[2])
+                else:
+                    still.append(item)
+            self._waiting = still
+        self._clock_source_ns.append(source_ns)
+        self._clock_sim_ns.append(sim_ns)
+        if len(self._clock_source_ns) > 2 * self.CLOCK_HISTORY:
+            del self._clock_source_ns[:-self.CLOCK_HISTORY]
+            del self._clock_sim_ns[:-self.CLOCK_HISTORY]
+
+    def _log(self, source_ns, topic, data):
+        """Write a message at the /clock time in force, or let it wait for it."""
+        if not self._clock_source_ns or source_ns >= self._clock_source_ns[-1]:
+            self._waiting.append((source_ns, topic, data))
+            return
+        i = bisect.bisect_right(self._clock_source_ns, source_ns) - 1
+        self.bag.write(topic, self._clock_sim_ns[i] if i >= 0 else 0, data)
+
+    def flush(self):
+        """Write the waiting messages at the newest /clock time (call before closing)."""
+        newest = self._clock_sim_ns[-1] if self._clock_sim_ns else 0
+        waiting, self._waiting = self._waiting, []
+        for _, topic, data in waiting:
+            self.bag.write(topic, newest, data)
 
     def messages(self, rel):
         """Deserialise the recorded messages of a topic."""
@@ -380,7 +482,6 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                                            'ROS_DOMAIN_ID',
                                            'RMW_IMPLEMENTATION')})
     import rclpy
-    from .nodes.common import make_executor
 
     params = node_parameters(scenario)
     pdir = os.path.join(out_dir, 'params')
@@ -397,23 +498,28 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         raise RunFailed(f'cannot record {unknown}: known topics are {sorted(TOPIC_TYPES)}')
     bag = None
     if record:
-        from .bag import BagRecorder
+        from .bag import BagRecorder, make_qos
         bag_dir = os.path.join(out_dir, 'bag')
         if os.path.exists(bag_dir):
             shutil.rmtree(bag_dir)
-        bag = BagRecorder(bag_dir, {resolved[t]: TOPIC_TYPES[t] for t in record})
+        # latched, as the filter offers it: `ros2 bag play` latches it too
+        latched = {resolved[t]: make_qos(durability='transient_local', depth=1)
+                   for t in record if t == 'safe_box_markers'}
+        bag = BagRecorder(bag_dir, {resolved[t]: TOPIC_TYPES[t] for t in record},
+                          offered_qos=latched)
     context = rclpy.Context()
     rclpy.init(context=context, args=[])
     node = rclpy.create_node('quad_cbf_run_recorder', context=context,
-                             namespace=('/' + ns) if ns else None)
-    executor = make_executor(context=context)
-    executor.add_node(node)
+                             namespace=('/' + ns) if ns else None,
+                             start_parameter_services=False)
     rec = _Recorder(node, bag, {resolved[t] for t in record})
+    executor = rec                    # the node has nothing but these subscriptions
     # the log needs these four; odom is subscribed last (see below)
     for t in ('wrench_nominal', 'wrench_safe', 'cbf_status', '/clock'):
         rec.subscribe(t, resolved[t])
-    if '/diagnostics' in record:
-        rec.subscribe('/diagnostics', '/diagnostics')
+    for t in ('/diagnostics', 'safe_box_markers', 'cbf_status_marker'):
+        if t in record:
+            rec.subscribe(t, resolved[t])
     children = []
     t_start = time.perf_counter()
     failure = None
@@ -512,17 +618,19 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
     except RunFailed as exc:
         failure = exc
     finally:
-        stop_children(children)
+        # go on recording while they stop: what a node sends before it exits
+        # is lost if it is not taken before the node's writers go away
+        stop_children(children, idle=executor.spin_once)
         end = time.monotonic() + 0.5
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.02)
         for s, h in old.items():
             signal.signal(s, h)
         if bag is not None:
+            rec.flush()
             bag.close()
         for c in children:
             c.close()
-        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     wall = time.perf_counter() - t_start

@@ -64,6 +64,63 @@ def test_lockstep_spiral_runs_through_the_graph(short_runs):
     assert set(log.status) <= {'pass_through', 'active'}
 
 
+def test_the_bag_is_in_simulation_time(short_runs):
+    """Log times are the /clock in force: each tick's messages at its stamp."""
+    from quad_cbf_ros.bag import bag_info, read_bag
+    path = os.path.join(short_runs[0], 'bag')
+    ticks = {'/odom', '/wrench_nominal', '/wrench_safe', '/cbf_status'}
+    log_times, clocks, counts = [], [], {}
+    for topic, t, msg in read_bag(path):
+        log_times.append(t)
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic == '/clock':
+            clocks.append(t)
+            assert t == msg.clock.sec * 10**9 + msg.clock.nanosec
+        elif topic in ticks:
+            assert t == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec, topic
+        elif topic == '/safe_box_markers':          # latched at start-up, before /clock
+            assert t == 0
+        else:                                       # /diagnostics: some tick's time
+            assert topic == '/diagnostics' and t % 5_000_000 == 0 and t <= 7_995_000_000
+    assert counts == {'/odom': 1600, '/wrench_nominal': 1600, '/wrench_safe': 1600,
+                      '/cbf_status': 1600, '/clock': 1600, '/safe_box_markers': 1,
+                      '/diagnostics': counts['/diagnostics']}
+    assert clocks == [k * 5_000_000 for k in range(1600)]
+    assert log_times == sorted(log_times)
+    info = bag_info(path)
+    assert info['ros_distro'] == 'jazzy'
+    assert (info['start_ns'], info['end_ns']) == (0, 7_995_000_000)   # 8 s at 200 Hz
+    assert info['topics']['/safe_box_markers']['offered_qos_profiles'][0][
+        'durability'] == 'transient_local'
+
+
+def test_the_bag_decodes_with_the_mcap_librarys_ros2_decoder(short_runs):
+    """Foxglove's own reader: every message decodes, the box spans the box."""
+    import yaml
+    reader_mod = pytest.importorskip('mcap.reader')
+    decoder = pytest.importorskip('mcap_ros2.decoder')
+    from quad_cbf_ros.bag import bag_info
+    path = os.path.join(short_runs[0], 'bag')
+    (mcap_file,) = bag_info(path)['files']
+    counts = {}
+    with open(os.path.join(path, mcap_file), 'rb') as fh:
+        reader = reader_mod.make_reader(fh, decoder_factories=[decoder.DecoderFactory()])
+        for _, channel, message, msg in reader.iter_decoded_messages(log_time_order=True):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == '/safe_box_markers':
+                cube = next(m for m in msg.markers if m.type == 1)     # CUBE
+                box = load_scenario('spiral').filter_config.box
+                c, size = cube.pose.position, cube.scale
+                assert [c.x - size.x / 2, c.y - size.y / 2, c.z - size.z / 2] == \
+                    pytest.approx(box.min_m)
+                assert [c.x + size.x / 2, c.y + size.y / 2, c.z + size.z / 2] == \
+                    pytest.approx(box.max_m)
+        (meta,) = list(reader.iter_metadata())
+    assert counts['/odom'] == counts['/cbf_status'] == 1600
+    assert meta.name == 'rosbag2'
+    assert yaml.safe_load(meta.metadata['serialized_metadata'])['ros_distro'] == 'jazzy'
+
+
 def test_two_lockstep_runs_give_identical_logs(short_runs):
     a, b = (open(os.path.join(o, 'log.csv'), 'rb').read() for o in short_runs)
     assert len(a) > 100_000
@@ -102,7 +159,7 @@ def test_a_full_run_records_every_published_message(tmp_path):
     m = load(out)
     counts = topic_counts(os.path.join(out, 'bag'))      # metadata == content
     assert set(counts) == {'/odom', '/wrench_nominal', '/wrench_safe', '/cbf_status',
-                           '/diagnostics', '/clock'}
+                           '/diagnostics', '/clock', '/safe_box_markers'}
     for topic, n in counts.items():
         assert n == m['published_counts'][topic], topic
     assert counts['/odom'] == 4000 and counts['/diagnostics'] >= 1

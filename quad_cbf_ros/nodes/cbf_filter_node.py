@@ -547,9 +547,12 @@ def make_node(**node_kwargs):
             out = self._out
             out.header = header
             command_to_wrench(cmd, out)
+            # the status first: a lockstep simulator moves to the next tick
+            # (and its /clock) on the command, and a recorder in simulation
+            # time must log the status in the tick it belongs to
+            self._publish_status(header, status, result)
             self._pub.publish(out)
             self._bump('published')
-            self._publish_status(header, status, result)
 
         def _publish_status(self, header, status, result):
             arr = self._status_msg

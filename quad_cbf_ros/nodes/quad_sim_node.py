@@ -161,16 +161,17 @@ def make_node(**node_kwargs):
             self._latest = (stamp_to_ns(msg.header.stamp), u)
 
         def _publish(self, t_ns):
-            # odometry first: the controller and the filter start on it
-            # while /clock goes out (they stamp by the odometry, not the clock)
+            # /clock first: every message of the tick (its odometry and all
+            # it causes) is then sent after the clock of its tick, so a
+            # recorder in simulation time logs it at t_ns
+            ns_to_stamp(t_ns, self._clock_msg.clock)
+            self._clock_pub.publish(self._clock_msg)
+            self.counts['clock'] += 1
             od = self._odom_msg
             ns_to_stamp(t_ns, od.header.stamp)
             state_to_odometry(self._sim.state(), od)
             self._odom_pub.publish(od)
             self.counts['odom'] += 1
-            ns_to_stamp(t_ns, self._clock_msg.clock)
-            self._clock_pub.publish(self._clock_msg)
-            self.counts['clock'] += 1
 
         def _apply(self, u):
             clipped = self._s['vehicle'].clip(u)
