@@ -3,20 +3,20 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 1494699085
+    nanoseconds: 2495000000
   files:
   - duration:
-      nanoseconds: 1494699085
+      nanoseconds: 2495000000
     message_count: 2000
     path: bag.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797065404556151667
+      nanoseconds_since_epoch: 0
   message_count: 2000
   relative_file_paths:
   - bag.mcap
-  ros_distro: rosbags
+  ros_distro: jazzy
   starting_time:
-    nanoseconds_since_epoch: 1797065404556151667
+    nanoseconds_since_epoch: 0
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 500

@@ -3,11 +3,21 @@
   ros__parameters:
     buffer_m: 0.001
     command_timeout_s: 0.5
+    exact_rescue: true
+    flip_brake_decel_rps2: 60.0
+    flip_commit_accel_rps2: 60.0
+    flip_commit_rate_rps: 8.0
+    flip_exit_tilt_deg: 90.0
+    flip_gains: [10.0, 10.0]
+    flip_guard_tilt_deg: 0.0
     gains.p_xy: [1.0, 4.0, 5.0, 5.0]
     gains.p_z: [1.0, 5.0, 10.0, 10.0]
     limits.u_max: [39.0, 5.13, 5.13, 0.024]
     limits.u_min: [0.0, -5.13, -5.13, -0.024]
     margin_m: 0.0
+    max_iterations: 500
+    rate_gain: 10.0
+    rate_limit_rps: 0.0
     safe_box.max: [1.0, 1.0, 6.0]
     safe_box.min: [-1.0, -1.0, 2.0]
     slack_penalty: 100000.0
