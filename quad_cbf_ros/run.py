@@ -11,7 +11,8 @@ Examples::
     quad_cbf_run --config my_scenario.yaml --duration 10 --out out/mine
 
 Writes into ``--out``: ``log.csv`` (one row per control step),
-``metrics.json`` and the paper's figures as PNG.
+``metrics.json``, the paper's figures as PNG and, with ``--animate``,
+``animation.gif``.
 """
 
 import argparse
@@ -21,6 +22,8 @@ import sys
 import time
 
 BACKENDS = ('ros', 'offline')
+#: written into the output directory by ``--animate``
+ANIMATION_FILE = 'animation.gif'
 
 
 def build_parser():
@@ -56,6 +59,9 @@ def build_parser():
                    help='output directory (default: out/<scenario name>)')
     p.add_argument('--no-plots', action='store_true',
                    help='skip the figures')
+    p.add_argument('--animate', action='store_true',
+                   help='also write DIR/animation.gif: the vehicle (arms, rotors, z_B) '
+                        'in the box, from the log, 10 frames per simulated second')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     return p
 
@@ -161,6 +167,13 @@ def main(argv=None):
     extra['backend'] = args.backend
     metrics = write_outputs(log, scenario, out, wall, plots=not args.no_plots and code == 0,
                             extra=extra)
+    if args.animate and code == 0 and len(log):
+        from .animation import write_animation
+        gif = os.path.join(out, ANIMATION_FILE)
+        frames = write_animation(log, scenario.filter_config.box, gif,
+                                 title=f'{scenario.name} ({args.backend}): the vehicle '
+                                       'in the safe box')
+        print(f'wrote {gif} ({frames} frames)')
     if len(log):
         print(summary_line(metrics))
     print(f'wrote {out}')

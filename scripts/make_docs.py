@@ -4,7 +4,9 @@ Reproduce the paper's simulations and write docs/results.md with figures.
 Runs the spiral, the barrel roll (this package's formulation) and the
 barrel roll as published through the ROS graph (PyBullet, lockstep), and
 the same three on the offline (RK4) backend; copies the ROS runs' figures
-into docs/figures/<scenario>/ and writes the comparison with the paper.
+into docs/figures/<scenario>/, renders the barrel roll's animation from its
+log (docs/figures/barrel_roll/barrel_roll.gif) and writes the comparison
+with the paper.
 Run from the repository root (it takes a few minutes)::
 
     python scripts/make_docs.py [--out out/docs_runs]
@@ -23,10 +25,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from quad_cbf_ros.core.runlog import RunLog  # noqa: E402
+from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
 
 SCENARIOS = ('spiral', 'barrel_roll', 'barrel_roll_paper')
 FIGURES = ('trajectory_3d.png', 'positions.png', 'inputs.png', 'euler.png',
            'attitude_strip.png')
+#: scenario -> animated GIF written beside its attitude strip (from the ROS run)
+ANIMATIONS = {'barrel_roll': 'barrel_roll.gif'}
 
 
 DISAGREE = """
@@ -158,6 +163,8 @@ def write_results(m, reg, path):
         lines += [f'### {name}', '']
         for fig in FIGURES:
             lines.append(f'![{name} {fig}](figures/{name}/{fig})')
+            if fig == 'attitude_strip.png' and name in ANIMATIONS:
+                lines.append(f'![{name} animation](figures/{name}/{ANIMATIONS[name]})')
         lines.append('')
     lines += ['## Run facts', '', '| run | steps | real-time factor | lockstep misses | '
               'bag complete |', '| --- | --- | --- | --- | --- |']
@@ -168,6 +175,18 @@ def write_results(m, reg, path):
                      f"{mm.get('lockstep_misses')} | {mm.get('bag_complete')} |")
     with open(path, 'w', encoding='utf-8') as fh:
         fh.write('\n'.join(lines) + '\n')
+
+
+def write_animations(runs_dir, docs_dir):
+    """Render the ANIMATIONS from the ROS runs' logs into docs/figures/."""
+    from quad_cbf_ros.animation import write_animation
+    for name, gif in ANIMATIONS.items():
+        log = RunLog.read_csv(os.path.join(runs_dir, f'{name}_ros', 'log.csv'))
+        path = os.path.join(docs_dir, 'figures', name, gif)
+        frames = write_animation(log, load_scenario(name).filter_config.box, path,
+                                 title=f'{name} through the ROS graph (PyBullet): '
+                                       'the vehicle in the safe box')
+        print(f'wrote {path} ({frames} frames)')
 
 
 def main(argv=None):
@@ -195,6 +214,7 @@ def main(argv=None):
         os.makedirs(dst, exist_ok=True)
         for fig in FIGURES:
             shutil.copy2(os.path.join(args.out, f'{name}_ros', fig), os.path.join(dst, fig))
+    write_animations(args.out, docs)
     with open(os.path.join(docs, 'metrics.json'), 'w', encoding='utf-8') as fh:
         json.dump({f'{b}/{n}': v for (b, n), v in metrics.items()}, fh, indent=2,
                   sort_keys=True)
