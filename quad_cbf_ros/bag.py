@@ -559,7 +559,8 @@ def read_bag_raw(path, topics=None):
     ------
     tuple
         ``(topic, timestamp_ns, data)`` with the CDR bytes as recorded, in
-        log-time order (ties in file order), as ``ros2 bag play`` plays them.
+        log-time order (ties in file order), as ``ros2 bag play`` plays them;
+        the log time of a ``quad_cbf_run`` bag is simulation time.
 
     Raises
     ------
@@ -599,9 +600,10 @@ def read_bag(path, topics=None):
     Yields
     ------
     tuple
-        ``(topic, timestamp_ns, msg)`` in log-time order, ``msg`` a rosbags
-        message object of the Jazzy type store (attribute access as in rclpy,
-        arrays as numpy arrays).
+        ``(topic, timestamp_ns, msg)`` in log-time order (simulation time for
+        a ``quad_cbf_run`` bag: each tick's messages at their stamp), ``msg``
+        a rosbags message object of the Jazzy type store (attribute access as
+        in rclpy, arrays as numpy arrays).
 
     """
     store = typestore()

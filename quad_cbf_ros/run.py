@@ -46,7 +46,8 @@ def build_parser():
     rec.add_argument('--record', nargs='+', metavar='TOPIC', default=None,
                      help='topics to record into DIR/bag (ROS backend; default: '
                           'odom wrench_nominal wrench_safe cbf_status '
-                          '/diagnostics /clock)')
+                          '/diagnostics /clock safe_box_markers; also '
+                          'cbf_status_marker)')
     rec.add_argument('--no-record', action='store_true',
                      help='do not record a bag')
     p.add_argument('--namespace', default='',
