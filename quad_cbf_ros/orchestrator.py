@@ -10,8 +10,9 @@ The ROS backend of ``quad_cbf_run``: start the graph, run, record, stop.
    resolving the executables the way ``ros2 run`` does (the ament index:
    ``<prefix>/lib/quad_cbf_ros/<name>``), else from the active environment;
 3. records the topics into a rosbag2 (MCAP) bag in ``DIR/bag`` from an
-   in-process node with raw (serialised) subscriptions, and keeps the raw
-   messages to build ``log.csv`` from the topics afterwards;
+   in-process node with raw (serialised) subscriptions, in simulation time
+   (see :class:`_Recorder`), and keeps the raw messages to build
+   ``log.csv`` from the topics afterwards;
 4. starts the simulator only when every endpoint is matched, shows progress
    in simulation time, and stops everything (SIGINT, then SIGTERM, then
    SIGKILL) when the simulator finishes, a node dies, or the run stalls.
