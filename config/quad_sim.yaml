@@ -25,6 +25,8 @@ quad_sim:
     vehicle.motor_time_constant_s: 0.0
     # 'rotors': the command goes through the four rotors (allocation inverse, lag, thrust range), each force at its arm; 'wrench': the command, clipped to limits.u_min/u_max, at the centre of mass (the paper).
     actuator: 'rotors'
+    # A constant force on the vehicle (wind), world frame, N [x, y, z].
+    external_force_n: [0.0, 0.0, 0.0]
     # Initial position, m, world.
     initial_state.position_m: [0.0, 0.0, 3.0]
     # Initial velocity, m/s, world.
