@@ -64,6 +64,20 @@ cbf_filter:
     flip_brake_decel_rps2: 60.0
     # Flip gate: alpha of the brake and budget rows, 1/s.
     flip_gains: [10.0, 10.0]
+    # Estimate the external force (wind, mass and thrust error) from the odometry and the commands; shift and tighten the rows by it (docs/robustness.md).
+    disturbance.enabled: true
+    # Bandwidth L of the disturbance observer, rad/s (> 0).
+    disturbance.bandwidth_rps: 3.0
+    # Assumed bound on the rate of change of the force, N/s per axis (>= 0); adds rate / L to the bound.
+    disturbance.rate_bound_nps: 0.0
+    # Assumed bound on the force when the observer (re)starts, N per axis (>= 0).
+    disturbance.initial_bound_n: 2.0
+    # A gap in the odometry longer than this restarts the observer, s (> 0).
+    disturbance.timeout_s: 0.1
+    # The bound covers this many standard deviations of the estimate's noise (>= 0).
+    disturbance.noise_sigmas: 3.0
+    # When no command meets the rows: 'backup' (least relaxation, but enough thrust to level, with levelling torques) or 'least_violation'.
+    recovery: 'backup'
     # Odometry older than this (node clock, s) is stale (> 0).
     state_timeout_s: 0.1
     # Command when the state is stale: 'level_hover' (zero torque, thrust m g / cos(last tilt)), 'zero_thrust' or 'hold_last'.

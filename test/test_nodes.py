@@ -37,8 +37,11 @@ class Harness:
 
     def __init__(self, context, overrides=()):
         self.context = context
+        # hand-made states, no force to expect: the observer starts without
+        # the start-up bound (which would tighten the first second's rows)
+        overrides = [Parameter('disturbance.initial_bound_n', value=0.0)] + list(overrides)
         self.filter = cbf_filter_node.make_node(
-            context=context, parameter_overrides=list(overrides))
+            context=context, parameter_overrides=overrides)
         self.io = rclpy.create_node('filter_test_io', context=context)
         self.odom_pub = self.io.create_publisher(Odometry, 'odom', 10)
         self.cmd_pub = self.io.create_publisher(WrenchStamped, 'wrench_nominal', 10)
@@ -248,6 +251,37 @@ def test_a_bad_parameter_file_stops_the_node_with_one_line(tmp_path, line, needl
     assert proc.returncode == 2, proc.stderr
     fatal = [ln for ln in proc.stderr.splitlines() if 'FATAL' in ln]
     assert len(fatal) == 1 and needle in fatal[0], proc.stderr
+
+
+def test_the_disturbance_estimate_is_reported(ctx):
+    """
+    A vehicle that stays at rest with zero thrust commanded: something holds
+    it up with m G. The observer finds that force, cbf_status and
+    /diagnostics report it with its bound and the tightening in force.
+    """
+    from diagnostic_msgs.msg import DiagnosticArray
+    h = Harness(ctx, [Parameter('diagnostics_period_s', value=0.2)])
+    status, diags = [], []
+    h.io.create_subscription(DiagnosticArray, 'cbf_status', status.append, 50)
+    h.io.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+    try:
+        x = State(position_m=(0.0, 0.0, 4.0))
+        for k in range(1, 301):            # 3 s at 100 Hz
+            h.step(x, [0.0, 0.0, 0.0, 0.0], k * 10_000_000)
+        h.spin_until(lambda: len(diags) > 0 and len(status) >= 300)
+        vals = {kv.key: kv.value for kv in status[-1].status[0].values}
+        d = [float(v) for v in vals['disturbance_n'].split()]
+        assert d == pytest.approx([0.0, 0.0, HOVER], abs=0.05)
+        bound = [float(v) for v in vals['disturbance_bound_n'].split()]
+        assert all(0.0 <= b < 0.1 for b in bound)
+        assert float(vals['tightening_m']) >= 0.0
+        h.spin(0.5)
+        dv = {kv.key: kv.value for kv in diags[-1].status[0].values}
+        assert [float(v) for v in dv['disturbance_n'].split()] == pytest.approx(
+            [0.0, 0.0, HOVER], abs=0.05)
+        assert dv['count_disturbance_beyond_authority'] == '0'
+    finally:
+        h.close()
 
 
 def test_diagnostic_levels():

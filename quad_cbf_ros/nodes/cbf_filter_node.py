@@ -73,6 +73,27 @@ PARAMETERS = {
                                                         'brake assumes, rad/s^2.'),
     'flip_gains': (as_list(_F.flip_gains), 'Flip gate: alpha of the brake and budget '
                                            'rows, 1/s.'),
+    'disturbance.enabled': (_F.disturbance_observer,
+                            'Estimate the external force (wind, mass and thrust error) from '
+                            'the odometry and the commands; shift and tighten the rows by '
+                            'it (docs/robustness.md).'),
+    'disturbance.bandwidth_rps': (_F.disturbance_bandwidth_rps,
+                                  'Bandwidth L of the disturbance observer, rad/s (> 0).'),
+    'disturbance.rate_bound_nps': (_F.disturbance_rate_bound_nps,
+                                   'Assumed bound on the rate of change of the force, '
+                                   'N/s per axis (>= 0); adds rate / L to the bound.'),
+    'disturbance.initial_bound_n': (_F.disturbance_initial_bound_n,
+                                    'Assumed bound on the force when the observer (re)starts, '
+                                    'N per axis (>= 0).'),
+    'disturbance.timeout_s': (_F.disturbance_timeout_s,
+                              'A gap in the odometry longer than this restarts the observer, '
+                              's (> 0).'),
+    'disturbance.noise_sigmas': (_F.disturbance_noise_sigmas,
+                                 'The bound covers this many standard deviations of the '
+                                 "estimate's noise (>= 0)."),
+    'recovery': (_F.recovery, "When no command meets the rows: 'backup' (least relaxation, "
+                              'but enough thrust to level, with levelling torques) or '
+                              "'least_violation'."),
     'state_timeout_s': (0.1, 'Odometry older than this (node clock, s) is stale (> 0).'),
     'stale_fallback': ('level_hover', "Command when the state is stale: 'level_hover' "
                                       '(zero torque, thrust m g / cos(last tilt)), '
@@ -117,8 +138,9 @@ def diagnostic_level(window, enabled):
     Return (level, message) of /diagnostics from the counts of one period.
 
     ERROR: a fallback, a stale-state or a no-command answer was published;
-    WARN: relaxed steps (guarantee off), inputs rejected, the state outside
-    the safe set, the filter disabled, or nothing to do; OK otherwise.
+    WARN: relaxed steps (guarantee off), an estimated external force beyond
+    the rotors' authority, inputs rejected, the state outside the safe set,
+    the filter disabled, or nothing to do; OK otherwise.
     """
     w = window
     if w['fallback'] or w['stale'] or w['no_command']:
@@ -128,6 +150,9 @@ def diagnostic_level(window, enabled):
         return 1, 'disabled: passing nominal commands through unfiltered'
     if w['relaxed']:
         return 1, f"{w['relaxed']} relaxed steps: the CBF guarantee was off"
+    if w.get('disturbance_beyond_authority'):
+        return 1, ('the estimated external force is more than the rotors can '
+                   'hold the vehicle against')
     if w['outside_safe_set']:
         return 1, 'the state is outside the safe set; driving it back'
     if w['rejected_odom'] or w['rejected_command']:
@@ -181,7 +206,19 @@ def settings_from_parameters(values):
                                             v['flip_commit_accel_rps2']),
             flip_brake_decel_rps2=as_float('flip_brake_decel_rps2',
                                            v['flip_brake_decel_rps2']),
-            flip_gains=as_floats('flip_gains', v['flip_gains'], 2))
+            flip_gains=as_floats('flip_gains', v['flip_gains'], 2),
+            disturbance_observer=as_bool('disturbance.enabled', v['disturbance.enabled']),
+            disturbance_bandwidth_rps=as_float('disturbance.bandwidth_rps',
+                                               v['disturbance.bandwidth_rps']),
+            disturbance_rate_bound_nps=as_float('disturbance.rate_bound_nps',
+                                                v['disturbance.rate_bound_nps']),
+            disturbance_initial_bound_n=as_float('disturbance.initial_bound_n',
+                                                 v['disturbance.initial_bound_n']),
+            disturbance_timeout_s=as_float('disturbance.timeout_s',
+                                           v['disturbance.timeout_s']),
+            disturbance_noise_sigmas=as_float('disturbance.noise_sigmas',
+                                              v['disturbance.noise_sigmas']),
+            recovery=as_str('recovery', v['recovery']))
     except ParameterError:
         raise
     except ValueError as exc:
@@ -191,6 +228,10 @@ def settings_from_parameters(values):
         text = str(exc)
         if text.startswith('input_model'):
             text = 'limits.' + text
+        elif text.startswith('disturbance_observer'):
+            text = 'disturbance.enabled' + text[len('disturbance_observer'):]
+        elif text.startswith('disturbance_'):
+            text = 'disturbance.' + text[len('disturbance_'):]
         raise ParameterError(f'parameter {text}') from None
     node = {
         'state_timeout_s': as_float('state_timeout_s', v['state_timeout_s']),
@@ -249,7 +290,10 @@ def make_node(**node_kwargs):
             self._out = WrenchStamped()
             self._status_msg = DiagnosticArray()
             step = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: step')
-            step.values = [KeyValue(key='slack_m'), KeyValue(key='solve_time_us')]
+            step.values = [KeyValue(key='slack_m'), KeyValue(key='solve_time_us'),
+                           KeyValue(key='disturbance_n', value='nan nan nan'),
+                           KeyValue(key='disturbance_bound_n', value='nan nan nan'),
+                           KeyValue(key='tightening_m', value='nan')]
             self._status_msg.status = [step]
             self._odom_buf = deque(maxlen=32)        # (stamp_ns, x, t_recv)
             self._last_odom_stamp = None
@@ -261,6 +305,7 @@ def make_node(**node_kwargs):
                            'no_command': 0, 'disabled': 0, 'rejected_odom': 0,
                            'rejected_command': 0, 'unmatched': 0,
                            'param_rejected': 0, 'rescued': 0,
+                           'disturbance_beyond_authority': 0,
                            'outside_safe_set': 0, 'late_command': 0}
             self._window = dict.fromkeys(self.counts, 0)   # since last /diagnostics
             self._last_cmd_wall = None          # wall time of the last command
@@ -469,7 +514,8 @@ def make_node(**node_kwargs):
             self._warn('no_command', 'no nominal command for '
                        f"{self._settings['command_timeout_s']} s: answering with the "
                        'filtered built-in level-and-hover controller')
-            result = self._filter.step(x, self._hover(stamp * 1e-9, x))
+            result = self._filter.step(x, self._hover(stamp * 1e-9, x),
+                                       t_s=stamp * 1e-9)
             self._last = result
             header = self._out.header
             ns_to_stamp(stamp, header.stamp)
@@ -486,9 +532,9 @@ def make_node(**node_kwargs):
             now = self.get_clock().now().nanoseconds
             for s, x, t_recv, _ in reversed(self._odom_buf):
                 if s == stamp:
-                    return x, True, now - t_recv
+                    return x, True, now - t_recv, s
             s, x, t_recv, _ = self._odom_buf[-1]
-            return x, False, now - t_recv
+            return x, False, now - t_recv, s
 
         def _bump(self, key, n=1):
             self.counts[key] += n
@@ -520,10 +566,11 @@ def make_node(**node_kwargs):
                 status = 'disabled'
                 cmd = filt.config.vehicle.clip(u0)
             else:
-                x, matched, _ = found
+                x, matched, _, x_stamp = found
                 if not matched:
                     self._bump('unmatched')
-                result = filt.step(x, u0)
+                # the odometry's stamp feeds the disturbance observer
+                result = filt.step(x, u0, t_s=x_stamp * 1e-9)
                 self._last = result
                 cmd = result.command
                 status = result.status.value
@@ -541,6 +588,11 @@ def make_node(**node_kwargs):
             self._bump(status)
             if result is not None:
                 self._times.append(result.solve_time_s)
+                if result.disturbance_beyond_authority:
+                    self._bump('disturbance_beyond_authority')
+                    self._warn('authority', 'the estimated external force '
+                               f'{np.round(result.disturbance_n, 2).tolist()} N is more '
+                               'than the rotors can hold the vehicle against')
                 if not in_safe_set(result):
                     self._bump('outside_safe_set')
                     self._warn('outside', 'the state is outside the safe set (box or '
@@ -567,6 +619,11 @@ def make_node(**node_kwargs):
             solve = result.solve_time_s * 1e6 if result is not None else float('nan')
             st.values[0].value = repr(float(slack))
             st.values[1].value = f'{solve:.1f}'
+            if result is not None:
+                d, b = result.disturbance_n, result.disturbance_bound_n
+                st.values[2].value = f'{d[0]:.4g} {d[1]:.4g} {d[2]:.4g}'
+                st.values[3].value = f'{b[0]:.4g} {b[1]:.4g} {b[2]:.4g}'
+                st.values[4].value = f'{result.tightening_m:.4g}'
             self._status_pub.publish(arr)
 
         def close(self):
@@ -600,7 +657,12 @@ def make_node(**node_kwargs):
                   ('solve_time_p99_us',
                    f'{np.percentile(times, 99):.1f}' if times is not None else 'nan'),
                   ('solve_time_max_us',
-                   f'{times.max():.1f}' if times is not None else 'nan')]
+                   f'{times.max():.1f}' if times is not None else 'nan'),
+                  ('disturbance_n', ' '.join(f'{v:.4g}' for v in res.disturbance_n)
+                   if res else 'nan nan nan'),
+                  ('disturbance_bound_n', ' '.join(f'{v:.4g}' for v in res.disturbance_bound_n)
+                   if res else 'nan nan nan'),
+                  ('tightening_m', f'{res.tightening_m:.4g}' if res else 'nan')]
             kv += [(f'count_{k}', str(v)) for k, v in c.items()]
             st.values = [KeyValue(key=k, value=v) for k, v in kv]
             arr = DiagnosticArray()
