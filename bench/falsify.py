@@ -496,7 +496,7 @@ def _violation(r, lo, hi):
 
 
 def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None,
-              vehicle_model='rotors'):
+              vehicle_model='rotors', filter_options=()):
     """
     Simulate trial ``seed``; return its record (a JSON-able dict).
 
@@ -505,6 +505,8 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None,
     configuration (rotor input set, disturbance observer fed the state's
     time); 'ideal' applies the commanded wrench and filters on the input
     box without the observer, as the paper does.
+    ``filter_options``: (name, value) pairs of FilterConfig fields that
+    replace its defaults (e.g. ``(('recovery', 'least_violation'),)``).
     ``kind`` forces the nominal's kind (see :func:`draw_nominal`). With
     ``trace`` the record also holds 'trace': per physics step the time,
     the control step's status and the barriers v_0..v_4 (m) of every face
@@ -516,7 +518,7 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None,
     ideal = vehicle_model == 'ideal'
     filt = SafetyFilter(FilterConfig(
         box=box, gains=tr['gains'], vehicle=vehicle, solver=solver,
-        input_model='box' if ideal else 'rotors'))
+        input_model='box' if ideal else 'rotors', **dict(filter_options)))
     nominal = tr['nominal']
     # Q_k of every (face, order): barriers / q_fo are in metres
     q_fo = np.repeat(model.q, 2, axis=0)
@@ -592,6 +594,7 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None,
     record = {
         'seed': int(seed),
         'vehicle_model': vehicle_model,
+        'filter_options': dict(filter_options),
         'kind': tr['kind'],
         'nominal': tr['nominal_info'],
         'duration_s': tr['duration_s'],
@@ -641,9 +644,9 @@ def _ignore_sigint():
 
 def _run_indexed(args):
     """Pool entry point: (index, seed, duration, solver, kind, vehicle) -> (i, record)."""
-    index, seed, duration_s, solver, kind, vehicle_model = args
+    index, seed, duration_s, solver, kind, vehicle_model, options = args
     rec = run_trial(seed, duration_s, solver, kind=kind,
-                    vehicle_model=vehicle_model)
+                    vehicle_model=vehicle_model, filter_options=options)
     rec['index'] = index
     return index, rec
 
@@ -662,7 +665,7 @@ DASK_IN_FLIGHT = 4096
 
 def run_campaign(trials, seed, workers=None, duration_s=None, solver='osqp',
                  progress=None, kind=None, dask_scheduler=None,
-                 dask_timeout_s=10.0, vehicle_model='rotors'):
+                 dask_timeout_s=10.0, vehicle_model='rotors', filter_options=()):
     """
     Run trials 0..trials-1 of campaign ``seed``; return (summary, records).
 
@@ -673,7 +676,7 @@ def run_campaign(trials, seed, workers=None, duration_s=None, solver='osqp',
     workers : int, optional
         Local processes (default os.cpu_count()) with the 'spawn' start
         method; <= 1 runs in this process. Ignored with ``dask_scheduler``.
-    duration_s, solver, kind, vehicle_model
+    duration_s, solver, kind, vehicle_model, filter_options
         As :func:`run_trial`.
     progress : callable, optional
         ``progress(done, total)``, called after every finished trial.
@@ -697,8 +700,9 @@ def run_campaign(trials, seed, workers=None, duration_s=None, solver='osqp',
         that differ from this process, a trial that killed its workers).
 
     """
-    jobs = [(i, trial_seed(seed, i), duration_s, solver, kind, vehicle_model)
-            for i in range(trials)]
+    options = tuple(filter_options)
+    jobs = [(i, trial_seed(seed, i), duration_s, solver, kind, vehicle_model,
+             options) for i in range(trials)]
     records = [None] * trials
     t0 = time.perf_counter()
     pool = None
@@ -1150,6 +1154,24 @@ class Progress:
               flush=True)
 
 
+def _parse_options(items):
+    """Return ((name, value), ...) from NAME=VALUE strings, checked."""
+    import yaml
+    out = []
+    for item in items:
+        name, sep, text = item.partition('=')
+        if not sep:
+            raise ValueError(f'--filter-option: expected NAME=VALUE, got {item!r}')
+        value = yaml.safe_load(text)
+        try:
+            FilterConfig(**{name: value})      # raises naming the field
+        except TypeError:
+            raise ValueError(f'--filter-option: FilterConfig has no field '
+                             f'{name!r}') from None
+        out.append((name, value))
+    return tuple(out)
+
+
 def main(argv=None):
     """Command-line entry point."""
     ap = argparse.ArgumentParser(
@@ -1178,6 +1200,11 @@ def main(argv=None):
                     help="rotors (default): fly the four rotors with the "
                     "filter's default configuration; ideal: the paper's wrench "
                     'and input box; pass the same value to a replay')
+    ap.add_argument('--filter-option', action='append', default=[],
+                    metavar='NAME=VALUE', help='a FilterConfig field for every '
+                    'trial, VALUE as YAML (e.g. recovery=least_violation, '
+                    'disturbance_initial_bound_n=0); repeatable; pass the same '
+                    'to a replay')
     ap.add_argument('--replay', type=int, metavar='TRIAL_SEED',
                     help='re-run the trial with this seed and print details')
     ap.add_argument('--only', type=int, metavar='I',
@@ -1186,11 +1213,16 @@ def main(argv=None):
     if args.dask_scheduler is not None and args.workers is not None:
         ap.error('--workers and --dask-scheduler exclude each other (the '
                  "cluster's worker threads run the trials)")
+    try:
+        options = _parse_options(args.filter_option)
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.replay is not None or args.only is not None:
         seed = args.replay if args.replay is not None else \
             trial_seed(args.seed, args.only)
         rec = run_trial(seed, args.duration_s, args.solver, trace=True,
-                        kind=args.kind, vehicle_model=args.vehicle)
+                        kind=args.kind, vehicle_model=args.vehicle,
+                        filter_options=options)
         _print_record(rec)
         diagnose(rec)
         return 0
@@ -1199,7 +1231,8 @@ def main(argv=None):
         summary, records = run_campaign(
             args.trials, args.seed, args.workers, args.duration_s, args.solver,
             Progress(), args.kind, dask_scheduler=args.dask_scheduler,
-            dask_timeout_s=args.dask_timeout, vehicle_model=args.vehicle)
+            dask_timeout_s=args.dask_timeout, vehicle_model=args.vehicle,
+            filter_options=options)
     except DaskCampaignError as exc:
         print(f'falsify.py: error: {exc}', file=sys.stderr)
         return 2

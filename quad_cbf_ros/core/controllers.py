@@ -169,9 +169,10 @@ class BackupController:
       with ``p_ref`` the closest point of the box shrunk by ``inset_m``
       (inside the box: ``p_ref = r``, it only brakes);
     * thrust ``m a_d . z_B`` clipped to the thrust range, but at least a
-      floor that grows with the attitude error (up to ``authority_floor``
-      times the hover thrust at 30 deg and beyond): rotors make torque only
-      with thrust, and an inverted vehicle must be able to turn;
+      floor that grows with the attitude error (``authority_floor`` times
+      the hover thrust from 30 deg, the hover thrust from 120 deg): rotors
+      make torque only with thrust, and an inverted vehicle must turn over
+      fast (at hover thrust a '+' IF750A turns 180 deg in about 0.3 s);
     * torque ``J (w_n^2 theta e - 2 zeta w_n omega) + omega x J omega`` that
       turns z_B toward a_d about the axis ``e = z_B x z_d`` (body frame; any
       horizontal body axis when opposite), the yaw rate damped.
@@ -180,7 +181,7 @@ class BackupController:
     mixer, :meth:`.rotor_set.RotorInputSet.allocate`).
     """
 
-    def __init__(self, vehicle, box, kp=1.0, kv=3.0, inset_m=0.3,
+    def __init__(self, vehicle, box, kp=2.0, kv=4.0, inset_m=0.3,
                  max_tilt_rad=math.radians(45.0), authority_floor=0.3,
                  att_freq_rps=8.0, att_damping=0.9):
         """Keep the gains (1/s^2, 1/s), the box and the vehicle."""
@@ -221,7 +222,12 @@ class BackupController:
         else:                                        # aligned or opposite
             axis_b = np.array((1.0, 0.0, 0.0))
         f_t = veh.mass_kg * float(a_d @ z_b)
+        # up to 30 deg the floor grows to authority_floor x hover; beyond
+        # 90 deg (turning an inverted vehicle over) to the hover thrust
         floor = self._floor * min(1.0, theta / math.radians(30.0))
+        if theta > math.pi / 2:
+            floor += (veh.hover_thrust_n - self._floor) * min(
+                1.0, (theta - math.pi / 2) / math.radians(30.0))
         #: the thrust floor of the last call, N
         self.last_floor_n = floor
         f_t = min(max(f_t, floor), veh.u_max[0])

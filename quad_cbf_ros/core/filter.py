@@ -223,11 +223,13 @@ class FilterConfig:
         estimate's noise (estimated online from the innovations).
     recovery : str
         What a relaxed step returns when no command meets the rows:
-        'backup' (default) the QP's least relaxation, but never less thrust
-        than attitude control needs at the vehicle's tilt (the floor of
-        :class:`.controllers.BackupController`), and then the backup's
-        levelling torques; 'least_violation' the least relaxation alone
-        (and, at zero thrust with the input box, a righting torque).
+        'backup' (default): near the rows (least relaxation's slack up to
+        0.1 m) the QP's least relaxation, but never less thrust than
+        attitude control needs at the vehicle's tilt, with the levelling
+        torques of :class:`.controllers.BackupController`; beyond, and
+        until a step meets the rows again, the backup's level-and-brake
+        command itself; 'least_violation': the least relaxation alone (and,
+        at zero thrust with the input box, a righting torque).
 
     """
 
@@ -598,6 +600,9 @@ class SafetyFilter:
         self._backup = None
         if cfg.recovery == 'backup':
             self._backup = BackupController(veh, self.box)
+        #: in recovery: from a relaxed step with a large slack until a step
+        #: meets the rows again
+        self._recovering = False
         self._build_problem()
         self._f_interval = self._thrust_limits
         self._last_command = self.hover_command()
@@ -751,6 +756,7 @@ class SafetyFilter:
             g = self._rows_at(c, a, u0)
             if (g >= lo).all() and (g <= hi).all() and (
                     not extra or self._extra_residual(u0) == 0.0):
+                self._recovering = False
                 return self._result(x, u0.copy(), FilterStatus.PASS_THROUGH,
                                     g, t0, 0, '')
         a_s = a * self._inv_scale[:, None]
@@ -777,8 +783,19 @@ class SafetyFilter:
             status = FilterStatus.RELAXED      # the box holds, a helper not
         elif cmd is not None and converged:
             status = FilterStatus.RELAXED      # the least relaxation
+            slack = float((np.maximum(self._row_lo - g, g - self._row_hi)
+                           * self._inv_scale).max())
             backup = None if self._backup is None else self._backup(0.0, x)
-            if backup is not None and cmd[0] < self._backup.last_floor_n:
+            if backup is not None and (
+                    self._recovering or slack > self._RECOVERY_SLACK_M):
+                # far from any command that meets the rows, the least
+                # relaxation is myopic (full thrust sideways, say): level and
+                # brake, back toward the box, until the rows can be met again
+                self._recovering = True
+                cmd = self._admissible(backup)
+                g = self._rows_at(c, a, cmd)
+                message = f'{message}; recovery: backup (level and brake)'
+            elif backup is not None and cmd[0] < self._backup.last_floor_n:
                 # The least relaxation cuts the thrust below what attitude
                 # control needs (rotors make no torque without thrust): an
                 # inverted vehicle would fall inverted. Keep that thrust and
@@ -799,7 +816,18 @@ class SafetyFilter:
         else:
             cmd, g = self._fallback(c, a, u0, cmd)
             status = FilterStatus.FALLBACK
+            if self._recovering:
+                # the solver failed during a recovery: keep recovering
+                cmd = self._admissible(self._backup(0.0, x))
+                g = self._rows_at(c, a, cmd)
+                message = f'{message}; recovery: backup (level and brake)'
+        if status is FilterStatus.ACTIVE:
+            self._recovering = False
         return self._result(x, cmd, status, g, t0, iters, message, rescued)
+
+    #: a least relaxation missing the rows by more than this (m) hands over
+    #: to the backup controller
+    _RECOVERY_SLACK_M = 0.1
 
     def _admissible(self, u):
         """Return u (4,) made admissible: the priority mixer with rotors."""
