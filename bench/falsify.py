@@ -1197,7 +1197,7 @@ def main(argv=None):
                     help='force this nominal kind on every trial (hover: a '
                     'benign baseline); pass the same value to a replay')
     ap.add_argument('--vehicle', choices=VEHICLE_MODELS, default='rotors',
-                    help="rotors (default): fly the four rotors with the "
+                    help='rotors (default): fly the four rotors with the '
                     "filter's default configuration; ideal: the paper's wrench "
                     'and input box; pass the same value to a replay')
     ap.add_argument('--filter-option', action='append', default=[],

@@ -255,9 +255,11 @@ def test_a_bad_parameter_file_stops_the_node_with_one_line(tmp_path, line, needl
 
 def test_the_disturbance_estimate_is_reported(ctx):
     """
-    A vehicle that stays at rest with zero thrust commanded: something holds
-    it up with m G. The observer finds that force, cbf_status and
-    /diagnostics report it with its bound and the tightening in force.
+    Report the force that holds up a vehicle commanded zero thrust.
+
+    The vehicle stays at rest with zero thrust: something holds it up with
+    m G. The observer finds that force, cbf_status and /diagnostics report
+    it with its bound and the tightening in force.
     """
     from diagnostic_msgs.msg import DiagnosticArray
     h = Harness(ctx, [Parameter('diagnostics_period_s', value=0.2)])

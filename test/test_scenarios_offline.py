@@ -78,6 +78,8 @@ def test_spiral_thrust_is_regulated_near_the_ceiling(spiral_paper):
 
 def test_the_paper_scenarios_on_the_input_box_are_as_before():
     """
+    Check that the paper scenarios on the input box are what they were.
+
     With ``input_model: box`` and no observer, the filter is the one of the
     paper reproduction before the rotors came (its commands and states over
     both paper scenarios, hashed: test/data/box_mode_digests.json, from

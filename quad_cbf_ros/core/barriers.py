@@ -217,6 +217,10 @@ class BarrierModel:
             [(g[:, :, d][:, :, None] * eye[:, None, :]).reshape(9, 3)
              for d in (2, 3, 4)], axis=1)
         self._k_snap = (g[:, :, 4][:, :, None] * eye[:, None, :]).reshape(9, 3)
+        #: per row, Gamma_k2 / m (1/kg): how the row moves per N of an
+        #: external force on the row's axis (it enters r'' only)
+        self.force_gain = (self.gamma[np.repeat(np.arange(3), 3),
+                                      np.array(ks * 3), 2] / vehicle.mass_kg)
         self._jt = tuple(vehicle.inertia_kgm2)
         self._ijt = tuple(1.0 / j for j in vehicle.inertia_kgm2)
         self._m_inv = 1.0 / vehicle.mass_kg

@@ -590,10 +590,6 @@ class SafetyFilter:
                 veh, cfg.disturbance_bandwidth_rps, cfg.disturbance_rate_bound_nps,
                 cfg.disturbance_initial_bound_n, cfg.disturbance_timeout_s,
                 cfg.disturbance_noise_sigmas)
-        #: per row, Gamma_k2 / m: the row moves by this per N of force on
-        #: its axis (the force enters r'' only, held over the horizon)
-        self._force_gain = (self.model.gamma[np.repeat(np.arange(3), 3),
-                                             orders, 2] / veh.mass_kg)
         #: the rows' bounds of this step (tightened by the observer's bound)
         self._row_lo, self._row_hi = self.model.row_lower, self.model.row_upper
         self._est = None
@@ -873,7 +869,7 @@ class SafetyFilter:
         row's axis.
         """
         axis = np.repeat(np.arange(3), 3)
-        gain = self._force_gain
+        gain = self.model.force_gain
         c = c + gain * est.force_n[axis]
         tight = np.abs(gain) * est.bound_n[axis]
         lo = self.model.row_lower + tight

@@ -165,7 +165,7 @@ class Plant:
 
     @property
     def force(self):
-        """Return the external force (3,) as an array, or None when zero."""
+        """Return the external force as an array (3,), or None when zero."""
         f = np.asarray(self.external_force_n, dtype=float)
         return f if f.any() else None
 
