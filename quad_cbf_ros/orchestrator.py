@@ -140,6 +140,13 @@ def node_parameters(scenario):
         'flip_commit_accel_rps2': cfg.flip_commit_accel_rps2,
         'flip_brake_decel_rps2': cfg.flip_brake_decel_rps2,
         'flip_gains': _ros_list(cfg.flip_gains),
+        'disturbance.enabled': cfg.disturbance_observer,
+        'disturbance.bandwidth_rps': cfg.disturbance_bandwidth_rps,
+        'disturbance.rate_bound_nps': cfg.disturbance_rate_bound_nps,
+        'disturbance.initial_bound_n': cfg.disturbance_initial_bound_n,
+        'disturbance.timeout_s': cfg.disturbance_timeout_s,
+        'disturbance.noise_sigmas': cfg.disturbance_noise_sigmas,
+        'recovery': cfg.recovery,
         # lockstep runs faster than real time: a silent controller is one
         # that has not answered for half a second of wall time
         'command_timeout_s': 0.5,
