@@ -31,6 +31,7 @@ holds by a wide margin. tau_z does not enter: it is left to the nominal.
 import math
 
 from .barriers import ecbf_coefficients
+from .rotor_set import RotorInputSet
 
 
 class BodyRateBarrier:
@@ -88,6 +89,55 @@ class BodyRateBarrier:
         return tuple(out)
 
 
+def spin_up_thrust(vehicle, accel):
+    """
+    Least thrust (N) that lets the rotors spin the vehicle up at ``accel``.
+
+    For a roll axis n (unit, body x-y plane) the spin-up's torque is
+    ``tau = accel (J_x n_x, J_y n_y)`` (the gyroscopic torque is not
+    counted); the least collective thrust f_T for which ``(f_T, tau)``
+    admits a tau_z with every rotor in range is the largest lower bound the
+    projected rotor rows (:class:`.rotor_set.RotorInputSet`) put on f_T.
+    Each bound is affine in tau, so its largest value over the axes is
+    closed-form; the result is the largest over the axes and the rows
+    (``J_y accel / L`` for a pitch roll of a '+' frame, ``accel sqrt(J_x^2
+    + J_y^2) / L`` over all axes).
+
+    Raises
+    ------
+    ValueError
+        Naming ``flip_commit_accel_rps2``, when for some axis no thrust
+        makes that torque (the rotors or the torque box are too weak).
+
+    """
+    rs = RotorInputSet(vehicle)
+    jx, jy = (float(v) for v in vehicle.inertia_kgm2[:2])
+    accel = float(accel)
+    best = 4.0 * rs.f_min
+    for (g0, gx, gy), c in zip(rs.proj_g.tolist(), rs.proj_c.tolist()):
+        if g0 < 0.0:          # g0 f + g . tau <= c:  f >= (g . tau - c) / -g0
+            best = max(best, (accel * math.hypot(gx * jx, gy * jy) - c) / -g0)
+    tau_max = min(-vehicle.u_min[1], vehicle.u_max[1], -vehicle.u_min[2],
+                  vehicle.u_max[2])
+    ok = accel * max(jx, jy) <= tau_max and best <= vehicle.u_max[0]
+    for k in range(360):      # and each axis's torque is made at some f_T
+        phi = math.radians(k)
+        tx, ty = accel * jx * math.cos(phi), accel * jy * math.sin(phi)
+        need = max([4.0 * rs.f_min] + [(gx * tx + gy * ty - c) / -g0
+                                       for (g0, gx, gy), c in
+                                       zip(rs.proj_g.tolist(),
+                                           rs.proj_c.tolist()) if g0 < 0.0])
+        ok = ok and all(g0 * need + gx * tx + gy * ty <= c + 1e-9
+                        for (g0, gx, gy), c in zip(rs.proj_g.tolist(),
+                                                   rs.proj_c.tolist()))
+    if not ok:
+        raise ValueError(
+            f'flip_commit_accel_rps2: the rotors cannot spin the vehicle up '
+            f'at {accel!r} rad/s^2 about every body axis (torque box '
+            f'{tau_max!r} N m, rotors 0..{rs.f_max!r} N)')
+    return best
+
+
 class FlipGate:
     r"""
     Recoverability of a flip: a small-tilt brake, or a committed flip.
@@ -96,37 +146,64 @@ class FlipGate:
     omega_y)| the body rate that can tilt the vehicle, and psi the tilt
     measured along the motion: ``psi = theta`` while the tilt grows,
     ``psi = -theta`` while it shrinks faster than ``DEADBAND`` (so psi runs
-    from -pi to pi through a roll and ``d psi / dt = |theta'| <= r``).
+    from -pi to pi through a roll, and ``u = d psi / dt = sigma theta'``
+    with ``|u| <= r``).
 
     Two barriers; the vehicle must satisfy one of them (max composition)::
 
-        brake:  h_b = theta_g - psi - max(u + eps, 0)^2 / (2 a),
-                u = d psi / dt
-        flip:   h_f = min_j B_j(T)                                      (m)
+        brake:  h_b = theta_g - psi - max(u + eps, 0)^2 / (2 a)       (rad)
+        flip:   h_f = min_j B_j                                        (m)
 
     * h_b >= 0: braking the tilt at a stops it before the guard tilt
       theta_g (small: thrust still holds altitude and position). Only the
       tilting part of the rate counts, so turning back upright is always
-      allowed. Its condition is affine in tau alone. eps (``RATE_MARGIN``)
-      is the rate one control period of full torque can add before the
-      next command: with it the torque keeps a term in the condition even
-      at rest on the guard (the tilt has relative degree 2, so without it a
-      held vehicle would creep past the guard by about one step of
-      nominal torque each sample).
-    * B_j are the box rows with the thrust off (ballistic flight), scaled
-      to metres: the z_min rows (k = 2, 3, 4) T seconds ahead, and the
-      x and y rows at the smaller end of [0, T] (they are linear in time in
-      free fall: now when moving away from the face, T ahead when moving
-      towards it, so the whole interval is covered; the z_min rows are
-      concave in time and falling at any realistic climb rate, so their
-      value at T covers it too). The z_max rows are not in the budget. T is
-      the time the backup manoeuvre (thrust off, body rate raised at a_c up
-      to omega_c, then held) needs to turn psi to the exit, where the tilt
-      is back to theta_e on the far side (``psi = 2 pi - theta_e``, or
-      ``-theta_e`` after the bottom). h_f >= 0: the backup reaches the exit
-      with every box row still met. T is time-consistent (``dT/dt = -1``
-      along the backup), so the backup input meets the condition
-      ``dh_f/dt + alpha_f h_f >= 0``, affine in (f_T, tau).
+      allowed. Its condition is affine in tau alone; with rotors the torque
+      needs thrust, ``|tau| <~ L f_T`` on a '+' frame, so braking at a takes
+      at least ``J a / L`` of thrust. eps (``RATE_MARGIN``) is the rate one
+      control period of full torque can add before the next command: with
+      it the torque keeps a term in the condition even at rest on the guard
+      (the tilt has relative degree 2, so without it a held vehicle would
+      creep past the guard by about one step of nominal torque each
+      sample).
+    * h_f: the box rows of free flight (u = 0: no thrust, hence with rotors
+      no torque either), scaled to metres, evaluated along a worst case of
+      a *backup flip* that rotors can fly, and minimised over it (below).
+
+    The backup flip (rotor-realizable)
+    ----------------------------------
+    From the state (psi, r) the backup turns psi on to the exit ``2 pi -
+    theta_e`` (the tilt back to theta_e on the far side) in two phases:
+
+    1. *spin-up*, only while the tilt stays below ``SPIN_UP_TILT`` = 90 deg
+      (psi in (-pi/2, pi/2)) and ``r < omega_c``: the rate is raised at a_c
+      about its own axis, ``omega' = a_c omega / r``, with the least thrust
+      that makes that torque, at most ``f_a`` (:func:`spin_up_thrust`:
+      ``J_y a_c / L`` for a pitch roll of a '+' frame; the largest over the
+      roll axes is used). Below 90 deg of tilt this thrust never pushes
+      down;
+    2. *coast*: every rotor at zero (f_T = 0, tau = 0), the rate held.
+
+    It lasts ``T`` (:meth:`backup_time`), of which ``T_a`` is the spin-up;
+    T is time-consistent (``dT/dt = -1`` and ``dT_a/dt = -1`` or 0 along
+    the backup, planar roll).
+
+    The rows B_j bound the free-flight rows along it from below:
+
+    * z_min (k = 2, 3, 4): the ballistic rows (the spin-up's thrust
+      ignored, which only lifts the vehicle) at t = 0 and at t = T; they are
+      concave in t, so these two bound them on [0, T];
+    * x and y, each face (k = 2, 3, 4): the spin-up's thrust counted as a
+      push of ``f_a / m`` towards the face during [0, T_a] (its true
+      horizontal part is smaller), at t = 0, T_a and T; the bound is
+      concave on [0, T_a] and linear on [T_a, T], so these three bound it.
+
+    The z_max rows are not in the budget. So h_f >= 0 means: flying the
+    backup from here, the z_min, x and y rows of free flight hold at every
+    instant until the exit, i.e. u = 0 (which rotors can make) would meet
+    them. Along the backup every B_j is nondecreasing (the worst case only
+    becomes less pessimistic as the spin-up is used up), so the backup
+    input meets the condition ``dh_f/dt + alpha_f h_f >= 0`` whenever
+    h_f >= 0 (planar roll, gyroscopic torque not counted in f_a).
 
     Hand-overs keep the composite nonnegative: h_b >= 0 needs psi <=
     theta_g, so the vehicle passes the guard only on the flip branch
@@ -137,8 +214,8 @@ class FlipGate:
     the smallest; a jump of psi from -theta to +theta (the tilt turning
     round while above the guard) is the one transition this does not
     cover, and the time-consistency of T is exact only for a planar roll
-    (``d psi / dt = r``): a rotation with an azimuthal part spends budget
-    faster, which the alpha_f h_f margin has to absorb.
+    (``u = r``): a rotation with an azimuthal part spends budget faster,
+    which the alpha_f h_f margin has to absorb.
 
     The rows are the exact derivatives of these functions along the true
     dynamics, in plain floats.
@@ -156,10 +233,20 @@ class FlipGate:
     DEADBAND = 0.5
     #: eps of the brake (rad/s): 100 rad/s^2 of torque over a 5 ms period
     RATE_MARGIN = 0.5
+    #: the backup spins up only while the tilt is below this (rad): its
+    #: thrust never pushes down
+    SPIN_UP_TILT = 0.5 * math.pi
+    #: a backup longer than this (s) is not formed (T is held there)
+    T_MAX = 10.0
 
     def __init__(self, guard_tilt_rad, exit_tilt_rad, commit_rate,
                  commit_accel, brake_decel, gains, vehicle, box, gains_ecbf):
-        """Keep the parameters; precompute the box rows' coefficients."""
+        """
+        Keep the parameters; precompute the box rows' coefficients.
+
+        Raises ValueError (naming ``flip_commit_accel_rps2``) when the rotors
+        of ``vehicle`` cannot make the spin-up's torque.
+        """
         self.theta_g = float(guard_tilt_rad)
         self.theta_e = float(exit_tilt_rad)
         self.w_c = float(commit_rate)
@@ -169,6 +256,9 @@ class FlipGate:
         self._j = tuple(vehicle.inertia_kgm2)
         self._m_inv = 1.0 / vehicle.mass_kg
         self._g = vehicle.gravity_mps2
+        #: the backup's spin-up thrust, at most (N)
+        self.f_a = spin_up_thrust(vehicle, self.a_c)
+        self._fa_m = self.f_a * self._m_inv
         self._lo = tuple(float(v) for v in box.min_m)
         self._hi = tuple(float(v) for v in box.max_m)
         #: per axis, (Gamma_k0, Gamma_k1, Gamma_k2) / Q_k for k = 2, 3, 4
@@ -219,24 +309,67 @@ class FlipGate:
             return 2.0 * math.pi - self.theta_e - psi
         return -self.theta_e - psi
 
-    def backup_time(self, delta, rate):
+    def spin_room(self, psi, delta):
         """
-        Return (T, dT/dDelta, dT/dr) of the backup manoeuvre.
+        Return the phase (rad) over which the backup may still spin up.
 
-        The rate is raised at a_c up to omega_c (held if already above);
-        along it ``dT/dt = -1``.
+        The part of the remaining turn ``delta`` with the tilt below
+        ``SPIN_UP_TILT``: ``min(SPIN_UP_TILT - psi, delta)`` for psi in
+        (-pi/2, SPIN_UP_TILT), else 0 (the tilt must first pass 90 deg).
+        Along the motion it falls like delta (``d/dt = -u``).
+        """
+        if -0.5 * math.pi < psi < self.SPIN_UP_TILT:
+            return min(self.SPIN_UP_TILT - psi, delta)
+        return 0.0
+
+    def backup_time(self, delta, room, rate):
+        """
+        Return the backup's times and their slopes.
+
+        Parameters
+        ----------
+        delta : float
+            Phase still to turn, rad.
+        room : float
+            Phase over which it may spin up (:meth:`spin_room`), rad,
+            ``<= delta``.
+        rate : float
+            Body rate r, rad/s.
+
+        Returns
+        -------
+        tuple
+            ``(T, T_d, T_s, T_r, T_a, Ta_s, Ta_r)``: the duration T (s) and
+            its partial derivatives by delta, room and r, then the spin-up's
+            duration T_a and its derivatives by room and r. Along the
+            backup ``dT/dt = -1``.
+
         """
         if delta <= 0.0:
-            return 0.0, 0.0, 0.0
+            return (0.0,) * 7
         wc, ac = self.w_c, self.a_c
-        if rate >= wc:
-            return delta / rate, 1.0 / rate, -delta / (rate * rate)
+        if rate >= wc or room <= 0.0:           # coast at the held rate
+            if rate * self.T_MAX <= delta:
+                return (self.T_MAX,) + (0.0,) * 6
+            return (delta / rate, 1.0 / rate, 0.0, -delta / (rate * rate),
+                    0.0, 0.0, 0.0)
         d1 = (wc * wc - rate * rate) / (2.0 * ac)
-        if delta <= d1:
-            root = math.sqrt(rate * rate + 2.0 * ac * delta)
-            return (root - rate) / ac, 1.0 / root, (rate / root - 1.0) / ac
-        return ((wc - rate) / ac + (delta - d1) / wc, 1.0 / wc,
-                (rate / wc - 1.0) / ac)
+        if d1 <= room:                          # spin up to omega_c, coast
+            t_a = (wc - rate) / ac
+            return (t_a + (delta - d1) / wc, 1.0 / wc, 0.0,
+                    (rate / wc - 1.0) / ac, t_a, 0.0, -1.0 / ac)
+        # spin up over the whole room (to w_a < omega_c), then coast
+        w_a = math.sqrt(rate * rate + 2.0 * ac * room)
+        t_a = (w_a - rate) / ac
+        rest = delta - room
+        w3 = w_a * w_a * w_a
+        ta_r = (rate / w_a - 1.0) / ac
+        return (t_a + rest / w_a, 1.0 / w_a, -rest * ac / w3,
+                ta_r - rest * rate / w3, t_a, 1.0 / w_a, ta_r)
+
+    def _times(self, psi, rate):
+        delta = self.exit_angle(psi)
+        return self.backup_time(delta, self.spin_room(psi, delta), rate)
 
     def brake_value(self, x):
         """Return h_b (rad) at state x."""
@@ -244,49 +377,60 @@ class FlipGate:
         u = max(sigma * theta_dot + self.RATE_MARGIN, 0.0)
         return self.theta_g - psi - u * u / (2.0 * self.a)
 
-    def budget(self, x, t_rem):
+    def budget(self, x, t_rem, t_spin):
         """
-        Return the free-fall rows B_j (m) with T = t_rem, and their slopes.
+        Return the rows B_j (m) for a backup of T = t_rem, T_a = t_spin (s).
 
-        A list of (B, dB/dT, c_f): along the true dynamics
-        ``dB/dt = dB/dT (1 + dT/dt) + c_f f_T`` exactly (the ballistic part
-        of the motion is what dB/dT describes; c_f is per newton of thrust).
+        A list of ``(B, drift, c_f, B_T, B_Ta)``: along the true dynamics
+        ``dB/dt = drift + c_f f_T + B_T dT/dt + B_Ta dT_a/dt`` exactly
+        (drift: the motion of position and velocity without thrust; c_f:
+        per newton of thrust now; B_T, B_Ta: partial derivatives by T and
+        T_a).
         """
         qx, qy, qz, qw = (float(v) for v in x[6:10])
         zb = (2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx),
               1.0 - 2.0 * (qx * qx + qy * qy))
         g = self._g
         m_inv = self._m_inv
+        fa = self._fa_m
+        tt, ta = t_rem, t_spin
+        dv = fa * ta                       # worst push of the spin-up, m/s
         out = []
         for axis in range(3):
             pos, vel = float(x[axis]), float(x[3 + axis])
             acc_f = zb[axis] * m_inv           # d(vel)/dt per newton
             lo, hi = self._lo[axis], self._hi[axis]
-            if axis == 2:                      # z_min only, at T
-                he = pos - lo + vel * t_rem - 0.5 * g * t_rem * t_rem
-                hde = vel - g * t_rem
+            if axis == 2:                      # z_min, ballistic, at 0 and T
+                h0 = pos - lo
+                he = h0 + vel * tt - 0.5 * g * tt * tt
+                hde = vel - g * tt
                 for g0, g1, g2 in self._rows[2]:
+                    out.append((g0 * h0 + g1 * vel - g2 * g,
+                                g0 * vel - g1 * g, g1 * acc_f, 0.0, 0.0))
                     out.append((g0 * he + g1 * hde - g2 * g,
-                                g0 * hde - g1 * g,
-                                (g0 * t_rem + g1) * acc_f))
+                                g0 * vel - (g0 * tt + g1) * g,
+                                (g0 * tt + g1) * acc_f,
+                                g0 * hde - g1 * g, 0.0))
                 continue
             for sign, h0 in ((1.0, pos - lo), (-1.0, hi - pos)):
                 hd = sign * vel
-                # linear in time: the smaller end is now when moving away
-                # from the face, T ahead when moving towards it
-                tt = t_rem if hd < 0.0 else 0.0
-                he = h0 + hd * tt
+                cf = sign * acc_f
                 for g0, g1, _ in self._rows[axis]:
-                    out.append((g0 * he + g1 * hd,
-                                g0 * hd if tt else 0.0,
-                                sign * (g0 * tt + g1) * acc_f))
+                    drift = g0 * hd
+                    out.append((g0 * h0 + g1 * hd, drift, g1 * cf, 0.0, 0.0))
+                    out.append((g0 * (h0 + hd * ta - 0.5 * fa * ta * ta)
+                                + g1 * (hd - dv), drift, (g0 * ta + g1) * cf,
+                                0.0, g0 * (hd - dv) - g1 * fa))
+                    out.append((g0 * (h0 + hd * tt - dv * (tt - 0.5 * ta))
+                                + g1 * (hd - dv), drift, (g0 * tt + g1) * cf,
+                                g0 * (hd - dv), -g0 * fa * (tt - ta) - g1 * fa))
         return out
 
     def budget_values(self, x):
         """Return the B_j (m) at state x."""
         psi, _, _, _, _, _, _, rate = self.attitude(x)
-        t_rem = self.backup_time(self.exit_angle(psi), rate)[0]
-        return [b[0] for b in self.budget(x, t_rem)]
+        times = self._times(psi, rate)
+        return [b[0] for b in self.budget(x, times[0], times[4])]
 
     def value(self, x):
         """Return the composite value max(LENGTH * h_b, h_f) (m)."""
@@ -313,10 +457,10 @@ class FlipGate:
         u = sigma * theta_dot                  # d psi / dt on the branch
         up = max(u + self.RATE_MARGIN, 0.0)
         h_b = self.theta_g - psi - up * up / (2.0 * self.a)
-        t_rem, t_d, t_r = self.backup_time(self.exit_angle(psi), rate)
-        rows = self.budget(x, t_rem)
+        t_rem, t_d, t_s, t_r, t_a, ta_s, ta_r = self._times(psi, rate)
+        rows = self.budget(x, t_rem, t_a)
         i_min = min(range(len(rows)), key=lambda i: rows[i][0])
-        h_f, b_t, c_f = rows[i_min]
+        h_f, drift, c_f, b_t, b_ta = rows[i_min]
         if self.LENGTH * h_b >= h_f:
             row = self._brake_row(h_b, sigma, up, sin_t, s, s_dot, s_x, s_y,
                                   s_0)
@@ -324,13 +468,16 @@ class FlipGate:
                 k = self.w_c / (self._j[1] * self.a)
                 row = tuple(k * v for v in row)
             return 'brake', row
-        # T' = t_d * (-|theta'|) + t_r * r',  r r' = omega . omega'
-        psi_dot = min(abs(theta_dot), rate)
-        ex = p / jx
-        ey = q / jy
-        drift = ex * q * r * (jz - jy) + ey * r * p * (jx - jz)
-        k_r = b_t * t_r / rate if rate > self.R_MIN else 0.0
-        c0 = b_t * (1.0 - t_d * psi_dot) - k_r * drift + self.alpha_f * h_f
+        # r' = ex tau_x + ey tau_y - g_r;  T' = -(T_d + T_s) u + T_r r'
+        # (delta and the spin room both fall at u);  T_a' likewise
+        if rate > self.R_MIN:
+            ex, ey = p / (jx * rate), q / (jy * rate)
+            g_r = (p * q * r * (jz - jy) / jx + q * r * p * (jx - jz) / jy) / rate
+        else:
+            ex = ey = g_r = 0.0
+        k_r = b_t * t_r + b_ta * ta_r
+        c0 = (drift - (b_t * (t_d + t_s) + b_ta * ta_s) * u - k_r * g_r
+              + self.alpha_f * h_f)
         c_x, c_y = k_r * ex, k_r * ey
         norm = math.hypot(c_x, c_y)
         k = 1.0 / norm if scaled and norm > 1e-9 else 1.0

@@ -1058,9 +1058,11 @@ class SafetyFilter:
 
         ``(c0 - buf) f + c_f f^2 + c . w >= 0``; the f^2 term is bounded
         below by its secant over the thrust interval [f_lo, f_hi] when
-        c_f < 0 and by 0 when c_f > 0 (the help of thrust is not counted):
-        a sufficient affine row, exact at the ends of the interval when
-        c_f < 0. The row is hard (no slack) and written only when some
+        c_f < 0 and by its tangent at f_ref (clipped to the interval) when
+        c_f > 0 (``f^2 >= 2 t f - t^2``): a sufficient affine row, exact at
+        the ends of the interval when c_f < 0 and at f_T = f_ref when
+        c_f > 0 (the refinements move f_ref to the answer). The row is hard
+        (no slack) and written only when some
         torque meets the true row at f_lo, so the QP stays feasible (a soft
         lifted row would scale with f_T and let the QP escape to a tiny
         thrust where breaking it costs nothing). When no torque meets it the
@@ -1071,7 +1073,12 @@ class SafetyFilter:
         c0 -= self._gate_buffer
         f_lo, f_hi = self._f_interval
         if c_f >= 0.0:
-            lin, rhs = c0, 0.0
+            # tangent of f^2 at t: the help of thrust, counted where it is
+            # exact (with rotors the torque needs thrust, so dropping it
+            # would force torque that only a thrust the box rows refuse
+            # can make)
+            t = min(max(1.0 / inv, f_lo), f_hi)
+            lin, rhs = c0 + 2.0 * c_f * t, c_f * t * t
         else:
             lin, rhs = c0 + c_f * (f_lo + f_hi), c_f * f_lo * f_hi
         lo, hi = self._tbox
