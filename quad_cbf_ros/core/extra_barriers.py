@@ -1,6 +1,8 @@
 r"""
-Barriers beyond the box: a body-rate barrier that keeps a spin recoverable.
+Barriers beyond the box: a body-rate barrier and a flip gate (rotor-aware).
 
+Body-rate barrier
+-----------------
 For the body axes i in {x, y}::
 
     h_i(x) = omega_max^2 - omega_i^2,
@@ -19,13 +21,30 @@ filter's lifted variables ``(f_T, w = f_T tau)``: ``f_T lo_i <= w_i <= f_T
 hi_i``, the same form as the torque box, so the filter enforces the rate
 barrier by tightening the torque box of the step, exactly, without a new
 QP row. At ``f_T = 0`` w no longer determines tau; no box row depends on tau
-there and the filter takes tau in the tightened box directly.
+there (with rotors, f_T = 0 means tau = 0).
 
 The bound is exact on the true dynamics (Euler's equation has no
-approximation), and the set ``|omega_i| <= omega_max`` is controlled
-invariant on its own whenever ``|g_i| <= tau_max,i`` on it (the torque can
-always stop the rate growing); with the IF750A and |omega_z| small that
-holds by a wide margin. tau_z does not enter: it is left to the nominal.
+approximation). The set ``|omega_i| <= omega_max`` is controlled invariant
+on its own when the torque ``tau_i = g_i`` can be made: with the paper's
+input box whenever ``|g_i| <= tau_max,i``; with rotors (a '+' frame: ``|tau_x|
++ |tau_y| <= L f_T`` for f_T up to one rotor's range) when a thrust of at
+least ``(|g_x| + |g_y|) / L`` is allowed. At f_T = 0 (rotors off, tau = 0)
+the condition holds exactly when ``alpha h_i >= -2 omega_i g_i / J_i``: a
+planar roll (omega_z = 0, one of omega_x, omega_y zero, so g_x = g_y = 0)
+never needs thrust to keep its rate, while yaw-pumped gyroscopic torque
+does. tau_z does not enter: it is left to the nominal.
+
+Flip gate
+---------
+:class:`FlipGate`: the tilt stays below a small guard unless a backup flip
+*that the rotors can fly* would end with every z_min, x and y row of free
+flight (u = 0, which rotors make with every rotor at zero) met along the
+way. Torque needs thrust (``|tau| <~ L f_T``), so the backup spins up with
+the least thrust that makes its torque, only while the tilt is below 90 deg
+(that thrust never pushes down), and then coasts with the rotors off; its
+budget counts that thrust as a worst-case horizontal push and ignores its
+lift. See the class docstring for the rows, and docs/barrel_roll.md for
+what is proven and what is only observed.
 """
 
 import math
