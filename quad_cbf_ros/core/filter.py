@@ -95,8 +95,9 @@ driving the vehicle into states where no command meets the box rows
 * ``flip_guard_tilt_deg``: the flip gate. Its row ``c0 + c_f f_T + c . tau
   >= 0`` is either thrust-only (then intersected with the thrust interval)
   or QP row 14, the row times f_T with the f_T^2 term bounded by its
-  secant (sufficient, affine). The row has no slack: it is written only
-  when some admissible input meets it, and left out when none does.
+  secant (c_f < 0) or its tangent at f_ref (c_f > 0): sufficient, affine.
+  The row has no slack: it is written only when some admissible input
+  meets it, and left out when none does.
 
 Both are verified on their true form after the solve, like the box rows:
 a step is active (guarantee True) only if every enforced row of all three
@@ -1062,8 +1063,8 @@ class SafetyFilter:
         c_f > 0 (``f^2 >= 2 t f - t^2``): a sufficient affine row, exact at
         the ends of the interval when c_f < 0 and at f_T = f_ref when
         c_f > 0 (the refinements move f_ref to the answer). The row is hard
-        (no slack) and written only when some
-        torque meets the true row at f_lo, so the QP stays feasible (a soft
+        (no slack) and written only when some torque meets the true row at
+        f_lo, so the QP stays feasible (a soft
         lifted row would scale with f_T and let the QP escape to a tiny
         thrust where breaking it costs nothing). When no torque meets it the
         row is left out (l = -inf): a helper that cannot hold must not pull
