@@ -363,7 +363,7 @@ def build_log(recorder):
 
 def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
             progress=None, stall_timeout_s=30.0, startup_timeout_s=60.0,
-            max_filter_restarts=3, on_event=None):
+            max_filter_restarts=3, on_event=None, executables=None):
     """
     Run ``scenario`` through the ROS graph; return (log, wall_s, extra).
 
@@ -373,7 +373,9 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
     to ``max_filter_restarts`` times; then RunDegraded is raised at the end.
     A dead simulator, a stall or a signal raise RunFailed at once. The bag
     is closed and readable in every case; ``on_event(text)`` hears about
-    failures as they happen.
+    failures as they happen. ``executables`` maps a node name to the argv
+    prefix that starts it instead of :func:`resolve_executable`'s (the
+    benchmarks run bare stand-in nodes this way).
     """
     env = ros_environment()
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE',
@@ -381,6 +383,11 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                                            'RMW_IMPLEMENTATION')})
     import rclpy
     from .nodes.common import make_executor
+
+    def command(name):
+        if executables and name in executables:
+            return list(executables[name])
+        return resolve_executable(name)
 
     params = node_parameters(scenario)
     pdir = os.path.join(out_dir, 'params')
@@ -434,7 +441,7 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         for name in params:
             if name == 'quad_sim':
                 continue
-            argv = resolve_executable(name) + ros_args + ['--params-file', paths[name]]
+            argv = command(name) + ros_args + ['--params-file', paths[name]]
             children.append(Child(name, argv, env, os.path.join(logs_dir, f'{name}.log'),
                                   os.path.join(stats_dir, f'{name}.json')))
         # wait until the filter and the nominal node are up and matched
@@ -444,7 +451,7 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         # odom last: the simulator starts once it sees its three subscribers
         # (nominal, filter, recorder), i.e. once the whole graph is matched
         rec.subscribe('odom', resolved['odom'])
-        sim_argv = (resolve_executable('quad_sim') + ros_args
+        sim_argv = (command('quad_sim') + ros_args
                     + ['--params-file', paths['quad_sim'],
                        '-p', 'start_after_subscribers:=3'])
         sim = Child('quad_sim', sim_argv, env, os.path.join(logs_dir, 'quad_sim.log'),
