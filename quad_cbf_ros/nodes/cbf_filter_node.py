@@ -16,18 +16,25 @@ Parameters (see config/cbf_filter.yaml; defaults come from the core's
 dataclasses) are validated at start (the node refuses to start, naming the
 parameter) and on every runtime set (rejected with the reason; the old
 value stays). A valid new box or gain set takes effect on the next command.
+
+The per-command topics (``odom``, ``wrench_nominal`` in; ``wrench_safe``,
+``cbf_status`` out) are taken and published as CDR bytes
+(:mod:`quad_cbf_ros.nodes.cdr`): the same messages, without building rclpy
+message objects for every command.
 """
 
 from collections import deque
+import math
 import time
 
 import numpy as np
 
+from .cdr import parse_odometry, parse_wrench, StepStatusWriter, WrenchWriters
 from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str,
-                     COMMAND_QOS, command_to_wrench, declare_all, InputRejected,
-                     ns_to_stamp, ODOM_QOS, odometry_to_state, ParameterError,
-                     run_node, stamp_to_ns, vehicle_from_parameters,
-                     wrench_to_command, write_stats)
+                     COMMAND_QOS, declare_all, InputRejected, ODOM_QOS,
+                     odometry_fields_to_state, ParameterError, run_node,
+                     vehicle_from_parameters, wrench_fields_to_command,
+                     write_stats)
 from ..core.barriers import BarrierGains, SafeBox
 from ..core.controllers import HoverController, open_loop_hover
 from ..core.filter import FilterConfig, FilterStatus, SafetyFilter
@@ -230,12 +237,10 @@ def make_node(**node_kwargs):
             self._hover = HoverController(cfg.vehicle)
             self._msgs = (WrenchStamped, DiagnosticArray, DiagnosticStatus,
                           KeyValue)
-            # per-step messages are reused; only their fields change
-            self._out = WrenchStamped()
-            self._status_msg = DiagnosticArray()
-            step = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: step')
-            step.values = [KeyValue(key='slack_m'), KeyValue(key='solve_time_us')]
-            self._status_msg.status = [step]
+            # per-step messages are laid out once; only their fields change
+            self._wrench_out = WrenchWriters()
+            self._status_out = StepStatusWriter(
+                f'{self.get_fully_qualified_name()}: step', ('slack_m', 'solve_time_us'))
             self._odom_buf = deque(maxlen=32)        # (stamp_ns, x, t_recv)
             self._last_odom_stamp = None
             self._last_cmd_stamp = None
@@ -263,9 +268,10 @@ def make_node(**node_kwargs):
                                                      'cbf_status', COMMAND_QOS)
             self._diag_pub = self.create_publisher(DiagnosticArray,
                                                    '/diagnostics', 10)
-            self.create_subscription(Odometry, 'odom', self._on_odom, ODOM_QOS)
+            self.create_subscription(Odometry, 'odom', self._on_odom, ODOM_QOS,
+                                     raw=True)
             self.create_subscription(WrenchStamped, 'wrench_nominal',
-                                     self._on_nominal, COMMAND_QOS)
+                                     self._on_nominal, COMMAND_QOS, raw=True)
             wall = Clock(clock_type=ClockType.STEADY_TIME)
             self._diag_timer = self.create_timer(
                 self._settings['diagnostics_period_s'], self._publish_diagnostics,
@@ -316,23 +322,21 @@ def make_node(**node_kwargs):
                 raise InputRejected(f'{what} is {got!r}, expected {expected!r}')
 
         @staticmethod
-        def _check_stamp(msg, last, what):
-            """Return the stamp (ns); reject one older than ``last``."""
-            stamp = stamp_to_ns(msg.header.stamp)
+        def _check_stamp(stamp, last, what):
+            """Reject a stamp (ns) older than ``last``."""
             if last is not None and stamp < last:
                 raise InputRejected(f'{what} stamp went backwards ({stamp} ns < '
                                     f'{last} ns)')
-            return stamp
 
-        def _on_odom(self, msg):
+        def _on_odom(self, data):
+            stamp, _, frame_id, child_frame_id, vals = parse_odometry(data)
             try:
-                self._check_frame(msg.header.frame_id,
-                                  self._settings['world_frame'],
+                self._check_frame(frame_id, self._settings['world_frame'],
                                   'odometry header.frame_id')
-                self._check_frame(msg.child_frame_id, self._settings['body_frame'],
+                self._check_frame(child_frame_id, self._settings['body_frame'],
                                   'odometry child_frame_id')
-                stamp = self._check_stamp(msg, self._last_odom_stamp, 'odometry')
-                x = odometry_to_state(msg)
+                self._check_stamp(stamp, self._last_odom_stamp, 'odometry')
+                x = odometry_fields_to_state(vals)
             except InputRejected as exc:
                 self._bump('rejected_odom')
                 self._warn('odom', f'rejected odometry: {exc}; keeping the last '
@@ -348,12 +352,13 @@ def make_node(**node_kwargs):
                 pending, self._pending = self._pending, None
                 self._process(*pending[:3])
 
-        def _on_nominal(self, msg):
+        def _on_nominal(self, data):
+            stamp, sec_nsec, frame_id, vals = parse_wrench(data)
             try:
-                self._check_frame(msg.header.frame_id, self._settings['body_frame'],
+                self._check_frame(frame_id, self._settings['body_frame'],
                                   'command header.frame_id')
-                stamp = self._check_stamp(msg, self._last_cmd_stamp, 'command')
-                u0 = wrench_to_command(msg)
+                self._check_stamp(stamp, self._last_cmd_stamp, 'command')
+                u0 = wrench_fields_to_command(vals)
             except InputRejected as exc:
                 self._bump('rejected_command')
                 self._warn('cmd', f'rejected nominal command: {exc}')
@@ -367,6 +372,7 @@ def make_node(**node_kwargs):
                 # the watchdog already answered this tick for a silent controller
                 self._bump('late_command')
                 return
+            header = (sec_nsec[0], sec_nsec[1], frame_id)
             if self._pending is not None:             # superseded: answer it now
                 self._process(*self._pending[:3])
                 self._pending = None
@@ -374,9 +380,9 @@ def make_node(**node_kwargs):
             if (newest is not None and newest < stamp
                     and self._settings['odom_match_timeout_s'] > 0.0):
                 # its state is on the way
-                self._pending = (msg, u0, stamp, time.monotonic())
+                self._pending = (header, u0, stamp, time.monotonic())
                 return
-            self._process(msg, u0, stamp)
+            self._process(header, u0, stamp)
 
         def _watchdog(self):
             """Flush a command whose odometry never came; answer for a silent controller."""
@@ -406,9 +412,8 @@ def make_node(**node_kwargs):
                        'filtered built-in level-and-hover controller')
             result = self._filter.step(x, self._hover(stamp * 1e-9, x))
             self._last = result
-            header = self._out.header
-            ns_to_stamp(stamp, header.stamp)
-            header.frame_id = self._settings['body_frame']
+            sec, nanosec = divmod(stamp, 1_000_000_000)
+            header = (sec, nanosec, self._settings['body_frame'])
             self._answered = stamp
             self._silence_answered = stamp
             self._emit(header, result.command, 'no_command', result)
@@ -439,7 +444,7 @@ def make_node(**node_kwargs):
             q = self._odom_buf[-1][1][6:10] if self._odom_buf else (0.0, 0.0, 0.0, 1.0)
             return open_loop_hover(veh, q)
 
-        def _process(self, msg, u0, stamp):
+        def _process(self, header, u0, stamp):
             self._bump('commands')
             self._answered = max(self._answered, stamp)
             found = self._state_for(stamp)
@@ -466,14 +471,21 @@ def make_node(**node_kwargs):
                 if result.status in (FilterStatus.RELAXED, FilterStatus.FALLBACK):
                     self._warn(status, f'filter {status}: slack {result.slack_m:.3g} m, '
                                        f'the CBF guarantee is off for this step')
-            self._emit(msg.header, cmd, status, result)
+            self._emit(header, cmd, status, result)
 
         def _emit(self, header, cmd, status, result):
-            """Publish a command and its per-step status; count it."""
-            if not np.all(np.isfinite(cmd)):        # cannot happen; never publish NaN
+            """Publish a command (header: sec, nanosec, frame_id) and its status."""
+            if not all(math.isfinite(v) for v in cmd):    # cannot happen; never NaN
                 cmd = self._filter.hover_command()
                 status = 'fallback'
+            # the command first: a lockstep simulator waits for it; the
+            # status and the bookkeeping follow while it steps
+            sec, nanosec, frame_id = header
+            self._pub.publish(self._wrench_out.pack(frame_id, sec, nanosec, cmd))
+            self._last_safe = cmd
             self._bump(status)
+            self._bump('published')
+            self._publish_status(header, status, result)
             if result is not None:
                 self._times.append(result.solve_time_s)
                 if not in_safe_set(result):
@@ -481,25 +493,13 @@ def make_node(**node_kwargs):
                     self._warn('outside', 'the state is outside the safe set (box or '
                                'C_1 violated, or no command meets every row); the '
                                'filter drives it back with the least relaxation')
-            self._last_safe = cmd
-            out = self._out
-            out.header = header
-            command_to_wrench(cmd, out)
-            self._pub.publish(out)
-            self._bump('published')
-            self._publish_status(header, status, result)
 
         def _publish_status(self, header, status, result):
-            arr = self._status_msg
-            arr.header = header
-            st = arr.status[0]
-            st.message = status
-            st.level = _LEVEL[status]
             slack = result.slack_m if result is not None else float('nan')
             solve = result.solve_time_s * 1e6 if result is not None else float('nan')
-            st.values[0].value = repr(float(slack))
-            st.values[1].value = f'{solve:.1f}'
-            self._status_pub.publish(arr)
+            self._status_pub.publish(self._status_out.pack(
+                header[0], header[1], header[2], _LEVEL[status], status,
+                (repr(float(slack)), f'{solve:.1f}')))
 
         def close(self):
             """Write the publish counts if the orchestrator asked for them."""

@@ -111,17 +111,34 @@ def odometry_fields_to_state(vals):
                     dtype=float)
 
 
-def state_to_odometry(x, msg):
-    """Fill nav_msgs/Odometry ``msg`` from a flat state (REP 105 frames)."""
+def state_to_odometry_fields(x):
+    """
+    Return the Odometry numbers of a flat state (REP 105 frames).
+
+    Returns
+    -------
+    tuple
+        ``(pose7, twist6)``: position xyz and orientation xyzw; body linear
+        velocity xyz and body angular velocity xyz (all float).
+
+    """
     R = rotation_matrix(x[6:10])
     v_body = R.T @ x[3:6]
+    pose7 = tuple(float(v) for v in x[0:3]) + tuple(float(v) for v in x[6:10])
+    twist6 = tuple(float(v) for v in v_body) + tuple(float(v) for v in x[10:13])
+    return pose7, twist6
+
+
+def state_to_odometry(x, msg):
+    """Fill nav_msgs/Odometry ``msg`` from a flat state (REP 105 frames)."""
+    pose7, twist6 = state_to_odometry_fields(x)
     pose = msg.pose.pose
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in x[0:3])
+    pose.position.x, pose.position.y, pose.position.z = pose7[0:3]
     o = pose.orientation
-    o.x, o.y, o.z, o.w = (float(v) for v in x[6:10])
+    o.x, o.y, o.z, o.w = pose7[3:7]
     tw = msg.twist.twist
-    tw.linear.x, tw.linear.y, tw.linear.z = (float(v) for v in v_body)
-    tw.angular.x, tw.angular.y, tw.angular.z = (float(v) for v in x[10:13])
+    tw.linear.x, tw.linear.y, tw.linear.z = twist6[0:3]
+    tw.angular.x, tw.angular.y, tw.angular.z = twist6[3:6]
     return msg
 
 
@@ -140,13 +157,22 @@ def wrench_to_command(msg):
     """
     f = msg.wrench.force
     t = msg.wrench.torque
-    vals = (f.x, f.y, f.z, t.x, t.y, t.z)
+    return wrench_fields_to_command((f.x, f.y, f.z, t.x, t.y, t.z))
+
+
+def wrench_fields_to_command(vals):
+    """
+    Convert raw wrench fields (force xyz, torque xyz) to u = [f_T, tau] (4,).
+
+    Same checks as :func:`wrench_to_command`; usable without ROS messages.
+    """
     if not all(math.isfinite(v) for v in vals):
         raise InputRejected('wrench has a NaN or Inf value')
-    if abs(f.x) > LATERAL_FORCE_TOLERANCE_N or abs(f.y) > LATERAL_FORCE_TOLERANCE_N:
-        raise InputRejected(f'wrench has a lateral force ({f.x:.6g}, {f.y:.6g}) N; '
+    fx, fy = vals[0], vals[1]
+    if abs(fx) > LATERAL_FORCE_TOLERANCE_N or abs(fy) > LATERAL_FORCE_TOLERANCE_N:
+        raise InputRejected(f'wrench has a lateral force ({fx:.6g}, {fy:.6g}) N; '
                             'force.x and force.y must be 0')
-    return np.array((f.z, t.x, t.y, t.z))
+    return np.array(vals[2:6])
 
 
 def command_to_wrench(u, msg):

@@ -7,12 +7,15 @@ The paper's two nominal controllers as ROS 2 nodes.
 Both answer every ``odom`` message with one ``wrench_nominal`` carrying that
 message's stamp (so the filter and a lockstep simulator can pair them), in
 the body frame given by ``body_frame``. Time for the reference is the odom
-stamp in seconds (simulation time starts at 0).
+stamp in seconds (simulation time starts at 0). Odometry is taken and the
+command published as CDR bytes (:mod:`quad_cbf_ros.nodes.cdr`): the same
+messages, without building rclpy message objects on every tick.
 """
 
+from .cdr import parse_odometry, WrenchWriter
 from .common import (as_float, as_floats, as_list, as_str, COMMAND_QOS,
-                     command_to_wrench, declare_all, InputRejected, ODOM_QOS,
-                     odometry_to_state, ParameterError, run_node, stamp_to_ns,
+                     declare_all, InputRejected, ODOM_QOS,
+                     odometry_fields_to_state, ParameterError, run_node,
                      vehicle_from_parameters, write_stats)
 from ..core.controllers import (BARREL_ROLL_COMMAND, ConstantCommand, PDGains,
                                 PDTracker, SpiralReference)
@@ -84,27 +87,24 @@ def _make(name, spec, build):
                 values = declare_all(self, spec)
                 self._controller = build(values)
                 self._frame = as_str('body_frame', values['body_frame'])
-                self._msg = WrenchStamped
+                self._writer = WrenchWriter(self._frame)
                 self.counts = {'published': 0, 'rejected_odom': 0}
                 self._pub = self.create_publisher(WrenchStamped, 'wrench_nominal',
                                                   COMMAND_QOS)
-                self.create_subscription(Odometry, 'odom', self._on_odom, ODOM_QOS)
+                self.create_subscription(Odometry, 'odom', self._on_odom, ODOM_QOS,
+                                         raw=True)
 
-            def _on_odom(self, msg):
+            def _on_odom(self, data):
+                stamp_ns, (sec, nanosec), _, _, vals = parse_odometry(data)
                 try:
-                    x = odometry_to_state(msg)
+                    x = odometry_fields_to_state(vals)
                 except InputRejected as exc:
                     self.counts['rejected_odom'] += 1
                     self.get_logger().warning(f'rejected odometry: {exc}',
                                               throttle_duration_sec=1.0)
                     return
-                t = stamp_to_ns(msg.header.stamp) * 1e-9
-                u = self._controller(t, x)
-                out = self._msg()
-                out.header.stamp = msg.header.stamp
-                out.header.frame_id = self._frame
-                command_to_wrench(u, out)
-                self._pub.publish(out)
+                u = self._controller(stamp_ns * 1e-9, x)
+                self._pub.publish(self._writer.pack(sec, nanosec, u))
                 self.counts['published'] += 1
 
             def close(self):

@@ -21,15 +21,20 @@ free-running
 
 With ``duration_s`` > 0 the node stops after that much simulated time and
 exits with code 0.
+
+The per-tick topics go out and come in as CDR bytes
+(:mod:`quad_cbf_ros.nodes.cdr`): the same messages, without building rclpy
+message objects on every tick.
 """
 
 import time
 
+from .cdr import ClockWriter, OdometryWriter, parse_wrench
 from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str,
                      CLOCK_QOS, COMMAND_QOS, declare_all, InputRejected,
-                     ns_to_stamp, ODOM_QOS, ParameterError, run_node,
-                     stamp_to_ns, state_to_odometry, vehicle_from_parameters,
-                     wrench_to_command, write_stats)
+                     ODOM_QOS, ParameterError, run_node,
+                     state_to_odometry_fields, vehicle_from_parameters,
+                     wrench_fields_to_command, write_stats)
 from ..core.dynamics import State
 from ..core.vehicle import VehicleParams
 
@@ -124,15 +129,14 @@ def make_node(**node_kwargs):
             s = self._s = settings_from_parameters(values)
             self._sim = PyBulletQuadSim(s['vehicle'], s['state'],
                                         physics_rate_hz=s['physics_rate_hz'])
+            self._x = self._sim.state()         # the state odometry reports next
             self._odom_pub = self.create_publisher(Odometry, 'odom', ODOM_QOS)
             self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
             self.create_subscription(WrenchStamped, 'wrench_safe', self._on_cmd,
-                                     COMMAND_QOS)
-            # messages are reused: only stamps and numbers change per tick
-            self._odom_msg = Odometry()
-            self._odom_msg.header.frame_id = s['world_frame']
-            self._odom_msg.child_frame_id = s['body_frame']
-            self._clock_msg = Clock()
+                                     COMMAND_QOS, raw=True)
+            # messages are laid out once: only stamps and numbers change per tick
+            self._odom_writer = OdometryWriter(s['world_frame'], s['body_frame'])
+            self._clock_writer = ClockWriter()
             self._np = np
             self._rclpy = rclpy
             self._k = 0
@@ -149,27 +153,26 @@ def make_node(**node_kwargs):
                 f"{s['control_rate_hz']:g} Hz control, {s['physics_rate_hz']:g} Hz "
                 f"physics, mass {s['vehicle'].mass_kg} kg")
 
-        def _on_cmd(self, msg):
+        def _on_cmd(self, data):
+            stamp_ns, _, _, vals = parse_wrench(data)
             try:
-                u = wrench_to_command(msg)
+                u = wrench_fields_to_command(vals)
             except InputRejected as exc:
                 self.counts['rejected_command'] += 1
                 self.get_logger().warning(f'rejected command: {exc}',
                                           throttle_duration_sec=1.0)
                 return
             self.counts['commands'] += 1
-            self._latest = (stamp_to_ns(msg.header.stamp), u)
+            self._latest = (stamp_ns, u)
 
         def _publish(self, t_ns):
             # odometry first: the controller and the filter start on it
             # while /clock goes out (they stamp by the odometry, not the clock)
-            od = self._odom_msg
-            ns_to_stamp(t_ns, od.header.stamp)
-            state_to_odometry(self._sim.state(), od)
-            self._odom_pub.publish(od)
+            sec, nanosec = divmod(t_ns, 1_000_000_000)
+            pose7, twist6 = state_to_odometry_fields(self._x)
+            self._odom_pub.publish(self._odom_writer.pack(sec, nanosec, pose7, twist6))
             self.counts['odom'] += 1
-            ns_to_stamp(t_ns, self._clock_msg.clock)
-            self._clock_pub.publish(self._clock_msg)
+            self._clock_pub.publish(self._clock_writer.pack(sec, nanosec))
             self.counts['clock'] += 1
 
         def _apply(self, u):
@@ -177,7 +180,7 @@ def make_node(**node_kwargs):
             if not self._np.array_equal(clipped, u):
                 self.counts['clipped'] += 1
             self._u = clipped
-            self._sim.step(clipped, self._s['substeps'])
+            self._x = self._sim.step(clipped, self._s['substeps'])
 
         def _wait_for_graph(self, executor):
             need = self._s['start_after_subscribers']
