@@ -206,18 +206,25 @@ class PyBulletQuadSim:
         if isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 0:
             raise ValueError(f'n_steps: expected an integer >= 0, got {n_steps!r}')
         body = self._body
-        force_b = np.array([0.0, 0.0, u[0]])
+        f_t = float(u[0])
         torque_b = u[1:4]
+        get_pose, world = p.getBasePositionAndOrientation, p.WORLD_FRAME
+        apply_force, apply_torque = p.applyExternalForce, p.applyExternalTorque
+        step = p.stepSimulation
         for _ in range(int(n_steps)):
-            pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=cid)
-            rot = rotation_matrix(quat)
-            # External forces are cleared after every stepSimulation.
-            p.applyExternalForce(body, -1, (rot @ force_b).tolist(), pos,
-                                 p.WORLD_FRAME, physicsClientId=cid)
-            p.applyExternalTorque(body, -1, (rot @ torque_b).tolist(),
-                                  p.WORLD_FRAME, physicsClientId=cid)
-            p.stepSimulation(physicsClientId=cid)
-            self._steps += 1
+            pos, quat = get_pose(body, physicsClientId=cid)
+            x, y, z, w = quat
+            # External forces are cleared after every stepSimulation. The
+            # force is R[:, 2] f_T of rotation_matrix(quat), the same numbers
+            # as rotation_matrix(quat) @ (0, 0, f_T), without numpy.
+            apply_force(body, -1, (2.0 * (x * z + w * y) * f_t,
+                                   2.0 * (y * z - w * x) * f_t,
+                                   (1.0 - 2.0 * (x * x + y * y)) * f_t), pos,
+                        world, physicsClientId=cid)
+            apply_torque(body, -1, (rotation_matrix(quat) @ torque_b).tolist(),
+                         world, physicsClientId=cid)
+            step(physicsClientId=cid)
+        self._steps += int(n_steps)
         return self.state()
 
     def state(self):
