@@ -21,8 +21,13 @@ QoS (chosen on purpose):
   must arrive; on one host the cost is negligible. (A reliable subscription
   does not match a best-effort publisher: an estimator publishing best
   effort needs a remap through a reliable relay, or a reliable publisher.)
-* ``/clock``: reliable, keep-last 10 (what rclpy's time source subscribes
-  with), ``/diagnostics``: reliable, keep-last 10.
+* ``/clock``: reliable, keep-last 200 on the publisher (rclpy's time source
+  subscribes best effort, depth 1; the recorder reliably; the depth only
+  sizes the publisher's history):
+  in lockstep the simulator publishes it on every tick, at 1 kHz and more
+  when the graph runs faster than 5x real time, and with 10 a subscriber
+  that fell ten ticks behind (the recorder, on a loaded machine) lost ticks.
+  ``/diagnostics``: reliable, keep-last 10.
 """
 
 import json
@@ -41,7 +46,7 @@ COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
 ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 
