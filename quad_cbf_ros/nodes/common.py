@@ -374,6 +374,35 @@ def spin_until_shutdown(executor, context=None):
         executor.spin_once(timeout_sec=0.1)
 
 
+class _profiled:
+    """
+    Profile the block with cProfile when ``$QUAD_CBF_PROFILE_DIR`` is set.
+
+    The statistics go to ``<dir>/<node name>.<pid>.prof`` (read them with
+    ``python -m pstats``); nothing happens otherwise.
+    """
+
+    def __init__(self, name):
+        self._dir = os.environ.get('QUAD_CBF_PROFILE_DIR')
+        self._name = name
+        self._prof = None
+
+    def __enter__(self):
+        if self._dir:
+            import cProfile
+            self._prof = cProfile.Profile()
+            self._prof.enable()
+        return self
+
+    def __exit__(self, *exc):
+        if self._prof is not None:
+            self._prof.disable()
+            os.makedirs(self._dir, exist_ok=True)
+            self._prof.dump_stats(os.path.join(
+                self._dir, f'{self._name}.{os.getpid()}.prof'))
+        return False
+
+
 def run_node(make_node, args=None, executor_factory=None):
     """
     Run a node with the Jazzy boilerplate and return the exit code.
@@ -403,10 +432,11 @@ def run_node(make_node, args=None, executor_factory=None):
         executor = (executor_factory or make_executor)()
         executor.add_node(node)
         spin = getattr(node, 'spin', None)
-        if spin is not None:
-            spin(executor)
-        else:
-            spin_until_shutdown(executor)
+        with _profiled(name):
+            if spin is not None:
+                spin(executor)
+            else:
+                spin_until_shutdown(executor)
     except ParameterError as exc:
         # one clear line, then exit: a node must not run on bad parameters
         rclpy.logging.get_logger(name).fatal(f'refusing to start: {exc}')
