@@ -51,6 +51,10 @@ NODE_MODULES = {
 }
 
 
+#: the run loop checks the children, the progress and for a stall this often (s)
+CHECK_PERIOD_S = 0.02
+
+
 class RunFailed(RuntimeError):
     """The ROS run did not complete; the message names the culprit."""
 
@@ -382,6 +386,7 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                                            'ROS_DOMAIN_ID',
                                            'RMW_IMPLEMENTATION')})
     import rclpy
+    from rclpy.task import Future
     from .nodes.common import make_executor
 
     def command(name):
@@ -461,8 +466,12 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         total = scenario.duration_s
         t_loop = None
         dead, restarts = [], 0
+        never = Future()
         while True:
-            executor.spin_once(timeout_sec=0.02)
+            # take every message of the next CHECK_PERIOD_S without coming
+            # back here for each one: the checks below (a waitpid per child,
+            # the progress) once per message cost as much as recording it
+            executor.spin_until_future_complete(never, timeout_sec=CHECK_PERIOD_S)
             if interrupted:
                 raise RunFailed(f'interrupted by signal {interrupted[0]}')
             code = sim.poll()
