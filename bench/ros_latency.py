@@ -1,19 +1,43 @@
 """
-Latency and load benchmark of a running cbf_filter node in another process.
+Latency, load and lockstep speed of the ROS graph, against bare rclpy nodes.
 
-Publishes ``odom`` and ``wrench_nominal`` (same stamp) at ``--rate-hz`` for
-``--duration-s`` into a free-running ``cbf_filter`` started as its own
-process, and times each ``wrench_safe`` from the publish of its nominal to
-its arrival. Reports median / p99 / max latency, lost and reordered
-messages, whether the latency drifts (a growing queue would), and the
-filter process's CPU use. Optionally (``--lockstep-rtf``) also runs the full
-lockstep spiral through ``quad_cbf_run`` and reports its real-time factor.
+**Latency** (always): publishes ``odom`` and ``wrench_nominal`` (same stamp)
+at ``--rate-hz`` for ``--duration-s`` into a node in its own process and
+times each ``wrench_safe`` from the publish of its nominal to its arrival.
+The probe blocks in the executor (``spin_once`` with the time left until the
+next send) and timestamps each answer in its subscription callback, so an
+answer is timed when it arrives, not when the probe next looks. Measured in
+turn, with the same probe, messages and QoS:
+
+* ``filter``: ``cbf_filter`` with ``config/cbf_filter.yaml``;
+* ``echo``: a bare rclpy node (``bench/bare_nodes.py echo``, same executor,
+  QoS and message types, raw CDR like ``cbf_filter``) answering every
+  nominal with a copy: the floor of rclpy + DDS on this machine;
+* ``echo_typed``: the same echo with rclpy message objects (what taking and
+  publishing Python messages costs).
+
+Each reports median / p90 / p99 / max latency, lost and reordered answers,
+whether the latency drifts (a growing queue would) and the node's CPU use;
+the report gives the ratio of the filter's median (and p99) to the echo's,
+and of its median to the typed echo's.
+
+**Lockstep** (``--lockstep-rtf``): the spiral through ``run_ros`` three times
+over, alternating: the real graph (``quad_sim`` with PyBullet, ``pd_tracker``,
+``cbf_filter``, each its own process) and the bare chain
+(``bench/bare_nodes.py``: the same three processes, node names, parameter
+files, topics, message types, QoS and lockstep pattern, no work), raw and
+typed. All three record the same bag through the orchestrator's recorder.
+Reports each real-time factor (the loop alone, and the whole run with start-up
+and the log), the ratio real / bare, lockstep misses, bag completeness, and
+the CPU each process spent per tick during the loop (all threads, and the
+main thread alone).
 
 Examples::
 
     python bench/ros_latency.py --json out/ros_latency.json
     python bench/ros_latency.py --rate-hz 1000 --duration-s 30 --json out/ros_load.json
     python bench/ros_latency.py --lockstep-rtf --json out/ros_latency.json
+    python bench/ros_latency.py --lockstep-rtf --repeat 3 --json out/ros_latency.json
 
 DDS stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST).
 """
@@ -22,9 +46,11 @@ import argparse
 import json
 import os
 import platform
+import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -35,98 +61,155 @@ sys.path.insert(0, ROOT)
 
 import numpy as np  # noqa: E402
 
+BARE = os.path.join(ROOT, 'bench', 'bare_nodes.py')
+LATENCY_TARGETS = ('filter', 'echo', 'echo_typed')
+CHAINS = ('real', 'bare', 'bare_typed')
+#: stamps of the measured messages start here (warm-up messages come before)
+FIRST_STAMP_NS = 1_000_000_000
+WARMUP_MESSAGES = 200
+_STAMP = struct.Struct('<iI')
+_TICK_S = 1.0 / os.sysconf('SC_CLK_TCK')
 
-def cpu_seconds(pid):
-    """Return user + system CPU seconds of a process (Linux /proc)."""
-    with open(f'/proc/{pid}/stat', encoding='ascii') as fh:
+
+def cpu_seconds(pid, tid=None):
+    """Return user + system CPU seconds of a process (or one of its threads)."""
+    path = f'/proc/{pid}/stat' if tid is None else f'/proc/{pid}/task/{tid}/stat'
+    with open(path, encoding='ascii') as fh:
         fields = fh.read().rsplit(')', 1)[1].split()
-    ticks = os.sysconf('SC_CLK_TCK')
-    return (int(fields[11]) + int(fields[12])) / ticks
+    return (int(fields[11]) + int(fields[12])) * _TICK_S
 
 
 def child_pids(pid):
     """Return pid and its descendants (the node may run under a shell)."""
     out = [pid]
+    kids = []
     try:
-        kids = open(f'/proc/{pid}/task/{pid}/children', encoding='ascii').read().split()
+        for task in os.listdir(f'/proc/{pid}/task'):
+            with open(f'/proc/{pid}/task/{task}/children', encoding='ascii') as fh:
+                kids += fh.read().split()
     except OSError:
-        kids = []
+        pass
     for k in kids:
         out += child_pids(int(k))
     return out
 
 
-def run_latency(rate_hz, duration_s, states):
-    """Drive a filter process; return the measurement dict."""
+def _stats(lat_ms):
+    lat = np.asarray(lat_ms)
+    if len(lat) == 0:
+        return {'median_ms': float('nan'), 'p90_ms': float('nan'),
+                'p99_ms': float('nan'), 'max_ms': float('nan'),
+                'first_tenth_median_ms': float('nan'),
+                'last_tenth_median_ms': float('nan')}
+    tenth = max(1, len(lat) // 10)
+    return {'median_ms': float(np.median(lat)), 'p90_ms': float(np.percentile(lat, 90)),
+            'p99_ms': float(np.percentile(lat, 99)), 'max_ms': float(lat.max()),
+            'first_tenth_median_ms': float(np.median(lat[:tenth])),
+            'last_tenth_median_ms': float(np.median(lat[-tenth:]))}
+
+
+def _target_argv(target, namespace):
+    from quad_cbf_ros.orchestrator import resolve_executable
+    ros = ['--ros-args', '-r', f'__ns:={namespace}']
+    if target == 'filter':
+        params = os.path.join(ROOT, 'config', 'cbf_filter.yaml')
+        return resolve_executable('cbf_filter') + ros[:1] + ['--params-file', params] + ros[1:]
+    if target == 'echo':
+        return [sys.executable, BARE, 'echo'] + ros
+    if target == 'echo_typed':
+        return [sys.executable, BARE, '--typed', 'echo'] + ros
+    raise ValueError(f'unknown target {target!r}')
+
+
+def _messages(states, period_ns, first_ns, count):
+    """Return the (odom, nominal) CDR bytes of ``count`` sends from ``first_ns``."""
+    from quad_cbf_ros.nodes.cdr import OdometryWriter, WrenchWriter
+    from quad_cbf_ros.nodes.common import state_to_odometry_fields
+    odom_w, cmd_w = OdometryWriter('world', 'base_link'), WrenchWriter('base_link')
+    out = []
+    for k in range(count):
+        x, u = states[k % len(states)]
+        sec, nanosec = divmod(first_ns + k * period_ns, 1_000_000_000)
+        pose7, twist6 = state_to_odometry_fields(x)
+        out.append((odom_w.pack(sec, nanosec, pose7, twist6), cmd_w.pack(sec, nanosec, u)))
+    return out
+
+
+def run_latency(rate_hz, duration_s, states, target='filter'):
+    """
+    Drive ``target`` (a LATENCY_TARGETS name) in its own process; return its figures.
+
+    The probe publishes pre-serialised odometry and nominal commands on the
+    same QoS as the nodes, blocks in ``spin_once`` until the next send is
+    due, and timestamps every answer in its callback.
+    """
     import rclpy
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry
-    from quad_cbf_ros.nodes.common import (COMMAND_QOS, make_executor, ns_to_stamp,
-                                           ODOM_QOS, state_to_odometry)
-    from quad_cbf_ros.orchestrator import (resolve_executable, ros_environment,
-                                           stop_process_group)
+    from quad_cbf_ros.nodes.common import COMMAND_QOS, make_executor, ODOM_QOS
+    from quad_cbf_ros.orchestrator import ros_environment, stop_process_group
 
+    namespace = f'/bench_{target}'
     env = ros_environment()
-    params = os.path.join(ROOT, 'config', 'cbf_filter.yaml')
-    log = tempfile.NamedTemporaryFile(prefix='cbf_filter_', suffix='.log', delete=False)
-    proc = subprocess.Popen(resolve_executable('cbf_filter')
-                            + ['--ros-args', '--params-file', params,
-                               '-r', '__ns:=/bench'],
-                            env=env, stdout=log, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-    rclpy.init()
-    node = rclpy.create_node('latency_probe', namespace='/bench')
-    ex = make_executor()
+    log = tempfile.NamedTemporaryFile(prefix=f'{target}_', suffix='.log', delete=False)
+    proc = subprocess.Popen(_target_argv(target, namespace), env=env, stdout=log,
+                            stderr=subprocess.STDOUT, start_new_session=True)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('latency_probe', namespace=namespace, context=context)
+    ex = make_executor(context=context)
     ex.add_node(node)
-    sent = {}
-    received = []
+    n = int(round(rate_hz * duration_s))
+    period_ns = int(round(1e9 / rate_hz))
+    warm = _messages(states, period_ns, FIRST_STAMP_NS - WARMUP_MESSAGES * period_ns,
+                     WARMUP_MESSAGES)
+    msgs = _messages(states, period_ns, FIRST_STAMP_NS, n)
+    sent = np.zeros(n, dtype=np.int64)
+    received = []                       # (stamp_ns, arrival perf_counter_ns)
+    clock = time.perf_counter_ns
 
-    def on_safe(msg):
-        received.append((msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec,
-                         time.perf_counter_ns()))
+    def on_safe(data):
+        t = clock()
+        sec, nanosec = _STAMP.unpack_from(data, 4)
+        received.append((sec * 1_000_000_000 + nanosec, t))
 
     odom_pub = node.create_publisher(Odometry, 'odom', ODOM_QOS)
     cmd_pub = node.create_publisher(WrenchStamped, 'wrench_nominal', COMMAND_QOS)
-    node.create_subscription(WrenchStamped, 'wrench_safe', on_safe, COMMAND_QOS)
+    node.create_subscription(WrenchStamped, 'wrench_safe', on_safe, COMMAND_QOS, raw=True)
+
+    def send(batch, t0, record):
+        for k, (odom, cmd) in enumerate(batch):
+            due = t0 + k * period_ns
+            while True:                 # block in the executor until the send is due
+                left = due - clock()
+                if left <= 0:
+                    break
+                ex.spin_once(timeout_sec=left * 1e-9)
+            odom_pub.publish(odom)
+            if record:
+                sent[k] = clock()
+            cmd_pub.publish(cmd)
+
     try:
         end = time.monotonic() + 60
-        while (node.count_subscribers('/bench/wrench_nominal') < 1
-               or node.count_publishers('/bench/wrench_safe') < 1):
+        while (node.count_subscribers(f'{namespace}/wrench_nominal') < 1
+               or node.count_subscribers(f'{namespace}/odom') < 1
+               or node.count_publishers(f'{namespace}/wrench_safe') < 1):
             if proc.poll() is not None or time.monotonic() > end:
-                raise RuntimeError('cbf_filter did not come up; see ' + log.name)
+                raise RuntimeError(f'{target} did not come up; see {log.name}')
             ex.spin_once(timeout_sec=0.05)
-        warm = time.monotonic() + 1.0
-        while time.monotonic() < warm:
+        settle = time.monotonic() + 0.5
+        while time.monotonic() < settle:
             ex.spin_once(timeout_sec=0.05)
+        send(warm, clock(), False)
+        settle = time.monotonic() + 0.2
+        while time.monotonic() < settle:
+            ex.spin_once(timeout_sec=0.05)
+        received.clear()
         pids = child_pids(proc.pid)
         cpu0 = sum(cpu_seconds(p) for p in pids)
-        odom, cmd = Odometry(), WrenchStamped()
-        odom.header.frame_id, odom.child_frame_id = 'world', 'base_link'
-        cmd.header.frame_id = 'base_link'
-        n = int(rate_hz * duration_s)
-        period_ns = int(1e9 / rate_hz)
-        t0 = time.perf_counter_ns()
         wall0 = time.monotonic()
-        for k in range(n):
-            due = t0 + k * period_ns
-            # pace with sleep, then take what arrived: a busy spin here would
-            # eat the core the filter needs
-            ahead = (due - time.perf_counter_ns()) * 1e-9
-            if ahead > 0.0:
-                time.sleep(ahead)
-            ex.spin_once(timeout_sec=0.0)
-            stamp = 1_000_000_000 + k * period_ns
-            x, u = states[k % len(states)]
-            ns_to_stamp(stamp, odom.header.stamp)
-            state_to_odometry(x, odom)
-            ns_to_stamp(stamp, cmd.header.stamp)
-            cmd.wrench.force.z = float(u[0])
-            cmd.wrench.torque.x, cmd.wrench.torque.y, cmd.wrench.torque.z = \
-                (float(v) for v in u[1:])
-            odom_pub.publish(odom)
-            sent[stamp] = time.perf_counter_ns()
-            cmd_pub.publish(cmd)
-            ex.spin_once(timeout_sec=0.0)
+        send(msgs, clock() + period_ns, True)
         wall = time.monotonic() - wall0
         drain = time.monotonic() + 2.0
         while len(received) < n and time.monotonic() < drain:
@@ -134,24 +217,20 @@ def run_latency(rate_hz, duration_s, states):
         cpu1 = sum(cpu_seconds(p) for p in child_pids(proc.pid))
     finally:
         node.destroy_node()
-        rclpy.try_shutdown()
+        ex.shutdown()
+        rclpy.try_shutdown(context=context)
         stop_process_group(proc)
-    stamps = [s for s, _ in received]
-    lat = np.array([(t - sent[s]) * 1e-6 for s, t in received if s in sent])
+    index = {FIRST_STAMP_NS + k * period_ns: k for k in range(n)}
+    stamps = [s for s, _ in received if s in index]
+    lat = [(t - sent[index[s]]) * 1e-6 for s, t in received if s in index]
     reordered = int(np.sum(np.diff(stamps) <= 0)) if len(stamps) > 1 else 0
-    tenth = max(1, len(lat) // 10)
-    return {
-        'rate_hz': rate_hz, 'duration_s': duration_s, 'sent': n,
-        'received': len(received), 'lost': n - len(set(stamps) & set(sent)),
-        'reordered': reordered,
-        'median_ms': float(np.median(lat)), 'p90_ms': float(np.percentile(lat, 90)),
-        'p99_ms': float(np.percentile(lat, 99)), 'max_ms': float(lat.max()),
-        'first_tenth_median_ms': float(np.median(lat[:tenth])),
-        'last_tenth_median_ms': float(np.median(lat[-tenth:])),
-        'publish_wall_s': wall, 'achieved_rate_hz': n / wall,
-        'filter_cpu_percent': 100.0 * (cpu1 - cpu0) / wall,
-        'filter_log': log.name,
-    }
+    out = {'target': target, 'rate_hz': rate_hz, 'duration_s': duration_s, 'sent': n,
+           'received': len(stamps), 'lost': n - len(set(stamps)),
+           'reordered': reordered, 'publish_wall_s': wall, 'achieved_rate_hz': n / wall,
+           'cpu_percent': 100.0 * (cpu1 - cpu0) / wall, 'node_log': log.name}
+    out.update(_stats(lat))
+    out['filter_cpu_percent'] = out['cpu_percent']      # the key the tests read
+    return out
 
 
 def make_states():
@@ -164,23 +243,122 @@ def make_states():
     return list(zip(log.state[keep], log.u_nom[keep]))
 
 
-def run_lockstep_rtf():
-    """Run the full lockstep spiral through quad_cbf_run; return its timing."""
-    out = tempfile.mkdtemp(prefix='rtf_')
-    cmd = [sys.executable, '-m', 'quad_cbf_ros.run', '--scenario', 'spiral',
-           '--quiet', '--no-plots', '--out', out]
-    env = dict(os.environ, PYTHONPATH=ROOT)
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(proc.stdout + proc.stderr)
-    m = json.load(open(os.path.join(out, 'metrics.json'), encoding='utf-8'))
-    return {'command': ' '.join(cmd[1:]), 'sim_time_s': m['sim_time_s'],
-            'process_wall_s': wall, 'real_time_factor': m['sim_time_s'] / wall,
-            'loop_real_time_factor': m.get('loop_real_time_factor'),
-            'startup_wall_s': m.get('startup_wall_s'),
-            'lockstep_misses': m.get('lockstep_misses'), 'out': out}
+class CpuSampler:
+    """Sample the CPU of this process's children (and its own) every 20 ms."""
+
+    NAMES = ('quad_sim', 'cbf_filter', 'pd_tracker', 'barrel_roll')
+
+    def __init__(self, period_s=0.02):
+        """Start sampling in a daemon thread."""
+        self._period_s = period_s
+        self._latest = {}
+        self._names = {}
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _name(self, pid):
+        if pid not in self._names:
+            try:
+                with open(f'/proc/{pid}/cmdline', 'rb') as fh:
+                    argv = fh.read().decode('utf-8', 'replace').split('\0')
+            except OSError:
+                argv = []
+            name = next((n for n in self.NAMES if any(n in a for a in argv)), None)
+            if name is None:
+                return None         # not a node, or forked and not exec'd yet
+            self._names[pid] = name
+        return self._names[pid]
+
+    def sample(self):
+        """Read every process now; return {name: (process s, main thread s)}."""
+        me = os.getpid()
+        out = {'recorder (orchestrator)': (cpu_seconds(me), cpu_seconds(me, me))}
+        for pid in child_pids(me)[1:]:
+            name = self._name(pid)
+            if name is None:
+                continue
+            try:
+                out[name] = (cpu_seconds(pid), cpu_seconds(pid, pid))
+            except OSError:
+                pass
+        with self._lock:
+            self._latest.update(out)
+            return dict(self._latest)
+
+    def _run(self):
+        while not self._stop.wait(self._period_s):
+            try:
+                self.sample()
+            except OSError:
+                pass
+
+    def stop(self):
+        """Stop the thread."""
+        self._stop.set()
+        self._thread.join()
+
+
+def _chain_executables(scenario, kind):
+    """Return run_ros's ``executables`` for a bare chain (None: the real graph)."""
+    if kind == 'real':
+        return None
+    from quad_cbf_ros.orchestrator import node_parameters
+    typed = ['--typed'] if kind == 'bare_typed' else []
+    roles = {'cbf_filter': 'filter', 'quad_sim': 'sim'}
+    return {name: [sys.executable, BARE] + typed + [roles.get(name, 'nominal'), name]
+            for name in node_parameters(scenario)}
+
+
+def run_chain(kind, duration_s=80.0):
+    """Run the lockstep spiral through run_ros with the real or a bare graph."""
+    from quad_cbf_ros.core.scenario import load_scenario
+    from quad_cbf_ros.orchestrator import DEFAULT_RECORD, run_ros
+    sc = load_scenario('spiral').with_overrides(duration_s=duration_s)
+    out = tempfile.mkdtemp(prefix=f'rtf_{kind}_')
+    sampler = CpuSampler()
+    marks = []
+
+    def progress(sim_s, total_s):
+        if not marks or sim_s >= total_s:
+            marks.append(sampler.sample())
+
+    try:
+        t0 = time.perf_counter()
+        log, wall, extra = run_ros(sc, out, record=DEFAULT_RECORD, progress=progress,
+                                   executables=_chain_executables(sc, kind))
+        whole = time.perf_counter() - t0
+    finally:
+        sampler.stop()
+    steps = len(log)
+    cpu = {}
+    if len(marks) >= 2 and steps:
+        first, last = marks[0], marks[-1]
+        for name, (proc_s, main_s) in last.items():
+            if name in first:
+                cpu[name] = {
+                    'process_us_per_tick': (proc_s - first[name][0]) / steps * 1e6,
+                    'main_thread_us_per_tick': (main_s - first[name][1]) / steps * 1e6}
+    statuses = {}
+    for s in log.status:
+        statuses[s] = statuses.get(s, 0) + 1
+    return {'kind': kind, 'sim_time_s': duration_s, 'steps': steps,
+            'loop_real_time_factor': extra.get('loop_real_time_factor'),
+            'real_time_factor': duration_s / whole, 'whole_run_wall_s': whole,
+            'startup_wall_s': extra.get('startup_wall_s'),
+            'loop_wall_s': extra.get('loop_wall_s'),
+            'tick_wall_us': (extra['loop_wall_s'] / steps * 1e6
+                             if steps and extra.get('loop_wall_s') else None),
+            'lockstep_misses': extra.get('lockstep_misses'),
+            'bag_complete': extra.get('bag_complete'),
+            'incomplete_rows': extra.get('incomplete_rows'),
+            'statuses': statuses, 'cpu_during_loop': cpu, 'out': out}
+
+
+def _range(values):
+    vals = [v for v in values if v is not None]
+    return [min(vals), max(vals)] if vals else None
 
 
 def main(argv=None):
@@ -190,25 +368,88 @@ def main(argv=None):
     p.add_argument('--rate-hz', type=float, default=500.0)
     p.add_argument('--duration-s', type=float, default=10.0)
     p.add_argument('--lockstep-rtf', action='store_true',
-                   help='also time the full lockstep spiral (80 s of simulation)')
+                   help='also time the lockstep spiral, real and bare chains')
+    p.add_argument('--lockstep-duration-s', type=float, default=80.0,
+                   help='simulated seconds of each lockstep run (default: the '
+                        "spiral's 80)")
+    p.add_argument('--repeat', type=int, default=1,
+                   help='measure every target / chain this many times, alternating')
+    p.add_argument('--no-latency', action='store_true',
+                   help='skip the latency part (with --lockstep-rtf)')
     args = p.parse_args(argv)
     report = {'command': ' '.join([os.path.basename(sys.argv[0])] + (argv or sys.argv[1:])),
               'cpu_count': os.cpu_count(), 'python': platform.python_version(),
               'rmw': os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp'),
-              'executor': os.environ.get('QUAD_CBF_EXECUTOR', 'events')}
-    report.update(run_latency(args.rate_hz, args.duration_s, make_states()))
+              'executor': os.environ.get('QUAD_CBF_EXECUTOR', 'events'),
+              'load_average_at_start': os.getloadavg()}
+    if not args.no_latency:
+        states = make_states()
+        rounds = []
+        for _ in range(args.repeat):
+            rounds.append({t: run_latency(args.rate_hz, args.duration_s, states, t)
+                           for t in LATENCY_TARGETS})
+        for r in rounds:
+            r['ratio_median'] = r['filter']['median_ms'] / r['echo']['median_ms']
+            r['ratio_p99'] = r['filter']['p99_ms'] / r['echo']['p99_ms']
+            r['ratio_median_typed'] = (r['filter']['median_ms']
+                                       / r['echo_typed']['median_ms'])
+        report['latency_rounds'] = rounds
+        report.update(rounds[0]['filter'])             # top level: the filter, round 1
+        report['echo'] = rounds[0]['echo']
+        report['echo_typed'] = rounds[0]['echo_typed']
+        report['ratio_median'] = rounds[0]['ratio_median']
+        report['latency_summary'] = {
+            f'{t}_{k}': _range([r[t][k] for r in rounds])
+            for t in LATENCY_TARGETS for k in ('median_ms', 'p99_ms', 'lost', 'reordered')}
+        for k in ('ratio_median', 'ratio_p99', 'ratio_median_typed'):
+            report['latency_summary'][k] = _range([r[k] for r in rounds])
     if args.lockstep_rtf:
-        report['lockstep'] = run_lockstep_rtf()
+        runs = []
+        for _ in range(args.repeat):
+            runs.append({k: run_chain(k, args.lockstep_duration_s) for k in CHAINS})
+        for r in runs:
+            r['ratio'] = (r['real']['loop_real_time_factor']
+                          / r['bare']['loop_real_time_factor'])
+            r['ratio_typed'] = (r['real']['loop_real_time_factor']
+                                / r['bare_typed']['loop_real_time_factor'])
+        report['lockstep_rounds'] = runs
+        report['lockstep'] = dict(runs[0]['real'])
+        report['lockstep_summary'] = {
+            f'{k}_loop_rtf': _range([r[k]['loop_real_time_factor'] for r in runs])
+            for k in CHAINS}
+        report['lockstep_summary']['real_rtf_with_startup'] = _range(
+            [r['real']['real_time_factor'] for r in runs])
+        report['lockstep_summary']['ratio'] = _range([r['ratio'] for r in runs])
+        report['lockstep_summary']['ratio_typed'] = _range([r['ratio_typed'] for r in runs])
+    report['load_average_at_end'] = os.getloadavg()
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, 'w', encoding='utf-8') as fh:
         json.dump(report, fh, indent=2, sort_keys=True)
-    keys = ('median_ms', 'p99_ms', 'max_ms', 'lost', 'reordered', 'filter_cpu_percent')
-    print(', '.join(f'{k} {report[k]:.3g}' if isinstance(report[k], float)
-                    else f'{k} {report[k]}' for k in keys))
-    if 'lockstep' in report:
-        print(f"lockstep spiral: real-time factor {report['lockstep']['real_time_factor']:.2f}"
-              f" (loop {report['lockstep']['loop_real_time_factor']:.2f})")
+    _print(report)
     return 0
+
+
+def _print(report):
+    for i, r in enumerate(report.get('latency_rounds', ())):
+        for t in LATENCY_TARGETS:
+            m = r[t]
+            print(f"[{i}] {t:11s} median {m['median_ms']:.3f} ms, p90 {m['p90_ms']:.3f}, "
+                  f"p99 {m['p99_ms']:.3f}, max {m['max_ms']:.2f}, lost {m['lost']}, "
+                  f"reordered {m['reordered']}, CPU {m['cpu_percent']:.0f} %")
+        print(f"[{i}] filter / echo: median x{r['ratio_median']:.2f}, "
+              f"p99 x{r['ratio_p99']:.2f}; filter / echo_typed: median "
+              f"x{r['ratio_median_typed']:.2f}")
+    for i, r in enumerate(report.get('lockstep_rounds', ())):
+        for k in CHAINS:
+            m = r[k]
+            print(f"[{i}] lockstep {k:10s} loop RTF {m['loop_real_time_factor']:.2f} "
+                  f"(whole run {m['real_time_factor']:.2f}), tick {m['tick_wall_us']:.0f} us, "
+                  f"misses {m['lockstep_misses']}, bag complete {m['bag_complete']}")
+            cpu = ', '.join(f"{n} {c['process_us_per_tick']:.0f}"
+                            f"/{c['main_thread_us_per_tick']:.0f}"
+                            for n, c in sorted(m['cpu_during_loop'].items()))
+            print(f'      CPU us per tick (process/main thread): {cpu}')
+        print(f"[{i}] real / bare: x{r['ratio']:.2f} (/ bare typed: x{r['ratio_typed']:.2f})")
 
 
 if __name__ == '__main__':
