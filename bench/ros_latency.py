@@ -352,6 +352,9 @@ def run_chain(kind, duration_s=80.0):
                              if steps and extra.get('loop_wall_s') else None),
             'lockstep_misses': extra.get('lockstep_misses'),
             'bag_complete': extra.get('bag_complete'),
+            'bag_short': {t: [n, extra.get('published_counts', {}).get(t)]
+                          for t, n in extra.get('bag_counts', {}).items()
+                          if n != extra.get('published_counts', {}).get(t)},
             'incomplete_rows': extra.get('incomplete_rows'),
             'statuses': statuses, 'cpu_during_loop': cpu, 'out': out}
 
