@@ -21,8 +21,13 @@ QoS (chosen on purpose):
   must arrive; on one host the cost is negligible. (A reliable subscription
   does not match a best-effort publisher: an estimator publishing best
   effort needs a remap through a reliable relay, or a reliable publisher.)
-* ``/clock``: reliable, keep-last 10 (what rclpy's time source subscribes
-  with), ``/diagnostics``: reliable, keep-last 10.
+* ``/clock``: reliable, keep-last 200 on the publisher (rclpy's time source
+  subscribes best effort, depth 1; the recorder reliably; the depth only
+  sizes the publisher's history):
+  in lockstep the simulator publishes it on every tick, at 1 kHz and more
+  when the graph runs faster than 5x real time, and with 10 a subscriber
+  that fell ten ticks behind (the recorder, on a loaded machine) lost ticks.
+  ``/diagnostics``: reliable, keep-last 10.
 """
 
 import json
@@ -41,7 +46,7 @@ COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
 ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 
@@ -111,17 +116,34 @@ def odometry_fields_to_state(vals):
                     dtype=float)
 
 
-def state_to_odometry(x, msg):
-    """Fill nav_msgs/Odometry ``msg`` from a flat state (REP 105 frames)."""
+def state_to_odometry_fields(x):
+    """
+    Return the Odometry numbers of a flat state (REP 105 frames).
+
+    Returns
+    -------
+    tuple
+        ``(pose7, twist6)``: position xyz and orientation xyzw; body linear
+        velocity xyz and body angular velocity xyz (all float).
+
+    """
     R = rotation_matrix(x[6:10])
     v_body = R.T @ x[3:6]
+    pose7 = tuple(float(v) for v in x[0:3]) + tuple(float(v) for v in x[6:10])
+    twist6 = tuple(float(v) for v in v_body) + tuple(float(v) for v in x[10:13])
+    return pose7, twist6
+
+
+def state_to_odometry(x, msg):
+    """Fill nav_msgs/Odometry ``msg`` from a flat state (REP 105 frames)."""
+    pose7, twist6 = state_to_odometry_fields(x)
     pose = msg.pose.pose
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in x[0:3])
+    pose.position.x, pose.position.y, pose.position.z = pose7[0:3]
     o = pose.orientation
-    o.x, o.y, o.z, o.w = (float(v) for v in x[6:10])
+    o.x, o.y, o.z, o.w = pose7[3:7]
     tw = msg.twist.twist
-    tw.linear.x, tw.linear.y, tw.linear.z = (float(v) for v in v_body)
-    tw.angular.x, tw.angular.y, tw.angular.z = (float(v) for v in x[10:13])
+    tw.linear.x, tw.linear.y, tw.linear.z = twist6[0:3]
+    tw.angular.x, tw.angular.y, tw.angular.z = twist6[3:6]
     return msg
 
 
@@ -140,13 +162,22 @@ def wrench_to_command(msg):
     """
     f = msg.wrench.force
     t = msg.wrench.torque
-    vals = (f.x, f.y, f.z, t.x, t.y, t.z)
+    return wrench_fields_to_command((f.x, f.y, f.z, t.x, t.y, t.z))
+
+
+def wrench_fields_to_command(vals):
+    """
+    Convert raw wrench fields (force xyz, torque xyz) to u = [f_T, tau] (4,).
+
+    Same checks as :func:`wrench_to_command`; usable without ROS messages.
+    """
     if not all(math.isfinite(v) for v in vals):
         raise InputRejected('wrench has a NaN or Inf value')
-    if abs(f.x) > LATERAL_FORCE_TOLERANCE_N or abs(f.y) > LATERAL_FORCE_TOLERANCE_N:
-        raise InputRejected(f'wrench has a lateral force ({f.x:.6g}, {f.y:.6g}) N; '
+    fx, fy = vals[0], vals[1]
+    if abs(fx) > LATERAL_FORCE_TOLERANCE_N or abs(fy) > LATERAL_FORCE_TOLERANCE_N:
+        raise InputRejected(f'wrench has a lateral force ({fx:.6g}, {fy:.6g}) N; '
                             'force.x and force.y must be 0')
-    return np.array((f.z, t.x, t.y, t.z))
+    return np.array(vals[2:6])
 
 
 def command_to_wrench(u, msg):
@@ -417,6 +448,35 @@ def spin_until_shutdown(executor, context=None):
         executor.spin_once(timeout_sec=0.1)
 
 
+class _profiled:
+    """
+    Profile the block with cProfile when ``$QUAD_CBF_PROFILE_DIR`` is set.
+
+    The statistics go to ``<dir>/<node name>.<pid>.prof`` (read them with
+    ``python -m pstats``); nothing happens otherwise.
+    """
+
+    def __init__(self, name):
+        self._dir = os.environ.get('QUAD_CBF_PROFILE_DIR')
+        self._name = name
+        self._prof = None
+
+    def __enter__(self):
+        if self._dir:
+            import cProfile
+            self._prof = cProfile.Profile()
+            self._prof.enable()
+        return self
+
+    def __exit__(self, *exc):
+        if self._prof is not None:
+            self._prof.disable()
+            os.makedirs(self._dir, exist_ok=True)
+            self._prof.dump_stats(os.path.join(
+                self._dir, f'{self._name}.{os.getpid()}.prof'))
+        return False
+
+
 def run_node(make_node, args=None, executor_factory=None):
     """
     Run a node with the Jazzy boilerplate and return the exit code.
@@ -446,10 +506,11 @@ def run_node(make_node, args=None, executor_factory=None):
         executor = (executor_factory or make_executor)()
         executor.add_node(node)
         spin = getattr(node, 'spin', None)
-        if spin is not None:
-            spin(executor)
-        else:
-            spin_until_shutdown(executor)
+        with _profiled(name):
+            if spin is not None:
+                spin(executor)
+            else:
+                spin_until_shutdown(executor)
     except ParameterError as exc:
         # one clear line, then exit: a node must not run on bad parameters
         rclpy.logging.get_logger(name).fatal(f'refusing to start: {exc}')
