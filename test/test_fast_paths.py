@@ -43,10 +43,12 @@ def test_pybullet_step_is_the_rotate_with_numpy_step_bit_for_bit():
     start = State.from_euler((0.0, 0.0, 3.0), (0.2, -0.1, 0.0), (0.3, -0.2, 0.5),
                              (1.0, -2.0, 0.5))
     rng = np.random.default_rng(2)
-    with PyBulletQuadSim(IF750A, start) as fast, PyBulletQuadSim(IF750A, start) as ref:
+    with PyBulletQuadSim(IF750A, start, actuator='wrench') as fast, \
+            PyBulletQuadSim(IF750A, start, actuator='wrench') as ref:
         cid, body = ref.client_id, ref._body
         for _ in range(200):
-            u = np.array([rng.uniform(0.0, 30.0), *rng.uniform(-1.0, 1.0, size=3)])
+            u = np.array([rng.uniform(0.0, 30.0), *rng.uniform(-1.0, 1.0, size=2),
+                          rng.uniform(-0.02, 0.02)])          # in the input box
             x_fast = fast.step(u, 5)
             for _ in range(5):                    # the loop as it was
                 pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=cid)
