@@ -94,7 +94,8 @@ def replay_core(rec, params_path):
     out = {}
     for stamp, (raw, _, _), (u0, _) in _ticks(rec):
         x = odometry_fields_to_state(tuple(float(v) for v in raw))
-        out[stamp] = filt.step(x, u0).command
+        # as the node does: the odometry's stamp feeds the observer
+        out[stamp] = filt.step(x, u0, t_s=stamp * 1e-9).command
     return out
 
 

@@ -119,7 +119,14 @@ def test_every_logged_command_is_realizable(roll_run):
 
 @pytest.mark.slow
 def test_every_guaranteed_step_meets_every_enforced_row(roll_run):
-    """Active and pass-through steps meet the box, rate and gate rows."""
+    """
+    Active and pass-through steps meet the box, rate and gate rows.
+
+    The box rows are those the filter enforces with its disturbance
+    observer: shifted by the estimate, tightened by its bound (both taken
+    from a replay of the run through a fresh filter, which reproduces the
+    log exactly), and checked here on the rows themselves.
+    """
     sc, log, _, _ = roll_run
     filt = SafetyFilter(sc.filter_config)
     model = BarrierModel(filt.box, sc.filter_config.gains, sc.vehicle)
@@ -127,8 +134,20 @@ def test_every_guaranteed_step_meets_every_enforced_row(roll_run):
     assert set(log.status) <= {'active', 'pass_through', 'relaxed'}
     ok = np.isin(log.status, ('active', 'pass_through'))
     assert ok.sum() > 0.5 * len(log)
-    for x, u in zip(log.state[ok][::7], log.u_safe[ok][::7]):
-        assert model.row_residuals(x, u).max() <= TOL
+    replay = SafetyFilter(sc.filter_config)
+    axis = np.repeat(np.arange(3), 3)
+    for k in range(len(log)):
+        res = replay.step(log.state[k], log.u_nom[k], t_s=log.t[k])
+        assert np.array_equal(res.command, log.u_safe[k])
+        if not ok[k] or k % 7:
+            continue
+        x, u = log.state[k], log.u_safe[k]
+        c, a = model.lifted_rows(x)
+        g = c + model.force_gain * res.disturbance_n[axis] + a @ np.array(
+            [u[0], u[0] * u[1], u[0] * u[2]])
+        tight = np.abs(model.force_gain) * res.disturbance_bound_n[axis]
+        assert np.all(g >= model.row_lower + tight - TOL)
+        assert np.all(g <= model.row_upper - tight + TOL)
         assert min(rate.conditions(x, u)) >= -TOL * 1e3    # rad^2/s^3
         _, row = filt._gate.rows(x)
         assert row_value(row, u) >= -TOL

@@ -14,6 +14,9 @@ scenario:
   filter:
     safe_box: {min: [-1.0, -1.0, 2.0], max: [1.0, 1.0, 6.0]}
     gains: {p_xy: [1.0, 4.0, 5.0, 5.0], p_z: [1.0, 5.0, 10.0, 10.0]}
+    # no force to expect at the start: without the observer's start-up
+    # bound the filter passes the climb through until the ceiling is near
+    disturbance_initial_bound_n: 0.0
   nominal:
     type: pd_tracker
     reference: {radial_rate_mps: 0.1, angular_rate_rps: 0.5, z0_m: 4.0,

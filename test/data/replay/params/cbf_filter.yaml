@@ -3,6 +3,12 @@
   ros__parameters:
     buffer_m: 0.001
     command_timeout_s: 0.5
+    disturbance.bandwidth_rps: 3.0
+    disturbance.enabled: true
+    disturbance.initial_bound_n: 0.0
+    disturbance.noise_sigmas: 3.0
+    disturbance.rate_bound_nps: 0.0
+    disturbance.timeout_s: 0.1
     exact_rescue: true
     flip_brake_decel_rps2: 60.0
     flip_commit_accel_rps2: 60.0
@@ -21,6 +27,7 @@
     max_iterations: 500
     rate_gain: 10.0
     rate_limit_rps: 0.0
+    recovery: backup
     safe_box.max: [1.0, 1.0, 6.0]
     safe_box.min: [-1.0, -1.0, 2.0]
     slack_penalty: 100000.0

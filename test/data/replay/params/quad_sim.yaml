@@ -4,6 +4,7 @@
     actuator: rotors
     control_rate_hz: 200.0
     duration_s: 2.5
+    external_force_n: [0.0, 0.0, 0.0]
     initial_state.body_rates_rps: [0.0, 0.0, 0.0]
     initial_state.position_m: [0.1, -0.1, 4.0]
     initial_state.rpy_rad: [0.0, 0.0, 0.0]
