@@ -240,19 +240,27 @@ def lp_margin(x, model, vehicle):
     return -float(res.fun)
 
 
-def safe_set_margin(x, model, vehicle, vehicle_model):
+def safe_set_margin(x, model, vehicle, vehicle_model, result=None):
     """
     Return the LP margin (m) of the rows at x for the trial's input set.
 
     'ideal': :func:`lp_margin` over the input box; 'rotors': the bound of
     :func:`quad_cbf_ros.core.feasibility.row_margin` over the rotor set
-    (checked only where the box LP, a superset, leaves a margin).
+    (checked only where the box LP, a superset, leaves a margin). With a
+    filter ``result`` the rows are those it enforced: shifted by its
+    disturbance estimate, tightened by the estimate's bound.
     """
-    margin = lp_margin(x, model, vehicle)
-    if vehicle_model == 'ideal' or margin <= LP_MARGIN_MIN:
+    if vehicle_model == 'ideal':
+        return lp_margin(x, model, vehicle)
+    force = bound = None
+    if result is not None:
+        force, bound = result.disturbance_n, result.disturbance_bound_n
+    margin = row_margin(x, model, vehicle, 'box', force_n=force, bound_n=bound)
+    if margin <= LP_MARGIN_MIN:
         return margin
     return min(margin, row_margin(x, model, vehicle, 'rotors',
-                                  segments=ROTOR_LP_SEGMENTS))
+                                  segments=ROTOR_LP_SEGMENTS, force_n=force,
+                                  bound_n=bound))
 
 
 def draw_initial_state(rng, box, model, vehicle, vehicle_model='rotors'):
@@ -562,7 +570,7 @@ def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None,
         if not res.guarantee and lp_checks < MAX_LP_CHECKS:
             # was some admissible command able to meet every row here?
             lp_checks += 1
-            m = safe_set_margin(x, model, vehicle, vehicle_model)
+            m = safe_set_margin(x, model, vehicle, vehicle_model, res)
             if first_lost_margin is None:
                 first_lost_margin = m
             if m > FEASIBLE_MARGIN_M:

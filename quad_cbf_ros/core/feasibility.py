@@ -31,14 +31,18 @@ from .rotor_set import RotorInputSet
 MARGIN_CAP_M = 10.0
 
 
-def _row_data(x, model):
+def _row_data(x, model, force_n=None, bound_n=None):
     c, a = model.lifted_rows(np.asarray(x, dtype=float))
+    axis = np.repeat(np.arange(3), 3)
+    lo, hi = model.row_lower, model.row_upper
+    if force_n is not None:            # the filter's robust rows (observer)
+        c = c + model.force_gain * np.asarray(force_n, dtype=float)[axis]
+        tight = np.abs(model.force_gain) * np.asarray(bound_n, dtype=float)[axis]
+        lo, hi = lo + tight, hi - tight
     orders = np.array([2, 3, 4] * 3)
-    scale = 1.0 / model.q[np.repeat(np.arange(3), 3), orders]
+    scale = 1.0 / model.q[axis, orders]
     a_s = a * scale[:, None]
-    lo = (model.row_lower - c) * scale
-    hi = (model.row_upper - c) * scale
-    return a_s, lo, hi
+    return a_s, (lo - c) * scale, (hi - c) * scale
 
 
 def _base_rows(a_s, lo, hi, vehicle):
@@ -60,7 +64,8 @@ def _base_rows(a_s, lo, hi, vehicle):
     return rows, rhs
 
 
-def row_margin(x, model, vehicle, input_model='rotors', segments=48):
+def row_margin(x, model, vehicle, input_model='rotors', segments=48,
+               force_n=None, bound_n=None):
     """
     Return the margin bound (m) of the module docstring, -inf if none.
 
@@ -76,10 +81,14 @@ def row_margin(x, model, vehicle, input_model='rotors', segments=48):
         'rotors' or 'box', as ``FilterConfig.input_model``.
     segments : int
         Thrust segments of the rotor bound.
+    force_n, bound_n : array (3,), optional
+        The filter's disturbance estimate and its bound (world frame, N,
+        ``FilterResult.disturbance_n`` / ``disturbance_bound_n``): the rows
+        are then those the filter enforces, shifted and tightened.
 
     """
     from scipy.optimize import linprog
-    a_s, lo, hi = _row_data(x, model)
+    a_s, lo, hi = _row_data(x, model, force_n, bound_n)
     base, base_rhs = _base_rows(a_s, lo, hi, vehicle)
     f_min, f_max = vehicle.u_min[0], vehicle.u_max[0]
     if input_model == 'box':
