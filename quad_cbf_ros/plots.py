@@ -49,6 +49,7 @@ _SHADED_STATUS = (('relaxed', '#f4a261', 'relaxed (slack > 0)'),
 _NOM_COLOR = '#1f77b4'
 _SAFE_COLOR = '#d62728'
 _BOUND_COLOR = '#555555'
+_ROTOR_COLORS = ('#2ca02c', '#9467bd', '#ff7f0e', '#8c564b')
 _ZB_COLOR = '#f2c200'
 
 
@@ -334,11 +335,14 @@ def plot_positions(log, box, path, title=None):
     return _save(fig, path)
 
 
-def plot_inputs(log, path, limits=None, title=None):
+def plot_inputs(log, path, limits=None, title=None, rotors=None):
     """
     Plot nominal (dashed) and safe (solid) inputs against time (Figs. 5, 8).
 
-    Four stacked axes: f_T (N), tau_x, tau_y, tau_z (N m, body frame).
+    Four stacked axes: f_T (N), tau_x, tau_y, tau_z (N m, body frame); with
+    ``rotors`` a fifth: the rotor thrusts ``A^-1 u`` of the safe command
+    (N, one line per rotor) between the rotors' limits, which shows whether
+    the vehicle's four rotors can make each command.
     Time spans where the filter status was 'relaxed' (the box constraint
     needed slack) or 'fallback' (no QP solution, a fallback command was
     used) are shaded in the background of every axis.
@@ -356,6 +360,8 @@ def plot_inputs(log, path, limits=None, title=None):
         curves); other limits are named above the axis as 'off scale'.
     title : str, optional
         Figure title.
+    rotors : VehicleParams, optional
+        The vehicle whose rotors make the commands (allocation and range).
 
     Returns
     -------
@@ -374,10 +380,10 @@ def plot_inputs(log, path, limits=None, title=None):
              for value, color, label in _SHADED_STATUS]
     min_width = 0.003 * float(t_full[-1] - t_full[0])
 
-    fig = _new_figure((8.0, 8.4))
-    axes = fig.subplots(4, 1, sharex=True)
+    fig = _new_figure((8.0, 10.2 if rotors is not None else 8.4))
+    axes = fig.subplots(5 if rotors is not None else 4, 1, sharex=True)
     shown_limits = False
-    for k, ax in enumerate(axes):
+    for k, ax in enumerate(axes[:4]):
         for _, color, _, sp in spans:
             if sp:
                 # at least 0.3 % of the time axis wide, so one row shows
@@ -416,6 +422,20 @@ def plot_inputs(log, path, limits=None, title=None):
         ax.set_ylim(*_pad_limits(v_lo, v_hi, frac=0.08))
         ax.set_ylabel(_INPUT_LABELS[k])
         ax.grid(alpha=0.3)
+    if rotors is not None:
+        ax = axes[4]
+        f = us[idx] @ rotors.allocation_inverse().T
+        for i in range(4):
+            ax.plot(t, f[:, i], lw=1.0, color=_ROTOR_COLORS[i],
+                    label=f'rotor {i + 1}')
+        for val in (rotors.rotor_thrust_min_n, rotors.rotor_thrust_max_n):
+            ax.axhline(val, color=_BOUND_COLOR, lw=0.8, ls=':', zorder=2)
+        lo = min(float(f.min()), rotors.rotor_thrust_min_n)
+        hi = max(float(f.max()), rotors.rotor_thrust_max_n)
+        ax.set_ylim(*_pad_limits(lo, hi, frac=0.08))
+        ax.set_ylabel('rotors, safe $u$\n$f_i$ (N)')
+        ax.grid(alpha=0.3)
+        ax.legend(loc='upper right', ncol=4, fontsize=7, frameon=False)
     axes[-1].set_xlabel('t (s)')
     axes[-1].set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1e-3)
 
@@ -636,7 +656,7 @@ def plot_attitude_strip(log, box, path, n_snapshots=8, title=None,
     return _save(fig, path)
 
 
-def write_figures(log, box, out_dir, scenario_name, limits=None):
+def write_figures(log, box, out_dir, scenario_name, limits=None, rotors=None):
     """
     Write the five figures of a run into ``out_dir``.
 
@@ -652,6 +672,8 @@ def write_figures(log, box, out_dir, scenario_name, limits=None):
         Put in the figure titles.
     limits : VehicleParams or (u_min, u_max), optional
         Input limits for the input figure.
+    rotors : VehicleParams, optional
+        Adds the rotor-thrust panel to the input figure.
 
     Returns
     -------
@@ -674,7 +696,8 @@ def write_figures(log, box, out_dir, scenario_name, limits=None):
     return [
         plot_trajectory_3d(log, box, p[0], title=f'{s}: position'),
         plot_positions(log, box, p[1], title=f'{s}: position against time'),
-        plot_inputs(log, p[2], limits=limits, title=f'{s}: control inputs'),
+        plot_inputs(log, p[2], limits=limits, title=f'{s}: control inputs',
+                    rotors=rotors),
         plot_euler(log, p[3],
                    title=f'{s}: Euler angles (Z-Y-X, unwrapped)'),
         plot_attitude_strip(log, box, p[4], title=f'{s}: attitude snapshots'),

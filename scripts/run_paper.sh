@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Set up .venv (first run only), install the package and run the paper's
-# two simulations through the ROS 2 graph (PyBullet, lockstep), writing
-# log.csv, metrics.json, figures and a rosbag2 bag into out/<scenario>/.
+# two simulations through the ROS 2 graph (PyBullet, lockstep), on the
+# rotor-level IF750A (spiral, barrel_roll) and as published on ideal
+# actuators (spiral_paper, barrel_roll_paper), writing log.csv,
+# metrics.json, figures and a rosbag2 bag into out/<scenario>/.
 # Extra arguments go to every quad_cbf_run call (e.g. --backend offline).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -11,7 +13,7 @@ venv="${QUAD_CBF_VENV:-$root/.venv}"
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps "$root"
 export PATH="$venv/bin:$PATH"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
-for scenario in spiral barrel_roll barrel_roll_paper; do
+for scenario in spiral barrel_roll spiral_paper barrel_roll_paper; do
   quad_cbf_run --scenario "$scenario" --out "out/$scenario" "$@"
 done
 echo "results in $root/out/"
