@@ -193,8 +193,8 @@ class BackupController:
     """
 
     def __init__(self, vehicle, box, kp=2.0, kv=4.0, inset_m=0.3,
-                 max_tilt_rad=math.radians(45.0), authority_floor=0.3,
-                 att_freq_rps=8.0, att_damping=0.9):
+                 max_tilt_rad=math.radians(45.0), authority_floor=0.5,
+                 att_freq_rps=16.0, att_damping=0.9):
         """Keep the gains (1/s^2, 1/s), the box and the vehicle."""
         self.vehicle = vehicle
         lo = np.asarray(box.min_m, dtype=float)
