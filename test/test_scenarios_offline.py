@@ -8,8 +8,6 @@ observer). test_barrel_roll.py covers ``barrel_roll``.
 """
 
 from dataclasses import replace
-import hashlib
-import json
 import os
 
 import numpy as np
@@ -76,24 +74,26 @@ def test_spiral_thrust_is_regulated_near_the_ceiling(spiral_paper):
     assert abs(np.mean(log.u_safe[late, 0]) - sc.vehicle.hover_thrust_n) < 0.2
 
 
-def test_the_paper_scenarios_on_the_input_box_are_as_before():
+def test_the_filter_on_the_input_box_is_as_before():
     """
-    Check that the paper scenarios on the input box are what they were.
+    Check that the paper-faithful filter answers bit for bit as it did.
 
-    With ``input_model: box`` and no observer, the filter is the one of the
-    paper reproduction before the rotors came (its commands and states over
-    both paper scenarios, hashed: test/data/box_mode_digests.json, from
-    commit 7775785 with the same numpy / OSQP / DAQP).
+    test/data/box_mode_reference.npz holds, for both paper scenarios, every
+    state, nominal and safe command of their offline runs with the filter
+    from before the rotors came (commit 7775785). Replayed in order through
+    today's filter with ``input_model: box`` (and no state times, so no
+    observer), every command is the same to the last bit.
     """
-    with open(os.path.join(DATA, 'box_mode_digests.json'), encoding='utf-8') as fh:
-        expected = json.load(fh)
+    from quad_cbf_ros.core.filter import SafetyFilter
+    ref = np.load(os.path.join(DATA, 'box_mode_reference.npz'))
     for name in ('spiral_paper', 'barrel_roll_paper'):
-        sc = load_scenario(name)
-        sc = replace(sc, filter_config=replace(sc.filter_config,
-                                               disturbance_observer=False))
-        log = run_offline(sc)
-        arr = np.ascontiguousarray(np.concatenate([log.u_safe, log.state], axis=1))
-        assert hashlib.sha256(arr.tobytes()).hexdigest() == expected[name], name
+        cfg = load_scenario(name).filter_config
+        assert cfg.input_model == 'box'
+        filt = SafetyFilter(cfg)
+        states, u_nom, u_safe = (ref[f'{name}_{k}'] for k in ('state', 'u_nom', 'u_safe'))
+        for k in range(len(states)):
+            cmd = filt.step(states[k], u_nom[k]).command
+            assert np.array_equal(cmd, u_safe[k]), (name, k)
 
 
 def test_rotor_spiral_is_inside_and_realizable(spiral, tmp_path):
