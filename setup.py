@@ -22,7 +22,7 @@ setup(
     install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'osqp>=1.0',
                       'matplotlib'],
     extras_require={'sim': ['pybullet'], 'bag': ['rosbags'],
-                    'exact': ['daqp']},
+                    'exact': ['daqp'], 'fast': ['numba']},
     zip_safe=True,
     maintainer='quad_cbf_ros maintainers',
     maintainer_email='maintainers@users.noreply.quadcbfros.example',

@@ -89,6 +89,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from quad_cbf_ros.core.barriers import (  # noqa: E402
     BarrierGains, BarrierModel, FACES, SafeBox)
 from quad_cbf_ros.core.controllers import PDGains, PDTracker  # noqa: E402
+from quad_cbf_ros.core.dynamics import rk4_step_fast  # noqa: E402
 from quad_cbf_ros.core.filter import (  # noqa: E402
     FilterConfig, FilterStatus, SafetyFilter)
 from quad_cbf_ros.core.rotation import (  # noqa: E402
@@ -392,47 +393,6 @@ def draw_nominal(rng, box, vehicle, duration_s, kind=None):
     else:
         raise ValueError(f'unknown nominal kind {kind!r}')
     return nominal, kind, info
-
-
-# -- physics ---------------------------------------------------------------
-def _derivative(x, u, vehicle):
-    """
-    Return the same as :func:`quad_cbf_ros.core.dynamics.derivative`, faster.
-
-    The same floating-point operations in the same order, on plain floats
-    instead of small numpy arrays (``np.cross`` costs more than the rest of
-    the step): the result is bit-identical, which the tests check.
-    """
-    qx, qy, qz, qw, wx, wy, wz = x[6:13].tolist()
-    f_t, tx, ty, tz = u.tolist()
-    jx, jy, jz = vehicle.inertia_kgm2
-    k = f_t / vehicle.mass_kg
-    # J w and w x (J w), as np.cross computes it
-    bx, by, bz = jx * wx, jy * wy, jz * wz
-    return np.array((
-        x[3], x[4], x[5],
-        k * (2.0 * (qx * qz + qw * qy)),
-        k * (2.0 * (qy * qz - qw * qx)),
-        k * (1.0 - 2.0 * (qx * qx + qy * qy)) - vehicle.gravity_mps2,
-        0.5 * (qw * wx + qy * wz - qz * wy),
-        0.5 * (qw * wy + qz * wx - qx * wz),
-        0.5 * (qw * wz + qx * wy - qy * wx),
-        0.5 * (-qx * wx - qy * wy - qz * wz),
-        (tx - (wy * bz - wz * by)) / jx,
-        (ty - (wz * bx - wx * bz)) / jy,
-        (tz - (wx * by - wy * bx)) / jz))
-
-
-def rk4_step_fast(x, u, dt, vehicle):
-    """Return :func:`quad_cbf_ros.core.dynamics.rk4_step` (bit-identical)."""
-    u = np.asarray(u, dtype=float)
-    k1 = _derivative(x, u, vehicle)
-    k2 = _derivative(x + 0.5 * dt * k1, u, vehicle)
-    k3 = _derivative(x + 0.5 * dt * k2, u, vehicle)
-    k4 = _derivative(x + dt * k3, u, vehicle)
-    out = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    out[6:10] /= np.linalg.norm(out[6:10])
-    return out
 
 
 # -- one trial -------------------------------------------------------------

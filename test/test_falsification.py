@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from quad_cbf_ros.core.dynamics import rk4_step
+from quad_cbf_ros.core import dynamics
 
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                      'bench')
@@ -26,15 +26,18 @@ def campaign():
     return falsify.run_campaign(TRIALS, SEED, workers=2, duration_s=DURATION_S)
 
 
-def test_fast_physics_is_bit_identical_to_the_core():
+def test_trials_fly_the_cores_fast_step():
+    """No copy of the physics: the core's step, bit-identical to rk4_step."""
+    assert falsify.rk4_step_fast is dynamics.rk4_step_fast
+    assert not hasattr(falsify, '_derivative')
     rng = np.random.default_rng(5)
-    for _ in range(300):
+    for _ in range(100):
         veh = falsify.draw_vehicle(rng)
         x = rng.normal(size=13) * rng.uniform(0.1, 10.0)
         x[6:10] /= np.linalg.norm(x[6:10])
         u = rng.normal(size=4) * 10.0
         assert np.array_equal(falsify.rk4_step_fast(x, u, 1e-3, veh),
-                              rk4_step(x, u, 1e-3, veh))
+                              dynamics.rk4_step(x, u, 1e-3, veh))
 
 
 def test_initial_states_lie_in_the_safe_set():

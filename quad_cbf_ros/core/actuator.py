@@ -20,6 +20,12 @@ step k is the one of ``f_{k+1}`` (so with ``T = 0`` the rotors follow the
 clipped command at once). The rotors start at the thrusts that hold the
 vehicle's weight (the vehicle of a scenario starts at rest), clipped to their
 range, unless told otherwise.
+
+The matrix products ``A^-1 u`` and ``A f`` are written out element by
+element in a fixed order (:func:`apply_matrix`) rather than left to BLAS,
+whose rounding depends on the CPU: so the fused kernel of
+:func:`.kernels.rk4_rotors`, which :class:`.plant.Plant` flies the offline
+simulation with, is bit-identical to this class.
 """
 
 import math
@@ -27,6 +33,20 @@ import math
 import numpy as np
 
 ACTUATORS = ('rotors', 'wrench')
+
+
+def apply_matrix(m, v):
+    """
+    Return ``m @ v`` for m (4, 4) and v (4,) or (n, 4) rows, in a fixed order.
+
+    ``((m_i0 v_0 + m_i1 v_1) + m_i2 v_2) + m_i3 v_3``: element-wise IEEE
+    operations, the same on every CPU (BLAS may fuse or reorder them).
+    """
+    v = np.asarray(v, dtype=float)
+    if v.ndim == 1:
+        return m[:, 0] * v[0] + m[:, 1] * v[1] + m[:, 2] * v[2] + m[:, 3] * v[3]
+    return (v[:, 0:1] * m[:, 0] + v[:, 1:2] * m[:, 1] + v[:, 2:3] * m[:, 2]
+            + v[:, 3:4] * m[:, 3])
 
 
 class WrenchActuator:
@@ -88,13 +108,45 @@ class RotorActuator:
         self._a_inv = vehicle.allocation_inverse()
         self._lo = vehicle.rotor_thrust_min_n
         self._hi = vehicle.rotor_thrust_max_n
+        self._powers = {}
         self.reset(thrusts_n)
+
+    @property
+    def allocation(self):
+        """Return A (4, 4), read-only: the wrench ``A f`` of rotor thrusts f."""
+        return self._a
+
+    @property
+    def allocation_inverse(self):
+        """Return A^-1 (4, 4), read-only: the rotor thrusts of a command."""
+        return self._a_inv
+
+    @property
+    def thrust_range_n(self):
+        """Return (min, max), N: the range every rotor thrust is clipped to."""
+        return self._lo, self._hi
+
+    def decay_powers(self, n_steps):
+        """
+        Return ``decay ** (1 .. n_steps)``, (n_steps,) read-only.
+
+        The factor of ``f_0 - f_cmd`` left after each of the next n steps
+        (cached per n).
+        """
+        n = int(n_steps)
+        k = self._powers.get(n)
+        if k is None:
+            k = self.decay ** np.arange(1, n + 1)
+            k.setflags(write=False)
+            self._powers[n] = k
+        return k
 
     def hover_thrusts(self):
         """Return the rotor thrusts (4,) of hover, clipped to their range."""
         veh = self.vehicle
-        return np.clip(self._a_inv @ np.array([veh.hover_thrust_n, 0.0, 0.0,
-                                               0.0]), self._lo, self._hi)
+        return np.clip(apply_matrix(self._a_inv, [veh.hover_thrust_n, 0.0,
+                                                  0.0, 0.0]),
+                       self._lo, self._hi)
 
     def reset(self, thrusts_n=None):
         """Set the rotor thrusts (4,), N; default: hover."""
@@ -104,8 +156,7 @@ class RotorActuator:
 
     def commanded_thrusts(self, u):
         """Return the clipped rotor thrusts (4,) the rotors are asked for by u."""
-        return np.clip(self._a_inv @ np.asarray(u, dtype=float), self._lo,
-                       self._hi)
+        return np.clip(apply_matrix(self._a_inv, u), self._lo, self._hi)
 
     def wrenches(self, u, n_steps):
         """
@@ -124,7 +175,7 @@ class RotorActuator:
             The wrench [f_T, tau] the rotors make on each step.
 
         """
-        return self.thrusts(u, n_steps) @ self._a.T
+        return apply_matrix(self._a, self.thrusts(u, n_steps))
 
     def thrusts(self, u, n_steps):
         """
@@ -142,7 +193,7 @@ class RotorActuator:
         if self.decay == 0.0:
             f = np.broadcast_to(f_cmd, (n, 4))
         else:
-            k = self.decay ** np.arange(1, n + 1)
+            k = self.decay_powers(n)
             f = f_cmd + k[:, None] * (f0 - f_cmd)
         if n:
             self.thrusts_n = np.array(f[-1])

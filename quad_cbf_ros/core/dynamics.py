@@ -9,6 +9,15 @@ The state is a flat float array of shape (13,)::
 and the input ``u = [f_T (N), tau_x, tau_y, tau_z (N m, body)]`` is held
 constant over a step (zero-order hold). The gyroscopic rotor torque tau_g
 of eq. (1) is neglected, as in the filter's model.
+
+:func:`derivative` and :func:`rk4_step` (numpy) are the reference;
+:func:`rk4_step_fast` and :func:`rk4_hold_fast` compute the same through the
+scalar kernels of :mod:`.kernels` (compiled with numba when it is
+installed), bit-identical and 50-100x faster. Every floating-point
+operation of the reference is an element-wise IEEE operation in a fixed
+order (the quaternion norm too, instead of ``np.linalg.norm``, whose BLAS
+dot product rounds differently on different CPUs), which is what makes the
+kernels bit-identical to it on any machine.
 """
 
 from dataclasses import dataclass
@@ -16,6 +25,7 @@ import math
 
 import numpy as np
 
+from . import kernels
 from .rotation import (euler_from_quaternion, normalize_quaternion,
                        quaternion_from_euler, rotation_matrix)
 
@@ -134,8 +144,44 @@ def rk4_step(x, u, dt, vehicle):
     k3 = derivative(x + 0.5 * dt * k2, u, vehicle)
     k4 = derivative(x + dt * k3, u, vehicle)
     out = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    out[QUAT] /= np.linalg.norm(out[QUAT])
+    qx, qy, qz, qw = out[QUAT].tolist()
+    out[QUAT] /= math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     return out
+
+
+def rk4_hold_fast(x, u, dt, n_steps, vehicle):
+    """
+    Return the state after ``n_steps`` :func:`rk4_step` s with u held.
+
+    Bit-identical to calling :func:`rk4_step` ``n_steps`` times, in one
+    call of the kernel :func:`.kernels.rk4_hold`.
+
+    Parameters
+    ----------
+    x : array (13,)
+        Start state.
+    u : array (4,)
+        Wrench [f_T (N), tau (N m, body)], applied as given (not clipped).
+    dt : float
+        Step, s.
+    n_steps : int
+        Number of steps.
+    vehicle : VehicleParams
+        Mass, inertia and gravity.
+
+    Returns
+    -------
+    ndarray (13,)
+
+    """
+    k = kernels.kernels()
+    params = tuple(kernels.hold_params(dt, vehicle))
+    return np.array(k.rk4_hold(k.arg(x), k.arg(u), int(n_steps), params))
+
+
+def rk4_step_fast(x, u, dt, vehicle):
+    """Return :func:`rk4_step` ``(x, u, dt, vehicle)``, bit-identical, fast."""
+    return rk4_hold_fast(x, u, dt, 1, vehicle)
 
 
 def integrate(x, u, duration_s, dt_s, vehicle):

@@ -6,15 +6,19 @@ and the filter see the state x_k, the safe command is held for
 ``substeps`` RK4 steps of ``1 / physics_rate`` each, through the scenario's
 actuator (:mod:`.actuator`: four lagging, saturating rotors, or the ideal
 wrench); each RK4 step holds the wrench of its physics step.
+
+The physics of a control step is one call of a compiled kernel
+(:class:`.plant.Plant`), bit-identical to
+``for w in actuator.wrenches(u, substeps): x = rk4_step(x, w, dt, vehicle)``;
+what remains per step is the nominal controller, the filter and the log.
 """
 
 import time
 
 import numpy as np
 
-from .actuator import make_actuator
-from .dynamics import rk4_step
 from .filter import SafetyFilter
+from .plant import Plant
 from .runlog import RunLog
 
 
@@ -47,19 +51,20 @@ def run_offline(scenario, progress=None, safety_filter=None):
     status = np.empty(n, dtype=object)
     ftime = np.empty(n)
     x = scenario.initial_state.to_array()
-    actuator = make_actuator(scenario.actuator, veh, dt_p)
+    plant = Plant(veh, scenario.actuator, dt_p)
+    advance = plant.advance
+    step = filt.step
     every = max(1, n // 100)
-    for k in range(n):
-        u0 = nominal(t[k], x)
-        res = filt.step(x, u0)
+    for k, t_k in enumerate(t.tolist()):
+        u0 = nominal(t_k, x)
+        res = step(x, u0)
         states[k] = x
         u_nom[k] = u0
         u_safe[k] = res.command
         slack[k] = res.slack_m
         status[k] = res.status.value
         ftime[k] = res.solve_time_s
-        for wrench in actuator.wrenches(res.command, sub):
-            x = rk4_step(x, wrench, dt_p, veh)
+        x = advance(x, res.command, sub)
         if progress is not None and (k % every == 0 or k == n - 1):
             progress((k + 1) * dt_c, scenario.duration_s)
     return RunLog(t, states, u_nom, u_safe, slack, status, ftime)
