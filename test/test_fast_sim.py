@@ -1,6 +1,7 @@
 """The fast simulation path equals the reference model, bit for bit."""
 
 from dataclasses import replace
+import math
 import os
 import subprocess
 import sys
@@ -10,10 +11,12 @@ import pytest
 from quad_cbf_ros.core import kernels
 from quad_cbf_ros.core.actuator import (apply_matrix, make_actuator,
                                         RotorActuator)
+from quad_cbf_ros.core.controllers import (HoverController, PDGains, PDTracker,
+                                           SpiralReference)
 from quad_cbf_ros.core.dynamics import rk4_hold_fast, rk4_step, rk4_step_fast
 from quad_cbf_ros.core.filter import SafetyFilter
 from quad_cbf_ros.core.plant import Plant
-from quad_cbf_ros.core.rotation import normalize_quaternion
+from quad_cbf_ros.core.rotation import normalize_quaternion, rotation_matrix
 from quad_cbf_ros.core.runlog import RunLog
 from quad_cbf_ros.core.scenario import load_scenario
 from quad_cbf_ros.core.simulation import run_offline
@@ -169,6 +172,82 @@ def test_rotor_products_are_numpys_to_rounding():
         assert np.allclose(apply_matrix(a, f), f @ a.T, rtol=1e-12,
                            atol=1e-12)
         assert np.array_equal(act.wrenches(u, 0), np.zeros((0, 4)))
+
+
+# -- nominal controllers -------------------------------------------------------
+def _track_numpy(pd, x, pos_d, vel_d, acc_d, kp, kd):
+    """Return the tracker's command as computed on numpy arrays before."""
+    veh = pd.vehicle
+    r, v = x[0:3], x[3:6]
+    R = rotation_matrix(x[6:10])
+    w_b = x[10:13]
+    acc_cmd = (np.asarray(acc_d) + np.asarray(kp) * (np.asarray(pos_d) - r)
+               + np.asarray(kd) * (np.asarray(vel_d) - v))
+    acc_cmd[2] += veh.gravity_mps2
+    f_t = veh.mass_kg * float(acc_cmd @ R[:, 2])
+    n = float(np.linalg.norm(acc_cmd))
+    z_d = acc_cmd / n if n > 1e-6 else np.array([0.0, 0.0, 1.0])
+    x_c = np.array([math.cos(pd._yaw), math.sin(pd._yaw), 0.0])
+    y_d = np.cross(z_d, x_c)
+    ny = float(np.linalg.norm(y_d))
+    y_d = y_d / ny if ny > 1e-6 else np.array([0.0, 1.0, 0.0])
+    x_d = np.cross(y_d, z_d)
+    r_d = np.column_stack((x_d, y_d, z_d))
+    e_mat = r_d.T @ R - R.T @ r_d
+    e_r = 0.5 * np.array([e_mat[2, 1], e_mat[0, 2], e_mat[1, 0]])
+    j = np.asarray(veh.inertia_kgm2)
+    k_r = np.array(pd._k_r)
+    k_w = np.array(pd._k_w)
+    tau = -k_r * e_r - k_w * w_b + np.cross(w_b, j * w_b)
+    return veh.clip(np.concatenate(([f_t], tau)))
+
+
+def _close(a, b):
+    """Equal to rounding: 1e-12 relative to the size of the terms."""
+    return np.allclose(a, b, rtol=1e-12, atol=1e-11)
+
+
+def test_pd_tracker_equals_the_numpy_formulation():
+    rng = np.random.default_rng(9)
+    for i in range(400):
+        veh = IF750A if i < 50 else _random_vehicle(rng)
+        ref = SpiralReference(yaw_rad=rng.uniform(-3.0, 3.0))
+        gains = PDGains(kp_pos=tuple(rng.uniform(0.5, 8.0, 3)),
+                        kd_pos=tuple(rng.uniform(0.5, 8.0, 3)),
+                        att_freq_rps=tuple(rng.uniform(2.0, 30.0, 3)))
+        pd = PDTracker(ref, gains, veh)
+        x = _random_state(rng) * np.r_[np.full(6, 1.0), np.ones(4),
+                                       np.full(3, 0.5)]
+        x[6:10] = normalize_quaternion(x[6:10])
+        t = rng.uniform(0.0, 100.0)
+        got = pd(t, x)
+        assert isinstance(got, np.ndarray) and got.shape == (4,)
+        want = _track_numpy(pd, x, *ref(t), gains.kp_pos, gains.kd_pos)
+        assert _close(got, want), (got, want)
+    # the degenerate branches: no acceleration asked, thrust along the yaw
+    pd = PDTracker(vehicle=IF750A)
+    x = np.array([0, 0, 0, 0, 0, 0, 0, 0, 0, 1.0, 0.3, -0.2, 0.1])
+    zero = np.zeros(3)
+    for acc in ([0.0, 0.0, -IF750A.gravity_mps2], [5.0, 0.0, -9.81]):
+        got = pd.track(x, zero, zero, np.array(acc), (1, 1, 1), (1, 1, 1))
+        want = _track_numpy(pd, x, zero, zero, np.array(acc), (1, 1, 1),
+                            (1, 1, 1))
+        assert _close(got, want)
+
+
+def test_hover_controller_equals_the_numpy_formulation():
+    rng = np.random.default_rng(10)
+    for _ in range(200):
+        veh = _random_vehicle(rng)
+        hover = HoverController(veh)
+        x = _random_state(rng)
+        got = hover(0.0, x)
+        yaw = math.atan2(2.0 * (x[9] * x[8] + x[6] * x[7]),
+                         1.0 - 2.0 * (x[7] ** 2 + x[8] ** 2))
+        assert hover._pd._yaw == yaw
+        zero = np.zeros(3)
+        want = _track_numpy(hover._pd, x, x[0:3], zero, zero, zero, hover.kd)
+        assert _close(got, want), (got, want)
 
 
 # -- the offline run -------------------------------------------------------------

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from .rotation import rotation_matrix
+from .kernels import clip_box
 from .vehicle import _scalar, _vec, IF750A
 
 BARREL_ROLL_COMMAND = (19.67, 0.0, -5.13, 0.0)
@@ -86,6 +86,13 @@ class PDGains:
         object.__setattr__(self, 'att_damping', d)
 
 
+def _floats(v):
+    """Return the numbers of v (array or sequence) as a list of floats."""
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return [float(c) for c in v]
+
+
 class PDTracker:
     """Cascaded PD tracker of a reference ``t -> (pos, vel, acc)``."""
 
@@ -96,9 +103,13 @@ class PDTracker:
         self.vehicle = vehicle
         j = np.asarray(vehicle.inertia_kgm2)
         wn = np.asarray(self.gains.att_freq_rps)
-        self._k_r = j * wn ** 2
-        self._k_w = 2.0 * self.gains.att_damping * j * wn
+        self._k_r = tuple((j * wn ** 2).tolist())
+        self._k_w = tuple((2.0 * self.gains.att_damping * j * wn).tolist())
         self._yaw = getattr(self.reference, 'yaw_rad', 0.0)
+        self._body = (float(vehicle.mass_kg), float(vehicle.gravity_mps2),
+                      *(float(v) for v in vehicle.inertia_kgm2))
+        self._u_min = tuple(float(v) for v in vehicle.u_min)
+        self._u_max = tuple(float(v) for v in vehicle.u_max)
 
     def __call__(self, t, x):
         """Return the nominal command (4,) at time t (s) and flat state x (13,)."""
@@ -107,28 +118,66 @@ class PDTracker:
                           self.gains.kd_pos)
 
     def track(self, x, pos_d, vel_d, acc_d, kp, kd):
-        """Return the command (4,) tracking a position/velocity/acceleration."""
-        veh = self.vehicle
-        r, v = x[0:3], x[3:6]
-        R = rotation_matrix(x[6:10])
-        w_b = x[10:13]
-        acc_cmd = (np.asarray(acc_d) + np.asarray(kp) * (np.asarray(pos_d) - r)
-                   + np.asarray(kd) * (np.asarray(vel_d) - v))
-        acc_cmd[2] += veh.gravity_mps2
-        f_t = veh.mass_kg * float(acc_cmd @ R[:, 2])
-        n = float(np.linalg.norm(acc_cmd))
-        z_d = acc_cmd / n if n > 1e-6 else np.array([0.0, 0.0, 1.0])
-        x_c = np.array([math.cos(self._yaw), math.sin(self._yaw), 0.0])
-        y_d = np.cross(z_d, x_c)
-        ny = float(np.linalg.norm(y_d))
-        y_d = y_d / ny if ny > 1e-6 else np.array([0.0, 1.0, 0.0])
-        x_d = np.cross(y_d, z_d)
-        r_d = np.column_stack((x_d, y_d, z_d))
-        e_mat = r_d.T @ R - R.T @ r_d
-        e_r = 0.5 * np.array([e_mat[2, 1], e_mat[0, 2], e_mat[1, 0]])
-        j = np.asarray(veh.inertia_kgm2)
-        tau = -self._k_r * e_r - self._k_w * w_b + np.cross(w_b, j * w_b)
-        return veh.clip(np.concatenate(([f_t], tau)))
+        """
+        Return the command (4,) tracking a position/velocity/acceleration.
+
+        The outer loop asks for ``a = acc_d + kp (pos_d - r) + kd (vel_d -
+        v) + G e_z``: thrust ``m a . z_B``, desired attitude ``R_d`` with
+        ``z_d = a / |a|`` and the reference yaw; the inner loop
+        ``tau = -K_R e_R - K_w w + w x J w`` with
+        ``e_R = vee(R_d^T R - R^T R_d) / 2``. Computed on plain floats
+        (about 10x faster than on small numpy arrays; equal to the numpy
+        formulation to rounding, ``test/test_fast_sim.py``).
+        """
+        px, py, pz, vx, vy, vz, qx, qy, qz, qw, wx, wy, wz = _floats(x)
+        m, g, jx, jy, jz = self._body
+        r0, r1, r2 = _floats(pos_d)
+        v0, v1, v2 = _floats(vel_d)
+        a0, a1, a2 = _floats(acc_d)
+        kp0, kp1, kp2 = kp
+        kd0, kd1, kd2 = kd
+        # R(q), as rotation.rotation_matrix
+        xx, yy, zz = qx * qx, qy * qy, qz * qz
+        xy, xz, yz = qx * qy, qx * qz, qy * qz
+        sx, sy, sz = qw * qx, qw * qy, qw * qz
+        rxx, rxy, rxz = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - sz), 2.0 * (xz + sy)
+        ryx, ryy, ryz = 2.0 * (xy + sz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - sx)
+        rzx, rzy, rzz = 2.0 * (xz - sy), 2.0 * (yz + sx), 1.0 - 2.0 * (xx + yy)
+        c0 = a0 + kp0 * (r0 - px) + kd0 * (v0 - vx)
+        c1 = a1 + kp1 * (r1 - py) + kd1 * (v1 - vy)
+        c2 = a2 + kp2 * (r2 - pz) + kd2 * (v2 - vz) + g
+        f_t = m * (c0 * rxz + c1 * ryz + c2 * rzz)
+        n = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        if n > 1e-6:
+            zd0, zd1, zd2 = c0 / n, c1 / n, c2 / n
+        else:
+            zd0, zd1, zd2 = 0.0, 0.0, 1.0
+        cx, cy, cz = math.cos(self._yaw), math.sin(self._yaw), 0.0
+        yd0, yd1, yd2 = zd1 * cz - zd2 * cy, zd2 * cx - zd0 * cz, zd0 * cy - zd1 * cx
+        ny = math.sqrt(yd0 * yd0 + yd1 * yd1 + yd2 * yd2)
+        if ny > 1e-6:
+            yd0, yd1, yd2 = yd0 / ny, yd1 / ny, yd2 / ny
+        else:
+            yd0, yd1, yd2 = 0.0, 1.0, 0.0
+        xd0, xd1, xd2 = (yd1 * zd2 - yd2 * zd1, yd2 * zd0 - yd0 * zd2,
+                         yd0 * zd1 - yd1 * zd0)
+        # e_mat = R_d^T R - R^T R_d; e_R = (e_mat[2, 1], e_mat[0, 2],
+        # e_mat[1, 0]) / 2, entry (i, j) = col_i(R_d) . col_j(R) - col_i(R) .
+        # col_j(R_d), the columns of R_d being x_d, y_d, z_d
+        e0 = 0.5 * ((zd0 * rxy + zd1 * ryy + zd2 * rzy)
+                    - (rxz * yd0 + ryz * yd1 + rzz * yd2))
+        e1 = 0.5 * ((xd0 * rxz + xd1 * ryz + xd2 * rzz)
+                    - (rxx * zd0 + ryx * zd1 + rzx * zd2))
+        e2 = 0.5 * ((yd0 * rxx + yd1 * ryx + yd2 * rzx)
+                    - (rxy * xd0 + ryy * xd1 + rzy * xd2))
+        kr0, kr1, kr2 = self._k_r
+        kw0, kw1, kw2 = self._k_w
+        bx, by, bz = jx * wx, jy * wy, jz * wz
+        tau0 = -kr0 * e0 - kw0 * wx + (wy * bz - wz * by)
+        tau1 = -kr1 * e1 - kw1 * wy + (wz * bx - wx * bz)
+        tau2 = -kr2 * e2 - kw2 * wz + (wx * by - wy * bx)
+        return np.array(clip_box((f_t, tau0, tau1, tau2), self._u_min,
+                                 self._u_max))
 
 
 class HoverController:
@@ -149,10 +198,12 @@ class HoverController:
 
     def __call__(self, t, x):
         """Return the command (4,) for flat state x (13,)."""
-        self._pd._yaw = math.atan2(2.0 * (x[9] * x[8] + x[6] * x[7]),
-                                   1.0 - 2.0 * (x[7] ** 2 + x[8] ** 2))
-        zero = np.zeros(3)
-        return self._pd.track(x, x[0:3], zero, zero, zero, self.kd)
+        xs = _floats(x)
+        qx, qy, qz, qw = xs[6:10]
+        self._pd._yaw = math.atan2(2.0 * (qw * qz + qx * qy),
+                                   1.0 - 2.0 * (qy * qy + qz * qz))
+        zero = (0.0, 0.0, 0.0)
+        return self._pd.track(xs, xs[0:3], zero, zero, zero, self.kd)
 
 
 def open_loop_hover(vehicle, quaternion_xyzw, max_tilt_rad=math.radians(60.0)):
