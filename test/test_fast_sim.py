@@ -1,6 +1,7 @@
 """The fast simulation path equals the reference model, bit for bit."""
 
 from dataclasses import replace
+import json
 import math
 import os
 import subprocess
@@ -323,3 +324,26 @@ def test_without_numba_the_kernels_are_plain_python():
         'print(kernels.kernels().compiled, "numba" in sys.modules)\n',
         QUAD_CBF_JIT='0')
     assert out.split() == ['False', 'False']
+
+
+def test_speed_benchmark_writes_its_json(tmp_path, capsys):
+    bench = os.path.join(ROOT, 'bench')
+    sys.path.insert(0, bench)
+    try:
+        import offline_speed
+    finally:
+        sys.path.remove(bench)
+    path = tmp_path / 'speed.json'
+    assert offline_speed.main(['--scenarios', 'spiral', 'spiral_paper',
+                               '--duration-s', '0.2', '--repeat', '1',
+                               '--json', str(path)]) == 0
+    data = json.loads(path.read_text())
+    names = [r['scenario'] for r in data['results']]
+    assert names == ['spiral', 'spiral_paper']
+    for r in data['results']:
+        assert r['control_steps'] == 40 and r['rtf_best'] > 0.0
+        assert r['pass_through_rtf_best'] > 0.0
+        assert set(r['per_step_cpu_us']) == {
+            'filter', 'nominal', 'physics', 'physics_reference_numpy',
+            'loop_and_log', 'total'}
+    assert 'RTF' in capsys.readouterr().out
