@@ -326,6 +326,22 @@ def test_without_numba_the_kernels_are_plain_python():
     assert out.split() == ['False', 'False']
 
 
+def test_a_numba_that_fails_to_compile_falls_back_to_python(monkeypatch):
+    def broken():
+        raise TypeError('cannot compile')
+
+    monkeypatch.setattr(kernels, '_active', None)
+    monkeypatch.setattr(kernels, '_jit_kernels', broken)
+    monkeypatch.delenv(kernels.JIT_ENV, raising=False)
+    with pytest.warns(RuntimeWarning, match='plain Python'):
+        assert kernels.kernels().compiled is False
+    monkeypatch.setattr(kernels, '_active', None)
+    monkeypatch.setenv(kernels.JIT_ENV, '1')
+    with pytest.raises(TypeError):
+        kernels.kernels()
+    monkeypatch.setattr(kernels, '_active', None)
+
+
 def test_speed_benchmark_writes_its_json(tmp_path, capsys):
     bench = os.path.join(ROOT, 'bench')
     sys.path.insert(0, bench)
@@ -344,6 +360,7 @@ def test_speed_benchmark_writes_its_json(tmp_path, capsys):
         assert r['control_steps'] == 40 and r['rtf_best'] > 0.0
         assert r['pass_through_rtf_best'] > 0.0
         assert set(r['per_step_cpu_us']) == {
-            'filter', 'nominal', 'physics', 'physics_reference_numpy',
-            'loop_and_log', 'total'}
+            'filter', 'filter_replayed', 'nominal', 'physics',
+            'physics_reference_numpy', 'loop_and_log', 'total',
+            'total_pass_through'}
     assert 'RTF' in capsys.readouterr().out

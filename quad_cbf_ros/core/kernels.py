@@ -5,23 +5,26 @@ The reference model is :func:`.dynamics.rk4_step` (numpy) and
 :class:`.actuator.RotorActuator`; the kernels here compute exactly the same
 floating-point operations in the same order on plain floats, so their
 results are bit-identical to the reference (``test/test_fast_sim.py``
-checks it, with and without compilation). They take and return tuples of
-floats, which both CPython and numba handle without conversions:
+checks it, with and without compilation). They read their vector arguments
+by index (float64 arrays when compiled, lists of floats when not: see
+``kernels().arg``), work on tuples of floats and return tuples:
 
-* state ``x``: 13-tuple in the layout of :mod:`.dynamics`;
+* state ``x``: 13 numbers in the layout of :mod:`.dynamics`;
 * wrench ``w`` / command ``u``: ``(f_T N, tau_x, tau_y, tau_z N m)``;
 * body ``p``: ``(mass kg, gravity m/s^2, J_xx, J_yy, J_zz kg m^2)``
   (:func:`body_params`).
 
-Compilation. With numba installed the kernels are compiled on their first
-use (:func:`kernels`), not at import: a process that never simulates (a
-ROS node, most tests) imports neither numba nor LLVM. The machine code is
-cached on disk (numba's cache: the ``__pycache__`` beside this file when
-writable, else ``NUMBA_CACHE_DIR`` or the user's cache directory), so only
-the first process after a change of this file pays the compilation (a few
-seconds); later ones load it (about 0.5 s, mostly importing numba).
-Without numba, or with the environment variable ``QUAD_CBF_JIT=0``, the
-same functions run as plain Python (about 15x slower, same results).
+Compilation. With numba installed the kernels are compiled when
+:func:`kernels` is first called (the first simulation step), not at
+import: a process that never simulates (a ROS node, most tests) imports
+neither numba nor LLVM. The machine code is cached on disk (numba's cache:
+the ``__pycache__`` beside this file when writable, else
+``NUMBA_CACHE_DIR`` or the user's cache directory), so only the first
+process after a change of this file pays the compilation (about 1.5 s on
+two cores); later ones load it (about 0.5 s, mostly importing numba).
+Without numba, with a numba that fails to compile them (a warning says
+so), or with the environment variable ``QUAD_CBF_JIT=0``, the same
+functions run as plain Python (about 15x slower, same results).
 ``QUAD_CBF_JIT=1`` makes a missing or failing numba an error.
 """
 
@@ -29,6 +32,7 @@ import math
 import os
 import threading
 import types
+import warnings
 
 import numpy as np
 
@@ -296,8 +300,17 @@ def _jit_kernels():
             jitted = numba.njit(copy)
         namespace[name] = jitted
         out[name] = jitted
-    return types.SimpleNamespace(compiled=True, rk4_hold=out['rk4_hold'],
-                                 rk4_rotors=out['rk4_rotors'], arg=_as_array)
+    k = types.SimpleNamespace(compiled=True, rk4_hold=out['rk4_hold'],
+                              rk4_rotors=out['rk4_rotors'], arg=_as_array)
+    # compile (or load) now, for the argument types of dynamics and plant
+    x = np.zeros(13)
+    x[9] = 1.0
+    u = np.array([1.0, 0.0, 0.0, 0.0])
+    params = np.ones(40)
+    k.rk4_hold(x, u, 1, tuple(params[:6].tolist()))
+    k.rk4_hold(x, tuple(u.tolist()), 1, params[:6].copy())
+    k.rk4_rotors(x, u, u, np.ones(1), params, True)
+    return k
 
 
 def kernels():
@@ -324,5 +337,13 @@ def kernels():
                 except ImportError:
                     if mode in ('1', 'on', 'true', 'yes'):
                         raise
+                    _active = python_kernels()
+                except Exception as exc:   # numba failed to compile them
+                    if mode in ('1', 'on', 'true', 'yes'):
+                        raise
+                    warnings.warn(f'quad_cbf_ros: numba could not compile the '
+                                  f'simulation kernels ({exc!r:.200}); running '
+                                  'them as plain Python (same results, '
+                                  'slower)', RuntimeWarning, stacklevel=2)
                     _active = python_kernels()
     return _active

@@ -91,7 +91,7 @@ class Plant:
             return np.array(k.rk4_hold(k.arg(x), tuple(w), n, self._params))
         powers = self._powers.get(n)
         if powers is None:
-            powers = self._powers[n] = k.arg(self.actuator.decay_powers(n))
+            powers = self._powers[n] = k.arg(self.actuator.decay_powers(n).copy())
         act = self.actuator
         out, f = k.rk4_rotors(k.arg(x), k.arg(act.thrusts_n), k.arg(u), powers,
                               self._params, self._lagged)
