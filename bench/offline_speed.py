@@ -8,17 +8,17 @@ reports the real-time factor (simulated time / wall time; best and median),
 with the scenario's filter and with a trivial pass-through filter (the
 nominal command as the answer), which is what the rest of the loop allows.
 
-The split replays the recorded run component by component, in order, in
-the same process: the filter (a fresh SafetyFilter fed the logged states and
-nominal commands: the same path, warm starts included), the nominal
-controller (the logged states), the physics (a fresh
-:class:`quad_cbf_ros.core.plant.Plant` from each logged state with the logged
-safe command) and, for comparison, the reference physics (the actuator's
-wrenches and ``dynamics.rk4_step``, numpy). The loop and the log are the
-rest of the run's CPU time. The split is in CPU time (``time.process_time``,
-less disturbed by other processes than wall time), the best of the rounds;
-``projected_rtf_at_filter_60us`` is the real-time factor the loop would
-reach with a filter step of 60 us.
+The split is in CPU time (``time.process_time``, less disturbed by other
+processes than wall time), the best of the rounds, per control step: the
+filter is the run's time minus the pass-through run's (``filter_replayed``:
+a fresh SafetyFilter fed the logged states and nominal commands, alone);
+the nominal controller (fed the logged states) and the physics (a fresh
+:class:`quad_cbf_ros.core.plant.Plant` from each logged state with the
+logged safe command; for comparison ``physics_reference_numpy``: the
+actuator's wrenches and ``dynamics.rk4_step``) are replayed on the recorded
+run; the loop and the log are the rest of the pass-through run.
+``projected_rtf_at_filter_60us`` is the real-time factor of the
+pass-through run plus a filter step of 60 us.
 
 The kernels are loaded (compiled, or read from numba's cache) before the
 first timed run; the one-off cost is reported as ``kernel_load_s``.
@@ -158,12 +158,14 @@ def measure(name, duration_s, repeat):
         pt_cpus.append(cpu)
         parts.append(split(sc, log))
     part = {k: min(p[k] for p in parts) for k in parts[0]}
-    cpu = min(cpus)
-    rest = cpu - part['filter'] - part['nominal'] - part['physics']
+    part['filter_replayed'] = part.pop('filter')
+    cpu, pt_cpu = min(cpus), min(pt_cpus)
+    # the filter's cost in the loop: the run minus the pass-through run
+    part['filter'] = cpu - pt_cpu
+    part['loop_and_log'] = pt_cpu - part['nominal'] - part['physics']
     per_step = {k: v / n * 1e6 for k, v in part.items()}
-    per_step['loop_and_log'] = rest / n * 1e6
     per_step['total'] = cpu / n * 1e6
-    non_filter_s = max(cpu - part['filter'], 0.0) / n
+    per_step['total_pass_through'] = pt_cpu / n * 1e6
     dt_c = 1.0 / sc.control_rate_hz
     return {
         'scenario': name,
@@ -182,9 +184,8 @@ def measure(name, duration_s, repeat):
         'pass_through_rtf_cpu_best': sim_s / min(pt_cpus),
         'per_step_cpu_us': per_step,
         'share_cpu': {k: part[k] / cpu for k in ('filter', 'nominal',
-                                                 'physics')}
-        | {'loop_and_log': rest / cpu},
-        'projected_rtf_at_filter_60us': dt_c / (non_filter_s + FILTER_BUDGET_S),
+                                                 'physics', 'loop_and_log')},
+        'projected_rtf_at_filter_60us': dt_c / (pt_cpu / n + FILTER_BUDGET_S),
         'statuses': {s: int((log.status == s).sum()) for s in set(log.status)},
     }
 
@@ -224,9 +225,10 @@ def main(argv=None):
               f"{r['pass_through_rtf_cpu_best']:.0f}); with a 60 us filter: "
               f"{r['projected_rtf_at_filter_60us']:.1f}")
         print(f"  CPU per control step: {ps['total']:.1f} us = filter "
-              f"{ps['filter']:.1f} + nominal {ps['nominal']:.1f} + physics "
-              f"{ps['physics']:.1f} + loop/log {ps['loop_and_log']:.1f} "
-              f"(reference numpy physics: {ps['physics_reference_numpy']:.0f})")
+              f"{ps['filter']:.1f} (alone: {ps['filter_replayed']:.1f}) + "
+              f"nominal {ps['nominal']:.1f} + physics {ps['physics']:.1f} "
+              f"(reference numpy physics: {ps['physics_reference_numpy']:.0f})"
+              f" + loop/log {ps['loop_and_log']:.1f}")
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, 'w') as fh:
