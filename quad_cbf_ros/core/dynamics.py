@@ -13,11 +13,11 @@ of eq. (1) is neglected, as in the filter's model.
 :func:`derivative` and :func:`rk4_step` (numpy) are the reference;
 :func:`rk4_step_fast` and :func:`rk4_hold_fast` compute the same through the
 scalar kernels of :mod:`.kernels` (compiled with numba when it is
-installed), bit-identical and 50-100x faster. Every floating-point
-operation of the reference is an element-wise IEEE operation in a fixed
-order (the quaternion norm too, instead of ``np.linalg.norm``, whose BLAS
-dot product rounds differently on different CPUs), which is what makes the
-kernels bit-identical to it on any machine.
+installed), bit-identical and 30x (one step) to 200x (five steps in a call)
+faster. Every floating-point operation of the reference is an element-wise
+IEEE operation in a fixed order (the quaternion norm too, instead of
+``np.linalg.norm``, whose BLAS dot product rounds differently on different
+CPUs), which is what makes the kernels bit-identical to it on any machine.
 """
 
 from dataclasses import dataclass
@@ -151,7 +151,7 @@ def rk4_step(x, u, dt, vehicle):
 
 def rk4_hold_fast(x, u, dt, n_steps, vehicle):
     """
-    Return the state after ``n_steps`` :func:`rk4_step` s with u held.
+    Return the state after ``n_steps`` RK4 steps of dt with u held.
 
     Bit-identical to calling :func:`rk4_step` ``n_steps`` times, in one
     call of the kernel :func:`.kernels.rk4_hold`.
