@@ -2,8 +2,9 @@ r"""
 Real-time factor of the offline simulation, and where its time goes.
 
 For each scenario (default: ``spiral`` and ``spiral_paper``, 80 s each, 1 kHz
-RK4, 200 Hz nominal and filter, the log and no figures) this runs
-:func:`quad_cbf_ros.core.simulation.run_offline` ``--repeat`` times and
+RK4, 200 Hz nominal and filter, the log and the metrics, no figures) this
+runs :func:`quad_cbf_ros.core.simulation.run_offline` and
+:func:`quad_cbf_ros.core.metrics.compute_metrics` ``--repeat`` times and
 reports the real-time factor (simulated time / wall time; best and median),
 with the scenario's filter and with a trivial pass-through filter (the
 nominal command as the answer), which is what the rest of the loop allows.
@@ -49,6 +50,7 @@ from quad_cbf_ros.core import kernels  # noqa: E402
 from quad_cbf_ros.core.actuator import make_actuator  # noqa: E402
 from quad_cbf_ros.core.dynamics import rk4_step  # noqa: E402
 from quad_cbf_ros.core.filter import FilterStatus, SafetyFilter  # noqa: E402
+from quad_cbf_ros.core.metrics import compute_metrics  # noqa: E402
 from quad_cbf_ros.core.plant import Plant  # noqa: E402
 from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
 from quad_cbf_ros.core.simulation import run_offline  # noqa: E402
@@ -146,14 +148,18 @@ def measure(name, duration_s, repeat):
         sc = sc.with_overrides(duration_s=duration_s)
     n = sc.steps
     sim_s = n / sc.control_rate_hz
+    box, dt_c = sc.filter_config.box, 1.0 / sc.control_rate_hz
     walls, cpus, pt_walls, pt_cpus, parts = [], [], [], [], []
-    log = None
+
+    def run(safety_filter=None):
+        log = run_offline(sc, safety_filter=safety_filter)
+        return log, compute_metrics(log, box, dt_c)
+
     for _ in range(repeat):
-        log, wall, cpu = _timed(lambda: run_offline(sc))
+        (log, metrics), wall, cpu = _timed(run)
         walls.append(wall)
         cpus.append(cpu)
-        _, wall, cpu = _timed(lambda: run_offline(
-            sc, safety_filter=PassThroughFilter()))
+        _, wall, cpu = _timed(lambda: run(PassThroughFilter()))
         pt_walls.append(wall)
         pt_cpus.append(cpu)
         parts.append(split(sc, log))
@@ -166,7 +172,6 @@ def measure(name, duration_s, repeat):
     per_step = {k: v / n * 1e6 for k, v in part.items()}
     per_step['total'] = cpu / n * 1e6
     per_step['total_pass_through'] = pt_cpu / n * 1e6
-    dt_c = 1.0 / sc.control_rate_hz
     return {
         'scenario': name,
         'actuator': sc.actuator,
@@ -187,6 +192,7 @@ def measure(name, duration_s, repeat):
                                                  'physics', 'loop_and_log')},
         'projected_rtf_at_filter_60us': dt_c / (pt_cpu / n + FILTER_BUDGET_S),
         'statuses': {s: int((log.status == s).sum()) for s in set(log.status)},
+        'max_violation_m': metrics['max_violation_m'],
     }
 
 

@@ -16,8 +16,13 @@ from quad_cbf_ros.core.controllers import (HoverController, PDGains, PDTracker,
                                            SpiralReference)
 from quad_cbf_ros.core.dynamics import rk4_hold_fast, rk4_step, rk4_step_fast
 from quad_cbf_ros.core.filter import SafetyFilter
+from quad_cbf_ros.core.metrics import body_rotation_total, count_rolls
 from quad_cbf_ros.core.plant import Plant
-from quad_cbf_ros.core.rotation import normalize_quaternion, rotation_matrix
+from quad_cbf_ros.core.rotation import (normalize_quaternion,
+                                        quaternion_conjugate,
+                                        quaternion_from_rotvec,
+                                        quaternion_multiply, rotation_matrix,
+                                        rotvec_from_quaternion)
 from quad_cbf_ros.core.runlog import RunLog
 from quad_cbf_ros.core.scenario import load_scenario
 from quad_cbf_ros.core.simulation import run_offline
@@ -290,6 +295,32 @@ def test_offline_log_is_identical_to_the_reference_loop(tmp_path, kernel_set,
         (tmp_path / 'slow.csv').read_bytes()
     if name.startswith('barrel'):
         assert set(fast.status) != {'pass_through'}   # the filter acts
+
+
+def test_rolls_are_counted_as_by_the_per_row_loop():
+    """The vectorised body-rotation sum equals the old loop to rounding."""
+    rng = np.random.default_rng(11)
+
+    def loop(q):
+        total = np.zeros(3)
+        for a, b in zip(q[:-1], q[1:]):
+            total += rotvec_from_quaternion(
+                quaternion_multiply(quaternion_conjugate(a), b))
+        return total
+
+    for _ in range(20):
+        rates = rng.normal(size=3) * rng.uniform(0.0, 20.0)
+        q = [normalize_quaternion(rng.normal(size=4))]
+        for _ in range(int(rng.integers(2, 400))):
+            step = quaternion_from_rotvec(rates * 0.005 + rng.normal(size=3) * 0.01)
+            q.append(quaternion_multiply(q[-1], step) * rng.choice([1.0, -1.0]))
+        q = np.array(q)
+        want = loop(q)
+        assert np.allclose(body_rotation_total(q), want, rtol=1e-12, atol=1e-12)
+        assert count_rolls(q) == int(np.max(np.floor(np.abs(want) / (2 * math.pi))))
+    # no rotation at all; a single sample
+    assert count_rolls(np.tile([0.0, 0.0, 0.0, 1.0], (5, 1))) == 0
+    assert count_rolls(np.array([[0.0, 0.0, 0.0, 1.0]])) == 0
 
 
 # -- costs -----------------------------------------------------------------------

@@ -4,8 +4,6 @@ import math
 
 import numpy as np
 
-from .rotation import quaternion_conjugate, quaternion_multiply, rotvec_from_quaternion
-
 #: |u_safe - u_nom| above this (any component) counts as "the filter acted"
 ACT_TOLERANCE = 1e-9
 
@@ -19,14 +17,36 @@ def count_rolls(quaternions):
     largest ``floor(|angle| / 2 pi)`` over the three axes. Samples must be
     dense enough that each step turns by less than pi.
     """
+    total = body_rotation_total(quaternions)
+    return int(np.max(np.floor(np.abs(total) / (2.0 * math.pi))))
+
+
+def body_rotation_total(quaternions):
+    """
+    Return ``sum_k log(q_k^-1 q_k+1)`` (3,), rad: the rotation per body axis.
+
+    Vectorised over the rows (the same as applying
+    :func:`.rotation.rotvec_from_quaternion` to each
+    :func:`.rotation.quaternion_multiply` of
+    :func:`.rotation.quaternion_conjugate` ``(q_k)`` and ``q_k+1`` and
+    adding up in order, to rounding).
+    """
     q = np.asarray(quaternions, dtype=float)
     if len(q) < 2:
-        return 0
-    total = np.zeros(3)
-    for a, b in zip(q[:-1], q[1:]):
-        total += rotvec_from_quaternion(
-            quaternion_multiply(quaternion_conjugate(a), b))
-    return int(np.max(np.floor(np.abs(total) / (2.0 * math.pi))))
+        return np.zeros(3)
+    ax, ay, az, aw = -q[:-1, 0], -q[:-1, 1], -q[:-1, 2], q[:-1, 3]
+    bx, by, bz, bw = q[1:, 0], q[1:, 1], q[1:, 2], q[1:, 3]
+    r = np.stack((aw * bx + ax * bw + ay * bz - az * by,
+                  aw * by - ax * bz + ay * bw + az * bx,
+                  aw * bz + ax * by - ay * bx + az * bw,
+                  aw * bw - ax * bx - ay * by - az * bz), axis=1)
+    r[r[:, 3] < 0.0] *= -1.0
+    v = r[:, 0:3]
+    s = np.linalg.norm(v, axis=1)
+    small = s < 1e-12
+    angle = 2.0 * np.arctan2(s, r[:, 3])
+    scale = np.where(small, 2.0, angle / np.where(small, 1.0, s))
+    return np.cumsum(v * scale[:, None], axis=0)[-1]   # added up in order
 
 
 def tilt_deg(quaternions):
