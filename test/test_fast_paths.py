@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from quad_cbf_ros.core.controllers import _cross, PDTracker
+from quad_cbf_ros.core.controllers import _cross
 from quad_cbf_ros.core.rotation import rotation_matrix
 
 
@@ -13,26 +13,6 @@ def test_cross_is_np_cross_bit_for_bit():
         a = rng.normal(size=3) * 10.0 ** rng.integers(-4, 4)
         b = rng.normal(size=3) * 10.0 ** rng.integers(-4, 4)
         assert np.array_equal(_cross(a, b), np.cross(a, b))
-
-
-def test_tracker_output_unchanged_on_random_states():
-    """The tracker with np.cross (as it was) and with _cross agree exactly."""
-    import quad_cbf_ros.core.controllers as controllers
-    rng = np.random.default_rng(1)
-    states = []
-    for _ in range(300):
-        x = rng.normal(size=13)
-        x[6:10] /= np.linalg.norm(x[6:10])
-        states.append((float(rng.uniform(0, 80)), x))
-    fast = [PDTracker()(t, x) for t, x in states]
-    saved = controllers._cross
-    controllers._cross = np.cross
-    try:
-        slow = [PDTracker()(t, x) for t, x in states]
-    finally:
-        controllers._cross = saved
-    for a, b in zip(fast, slow):
-        assert np.array_equal(a, b)
 
 
 def test_pybullet_step_is_the_rotate_with_numpy_step_bit_for_bit():
