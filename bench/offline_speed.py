@@ -75,7 +75,7 @@ class PassThroughResult:
 class PassThroughFilter:
     """A trivial stand-in for the filter: every nominal passes unchanged."""
 
-    def step(self, x, u0):
+    def step(self, x, u0, t_s=None):
         """Return the nominal u0 as the answer."""
         return PassThroughResult(u0)
 

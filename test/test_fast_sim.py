@@ -273,7 +273,7 @@ def _reference_run(scenario):
     actuator = make_actuator(scenario.actuator, veh, dt_p)
     for k in range(n):
         u0 = nominal(t[k], x)
-        res = filt.step(x, u0)
+        res = filt.step(x, u0, t_s=t[k])
         states[k], u_nom[k], u_safe[k] = x, u0, res.command
         slack[k], status[k] = res.slack_m, res.status.value
         ftime[k] = res.solve_time_s
