@@ -90,8 +90,8 @@ from quad_cbf_ros.core.actuator import make_actuator  # noqa: E402
 from quad_cbf_ros.core.barriers import (  # noqa: E402
     BarrierGains, BarrierModel, FACES, SafeBox)
 from quad_cbf_ros.core.controllers import PDGains, PDTracker  # noqa: E402
-from quad_cbf_ros.core.feasibility import row_margin  # noqa: E402
 from quad_cbf_ros.core.dynamics import rk4_step_fast  # noqa: E402
+from quad_cbf_ros.core.feasibility import row_margin  # noqa: E402
 from quad_cbf_ros.core.filter import (  # noqa: E402
     FilterConfig, FilterStatus, SafetyFilter)
 from quad_cbf_ros.core.rotation import (  # noqa: E402

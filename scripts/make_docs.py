@@ -180,7 +180,7 @@ def write_results(m, reg, use, path):
         '',
         '`spiral_paper`, `barrel_roll_paper`: thrust and torques are independent inputs '
         "in Table I's box and the simulators apply the commanded wrench; the filter "
-        "enforces the box (`input_model: box`). The disturbance observer is on and "
+        'enforces the box (`input_model: box`). The disturbance observer is on and '
         'finds nothing to estimate (the model is exact).',
         '',
     ] + head + _rows(m, reg, use, 'several', 'spiral_paper', 'barrel_roll_paper') + [
