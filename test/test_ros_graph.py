@@ -166,3 +166,31 @@ def test_a_full_run_records_every_published_message(tmp_path):
     info = bag_info(os.path.join(out, 'bag'))
     assert info['storage_identifier'] == 'mcap'
     assert m['bag_complete'] is True
+
+
+def test_a_disturbed_spiral_stays_inside_through_the_graph(tmp_path):
+    """
+    Fly the heavier vehicle in the wind through the ROS graph.
+
+    test/data/disturbed_spiral.yaml: 15 % heavier than the filter's model and
+    a 2 N wind, for 60 s of the spiral (the simulator flies the plant, the
+    filter the model). The filter's observer finds the force (the z part is
+    the weight the model lacks, the x part the wind, scaled by
+    m / m_true) and the vehicle stays inside.
+    """
+    from quad_cbf_ros.bag import read_bag
+    out = str(tmp_path / 'disturbed')
+    proc = run_cli('--config', os.path.join(ROOT, 'test', 'data', 'disturbed_spiral.yaml'),
+                   '--out', out, '--no-plots', '--record', 'cbf_status')
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    m = load(out)
+    assert m['max_violation_m'] <= 1e-3
+    assert m['fallback_steps'] == 0
+    last = None
+    for _, _, msg in read_bag(os.path.join(out, 'bag'), ['/cbf_status']):
+        last = msg
+    vals = {kv.key: kv.value for kv in last.status[0].values}
+    d = [float(v) for v in vals['disturbance_n'].split()]
+    m_model, g = 1.5, 9.81
+    assert d[0] == pytest.approx(2.0 / 1.15, abs=0.15)
+    assert d[2] == pytest.approx(-(0.15 * m_model * g), abs=0.3)
