@@ -174,9 +174,10 @@ def test_a_disturbed_spiral_stays_inside_through_the_graph(tmp_path):
 
     test/data/disturbed_spiral.yaml: 15 % heavier than the filter's model and
     a 2 N wind, for 60 s of the spiral (the simulator flies the plant, the
-    filter the model). The filter's observer finds the force (the z part is
-    the weight the model lacks, the x part the wind, scaled by
-    m / m_true) and the vehicle stays inside.
+    filter the model). The filter's observer finds the force (with the
+    vehicle nearly still, ``m r'' = 0`` gives ``d = F_wind + (m - m_true) G
+    z_I``: the wind and the weight the model lacks) and the vehicle stays
+    inside.
     """
     from quad_cbf_ros.bag import read_bag
     out = str(tmp_path / 'disturbed')
@@ -192,5 +193,6 @@ def test_a_disturbed_spiral_stays_inside_through_the_graph(tmp_path):
     vals = {kv.key: kv.value for kv in last.status[0].values}
     d = [float(v) for v in vals['disturbance_n'].split()]
     m_model, g = 1.5, 9.81
-    assert d[0] == pytest.approx(2.0 / 1.15, abs=0.15)
+    assert d[0] == pytest.approx(2.0, abs=0.15)
+    assert abs(d[1]) < 0.15
     assert d[2] == pytest.approx(-(0.15 * m_model * g), abs=0.3)
