@@ -69,6 +69,32 @@ def test_write_figures_on_an_offline_run(barrel, tmp_path):
     assert plt.get_fignums() == [], 'a figure was left open'
 
 
+def test_inputs_figure_has_a_rotor_panel_with_the_limits(barrel, tmp_path):
+    """With the vehicle, a fifth axis shows A^-1 u of the safe command."""
+    from PIL import Image
+    scenario, log = barrel
+    plain = plots.plot_inputs(log, str(tmp_path / 'plain.png'), limits=scenario.vehicle)
+    seen = {}
+    real_plot = plt.Axes.plot
+
+    def spy(ax, *args, **kw):
+        if 'rotor' in str(kw.get('label', '')):
+            seen[kw['label']] = np.asarray(args[1])
+        return real_plot(ax, *args, **kw)
+    plt.Axes.plot = spy
+    try:
+        rot = plots.plot_inputs(log, str(tmp_path / 'rotors.png'),
+                                limits=scenario.vehicle, rotors=scenario.vehicle)
+    finally:
+        plt.Axes.plot = real_plot
+    assert Image.open(rot).size[1] > Image.open(plain).size[1]
+    assert sorted(seen) == [f'rotor {i}' for i in (1, 2, 3, 4)]
+    # every point drawn is the rotor thrust of a logged safe command
+    f = log.u_safe @ scenario.vehicle.allocation_inverse().T
+    for i in range(4):
+        assert np.all(np.isin(seen[f'rotor {i + 1}'], f[:, i]))
+
+
 def test_write_figures_synthetic_roll_with_shaded_statuses(tmp_path):
     log = _synthetic_roll()
     box = SafeBox((-4.0, -4.0, 2.0), (4.0, 4.0, 13.0))
