@@ -1297,8 +1297,11 @@ class SafetyFilter:
         z_lo, z_hi = max(z_lo, lo[3]), min(z_hi, hi[3])
         if z_lo <= z_hi:
             tz = min(max(float(u0[3]), z_lo), z_hi)
-        else:                      # solver tolerance: saturated below
-            tz = min(max(float(u0[3]), lo[3]), hi[3])
+        else:
+            # solver tolerance or rounding left (f_T, tau_x, tau_y) a hair
+            # outside the projection: the middle of the (crossed) interval
+            # misses the rotors' range by as little, saturated below
+            tz = min(max(0.5 * (z_lo + z_hi), lo[3]), hi[3])
         cmd = np.array((f, tx, ty, tz))
         if rot.violation(cmd) > 0.0:
             cmd = np.minimum(np.maximum(rot.saturate(cmd), lo), hi)
