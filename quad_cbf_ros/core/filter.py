@@ -107,7 +107,7 @@ torque) in ``max_residual``. With both options off (the default) the QP,
 its rows and the step are exactly as above.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 import enum
 from functools import cached_property
 import math
@@ -115,10 +115,11 @@ import time
 
 import numpy as np
 
+from . import filter_kernel as fk
 from .barriers import BarrierGains, BarrierModel, FACES, SafeBox
 from .controllers import BackupController
 from .extra_barriers import BodyRateBarrier, FlipGate
-from .observer import DisturbanceObserver
+from .observer import DisturbanceEstimate, DisturbanceObserver
 from .qp import available_backends, INF, make_backend, QPStatus
 from .rotor_set import RotorInputSet
 from .vehicle import _scalar, _vec, VehicleParams
@@ -126,6 +127,8 @@ from .vehicle import _scalar, _vec, VehicleParams
 
 #: the filter's input sets, see FilterConfig.input_model
 INPUT_MODELS = ('rotors', 'box')
+#: the QP solvers, see FilterConfig.solver
+SOLVERS = ('dense', 'osqp', 'daqp')
 #: what relaxed steps return, see FilterConfig.recovery
 RECOVERIES = ('backup', 'least_violation')
 #: a nominal passes through unchanged only with its rotors in range to this, N
@@ -293,8 +296,8 @@ class FilterConfig:
             raise ValueError(f'margin_m: expected a value >= 0, got {margin!r}')
         object.__setattr__(self, 'margin_m', margin)
         self.effective_box()  # raises if the margin leaves an empty box
-        if self.solver not in ('osqp', 'daqp'):
-            raise ValueError("solver: expected 'osqp' or 'daqp', got "
+        if self.solver not in SOLVERS:
+            raise ValueError(f'solver: expected one of {list(SOLVERS)}, got '
                              f'{self.solver!r}')
         for name, least in (('objective_refinements', 0),
                             ('max_iterations', 1)):
@@ -603,6 +606,38 @@ class SafetyFilter:
         self._build_problem()
         self._f_interval = self._thrust_limits
         self._last_command = self.hover_command()
+        self._kernel = None
+        if (cfg.solver == 'dense' and self._rate is None
+                and self._gate is None):
+            self._setup_kernel()
+
+    def _setup_kernel(self):
+        """
+        Set up the compiled step (:func:`.filter_kernel.filter_step`).
+
+        It implements :meth:`step` up to the decision (rows, observer,
+        pass-through test, the attempts and their QPs, solved with
+        :func:`.filter_kernel.qp_solve`) for a filter without the rate and
+        gate rows; the decision, the recovery and the fallback stay here.
+        One step on a hover state, on scratch copies of the workspaces,
+        compiles (or loads) the machine code now rather than on the first
+        real step.
+        """
+        self._kernel = fk.kernels()
+        self._cst = fk.constants(self)
+        self._ws = np.zeros(fk.W_SIZE)
+        obs = self._observer
+        self._obs_arrays = ((obs.params, obs.state) if obs is not None else
+                            (np.zeros(fk.OP_SIZE), np.zeros(fk.OS_SIZE)))
+        x = np.zeros(13)
+        x[2] = 0.5 * (self.box.min_m[2] + self.box.max_m[2])
+        x[9] = 1.0
+        out = np.empty(fk.O_SIZE)
+        prm, ost = self._obs_arrays
+        self._kernel.filter_step(x, self.hover_command(), 0.0,
+                                 obs is not None, self._last_command.copy(),
+                                 self._cst, prm.copy(), ost.copy(),
+                                 self._ws.copy(), out)
 
     # -- set-up ----------------------------------------------------------
     def _build_problem(self):
@@ -724,6 +759,8 @@ class SafetyFilter:
 
         """
         t0 = time.perf_counter()
+        if self._kernel is not None:
+            return self._step_kernel(x, u_nominal, t_s, t0)
         x = np.asarray(x, dtype=float)
         u0 = np.asarray(u_nominal, dtype=float)
         if x.shape != (13,) or u0.shape != (4,):
@@ -772,6 +809,12 @@ class SafetyFilter:
                     or self._violation(alt[1]) < self._violation(g)):
                 cmd, g, verified, converged, _, message, rescued = alt
                 message = f'{message}; without the recoverability rows'
+        return self._conclude(x, c, a, u0, cmd, g, verified, converged, iters,
+                              message, rescued, extra, t0)
+
+    def _conclude(self, x, c, a, u0, cmd, g, verified, converged, iters,
+                  message, rescued, extra, t0):
+        """Decide the status of a solved step, recover or fall back; the result."""
         if cmd is not None and verified and (
                 not extra or self._extra_residual(cmd)
                 <= self.config.row_tolerance):
@@ -821,6 +864,66 @@ class SafetyFilter:
         if status is FilterStatus.ACTIVE:
             self._recovering = False
         return self._result(x, cmd, status, g, t0, iters, message, rescued)
+
+    def _step_kernel(self, x, u_nominal, t_s, t0):
+        """:meth:`step` through the compiled kernel (see _setup_kernel)."""
+        # copies: the kernel takes writable contiguous float64 arrays
+        x = np.array(x, dtype=float)
+        u0 = np.array(u_nominal, dtype=float)
+        if x.shape != (13,) or u0.shape != (4,):
+            raise ValueError(f'filter: expected x (13,) and u (4,), got '
+                             f'{x.shape} and {u0.shape}')
+        out = np.empty(fk.O_SIZE)
+        prm, ost = self._obs_arrays
+        use_obs = t_s is not None and self._observer is not None
+        self._kernel.filter_step(x, u0, float(t_s) if use_obs else 0.0,
+                                 use_obs, self._last_command, self._cst, prm,
+                                 ost, self._ws, out)
+        kind = out[fk.O_KIND]
+        if kind < 0.0:
+            raise ValueError('filter: state or nominal command is not finite')
+        lo = out[fk.O_LO:fk.O_LO + 9]
+        hi = out[fk.O_HI:fk.O_HI + 9]
+        g = out[fk.O_G:fk.O_G + 9]
+        self._row_lo, self._row_hi = lo, hi
+        if kind == 0.0 or (kind == 1.0 and out[fk.O_VERIFIED] == 1.0):
+            # pass_through or active: the kernel summarised the command
+            self._recovering = False
+            cmd = out[fk.O_CMD:fk.O_CMD + 4]
+            self._last_command = cmd
+            max_res, slack, rotor, tight, beyond = \
+                out[fk.O_MAX_RES:fk.O_BEYOND + 1].tolist()
+            if use_obs:
+                dist = out[fk.O_EST:fk.O_EST + 3]
+                bound = out[fk.O_EST + 3:fk.O_EST + 6]
+                beyond = beyond == 1.0
+            else:
+                dist = bound = _ZERO3
+                tight, beyond = 0.0, False
+            if kind == 0.0:
+                status, iters, message = FilterStatus.PASS_THROUGH, 0, ''
+            else:
+                status = FilterStatus.ACTIVE
+                iters = int(out[fk.O_ITERS])
+                message = fk.MESSAGES[int(out[fk.O_MESSAGE])]
+            return _new_result(cmd, status, True, 0.0, max_res,
+                               time.perf_counter() - t0, iters, message,
+                               False, rotor, dist, bound, tight, beyond, x, g,
+                               self, (lo, hi))
+        self._est = None
+        if use_obs:
+            self._est = DisturbanceEstimate(
+                out[fk.O_EST:fk.O_EST + 3], out[fk.O_EST + 3:fk.O_EST + 6],
+                True, '')
+        c = out[fk.O_C:fk.O_C + 9]
+        a = out[fk.O_A:fk.O_A + 27].reshape(9, 3)
+        cmd = out[fk.O_CMD:fk.O_CMD + 4] if kind == 1.0 else None
+        return self._conclude(x, c, a, u0, cmd, g,
+                              out[fk.O_VERIFIED] == 1.0,
+                              out[fk.O_CONVERGED] == 1.0,
+                              int(out[fk.O_ITERS]),
+                              fk.MESSAGES[int(out[fk.O_MESSAGE])], False,
+                              False, t0)
 
     #: a least relaxation missing the rows by more than this (m) hands over
     #: to the backup controller
@@ -1465,7 +1568,23 @@ class SafetyFilter:
             veh = self.config.vehicle
             need = np.array((-dist[0], -dist[1], veh.hover_thrust_n - dist[2]))
             beyond = float(np.linalg.norm(need)) > self._thrust_limits[1]
-        return FilterResult(cmd, status, guarantee, slack, max_res,
-                            time.perf_counter() - t0, iters, message, rescued,
-                            rotor, dist, bound, tight, beyond, x, g, self,
-                            (self._row_lo, self._row_hi))
+        return _new_result(cmd, status, guarantee, slack, max_res,
+                           time.perf_counter() - t0, iters, message, rescued,
+                           rotor, dist, bound, tight, beyond, x, g, self,
+                           (self._row_lo, self._row_hi))
+
+
+_RESULT_FIELDS = tuple(f.name for f in fields(FilterResult))
+
+
+def _new_result(*values):
+    """
+    Build a FilterResult from its field values, in order, without __init__.
+
+    The frozen dataclass's __init__ sets each of the 18 fields through
+    ``object.__setattr__`` (a few microseconds a step); this fills the
+    instance's __dict__ at once, with the same result.
+    """
+    res = object.__new__(FilterResult)
+    res.__dict__.update(zip(_RESULT_FIELDS, values))
+    return res

@@ -59,9 +59,10 @@ state long past says nothing about now.
 """
 
 from dataclasses import dataclass
-import math
 
 import numpy as np
+
+from . import filter_kernel as fk
 
 #: time constant of the innovations' running variance, s
 NOISE_WINDOW_S = 1.0
@@ -98,7 +99,10 @@ class DisturbanceObserver:
 
     Build it from the filter's vehicle and its settings; call
     :meth:`update` with each state, its time and the command that was
-    applied since the previous state.
+    applied since the previous state. The update is
+    :func:`.filter_kernel.observer_update` on the observer's state vector
+    (compiled with numba when available, see :mod:`.jit`); the filter's
+    compiled step runs the same function on the same vector.
     """
 
     def __init__(self, vehicle, bandwidth_rps, rate_bound_nps,
@@ -110,51 +114,34 @@ class DisturbanceObserver:
         self.initial_bound_n = float(initial_bound_n)
         self.timeout_s = float(timeout_s)
         self.noise_sigmas = float(noise_sigmas)
-        self._a = vehicle.allocation_matrix()
-        self._a_inv = vehicle.allocation_inverse()
-        self._f_lo = vehicle.rotor_thrust_min_n
-        self._f_hi = vehicle.rotor_thrust_max_n
-        self.reset()
+        prm = np.zeros(fk.OP_SIZE)
+        prm[fk.OP_MASS] = vehicle.mass_kg
+        prm[fk.OP_G] = vehicle.gravity_mps2
+        prm[fk.OP_TC] = vehicle.motor_time_constant_s
+        prm[fk.OP_L] = self.bandwidth_rps
+        prm[fk.OP_RATE] = self.rate_bound_nps
+        prm[fk.OP_E0] = self.initial_bound_n
+        prm[fk.OP_TIMEOUT] = self.timeout_s
+        prm[fk.OP_SIGMAS] = self.noise_sigmas
+        prm[fk.OP_F_LO] = vehicle.rotor_thrust_min_n
+        prm[fk.OP_F_HI] = vehicle.rotor_thrust_max_n
+        prm[fk.OP_AINV:fk.OP_AINV + 16] = np.asarray(
+            vehicle.allocation_inverse(), dtype=float).reshape(16)
+        prm[fk.OP_WINDOW] = NOISE_WINDOW_S
+        #: the parameter and state vectors of filter_kernel.observer_update
+        self.params = prm
+        self.state = np.zeros(fk.OS_SIZE)
+        self._est = np.zeros(6)
+        self._kernels = None
 
     def reset(self):
         """Forget everything: the next update restarts the observer."""
-        self._t = None
-        self._x = None
-        self._d = np.zeros(3)
-        self._var = np.zeros(3)
-        self._t_reset = None
-        #: the observer's copy of the rotor thrusts (N), with a lag model
-        self._rotor = None
+        fk.observer_reset(self.state)
 
     @property
     def estimate_n(self):
         """Return the current estimate d_hat (3,), world frame, N."""
-        return self._d.copy()
-
-    def _restart(self, t_s, x, reason):
-        self.reset()
-        self._t = t_s
-        self._x = x.copy()
-        self._t_reset = t_s
-        return DisturbanceEstimate(np.zeros(3), np.full(3, self.initial_bound_n),
-                                   False, reason)
-
-    def _mean_thrust(self, u, dt):
-        """Mean collective thrust (N) the rotors make over dt with u held."""
-        veh = self.vehicle
-        tc = veh.motor_time_constant_s
-        if tc <= 0.0:
-            return float(u[0])
-        f_cmd = np.clip(self._a_inv @ u, self._f_lo, self._f_hi)
-        if self._rotor is None:           # (re)start: the rotors at the command
-            self._rotor = f_cmd
-            return float(f_cmd.sum())
-        f0 = self._rotor
-        k = math.exp(-dt / tc)
-        # mean of f_cmd + (f0 - f_cmd) exp(-t / T) over [0, dt]
-        mean = f_cmd + (f0 - f_cmd) * (tc / dt) * (1.0 - k)
-        self._rotor = f_cmd + (f0 - f_cmd) * k
-        return float(mean.sum())
+        return self.state[fk.OS_D:fk.OS_D + 3].copy()
 
     def update(self, t_s, x, u_applied):
         """
@@ -163,51 +150,28 @@ class DisturbanceObserver:
         ``u_applied`` (4,) is the command [f_T, tau] that acted since the
         previous update (the filter's last answer).
         """
+        if self._kernels is None:
+            self._kernels = fk.kernels()
         t_s = float(t_s)
-        x = np.asarray(x, dtype=float)
-        if self._t is None:
-            return self._restart(t_s, x, 'start')
-        dt = t_s - self._t
-        if dt < 0.0:
-            return self._restart(t_s, x, 'time went backwards')
-        if dt > self.timeout_s:
-            return self._restart(t_s, x, f'gap of {dt:.3f} s')
-        if dt == 0.0:                     # the same state again
-            return self._estimate(t_s, True)
-        m = self.vehicle.mass_kg
-        u = np.asarray(u_applied, dtype=float)
-        z_bar = _z_body(self._x) + _z_body(x)
-        n = math.sqrt(float(z_bar @ z_bar))
-        z_bar = z_bar / n if n > 1e-9 else _z_body(x)
-        force = self._mean_thrust(u, dt) * z_bar
-        force[2] -= m * self.vehicle.gravity_mps2
-        d_meas = m * (x[3:6] - self._x[3:6]) / dt - force
-        alpha = 1.0 - math.exp(-self.bandwidth_rps * dt)
-        innov = d_meas - self._d
-        d_new = self._d + alpha * innov
-        if not np.all(np.isfinite(d_new)):
-            return self._restart(t_s, x, 'non-finite estimate')
-        beta = 1.0 - math.exp(-dt / NOISE_WINDOW_S)
-        self._var += beta * (innov * innov - self._var)
-        self._d = d_new
-        self._alpha = alpha
-        self._t = t_s
-        self._x = x.copy()
-        return self._estimate(t_s, True)
-
-    def _estimate(self, t_s, updated):
-        lam = self.bandwidth_rps
-        bound = (self.initial_bound_n * math.exp(-lam * (t_s - self._t_reset))
-                 + self.rate_bound_nps / lam)
-        alpha = getattr(self, '_alpha', 0.0)
-        sigma = alpha * np.sqrt(self._var) / math.sqrt(2.0 - alpha)
-        return DisturbanceEstimate(self._d.copy(),
-                                   bound + self.noise_sigmas * sigma,
-                                   updated, '')
+        x = np.array(x, dtype=float)
+        u = np.array(u_applied, dtype=float)
+        dt = t_s - float(self.state[fk.OS_T])
+        est = self._est
+        code = self._kernels.observer_update(self.state, self.params, t_s, x,
+                                             u, est)
+        return DisturbanceEstimate(est[0:3].copy(), est[3:6].copy(),
+                                   code == fk.OBS_UPDATED,
+                                   reset_reason(code, dt))
 
 
-def _z_body(x):
-    """Return z_B (3,) in the world frame, the third column of R(q)."""
-    qx, qy, qz, qw = (float(v) for v in x[6:10])
-    return np.array((2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx),
-                     1.0 - 2.0 * (qx * qx + qy * qy)))
+def reset_reason(code, dt):
+    """Say why the observer restarted (observer_update's code), '' if not."""
+    if code == fk.OBS_START:
+        return 'start'
+    if code == fk.OBS_BACKWARDS:
+        return 'time went backwards'
+    if code == fk.OBS_GAP:
+        return f'gap of {dt:.3f} s'
+    if code == fk.OBS_NON_FINITE:
+        return 'non-finite estimate'
+    return ''

@@ -19,6 +19,10 @@ outcome is a :class:`QPSolution` whose ``status`` says what happened.
   (machine-precision) solutions of small dense QPs; optional, used when the
   ``daqp`` module is installed and the filter is configured with
   ``solver='daqp'``.
+* :class:`DenseBackend`: this package's dual active-set solver
+  (:func:`.filter_kernel.qp_solve`, Goldfarb-Idnani for a diagonal
+  Hessian), exact like DAQP, warm-started from the last active set,
+  compiled with numba when available; ``solver='dense'``.
 """
 
 from dataclasses import dataclass
@@ -192,13 +196,62 @@ class DaqpBackend:
         return QPSolution(kind, None, iters, dt, f'exitflag {flag}')
 
 
-BACKENDS = {'osqp': OsqpBackend, 'daqp': DaqpBackend}
+class DenseBackend:
+    """The package's dense dual active-set solver (see :mod:`.filter_kernel`)."""
+
+    name = 'dense'
+
+    _MESSAGES = {0: 'solved', 1: 'primal infeasible',
+                 2: 'maximum iterations reached'}
+    _STATUS = {0: QPStatus.SOLVED, 1: QPStatus.INFEASIBLE,
+               2: QPStatus.MAX_ITER}
+
+    def __init__(self, n, mask, max_iter=500):
+        """Keep the sizes; the solver needs no set-up."""
+        from . import filter_kernel
+        self._solve = filter_kernel.kernels().qp_solve
+        self.n = n
+        self.m = np.asarray(mask).shape[0]
+        self._max_iter = int(max_iter)
+        self._hint = np.zeros(n, dtype=np.int64)
+        self._n_hint = 0
+        self._act = np.zeros(n, dtype=np.int64)
+
+    def solve(self, p_diag, q, a, lower, upper):
+        """Solve with new data (dense a of shape (m, n))."""
+        t0 = time.perf_counter()
+        x = np.empty(self.n)
+        try:
+            status, iters, n_act = self._solve(
+                np.ascontiguousarray(p_diag, dtype=float),
+                np.ascontiguousarray(q, dtype=float),
+                np.ascontiguousarray(a, dtype=float),
+                np.ascontiguousarray(lower, dtype=float),
+                np.ascontiguousarray(upper, dtype=float), self.m,
+                self._max_iter, x, self._hint, self._n_hint, self._act)
+        except Exception as exc:  # noqa: BLE001 - a failure is a status
+            return QPSolution(QPStatus.ERROR, None, 0,
+                              time.perf_counter() - t0, repr(exc))
+        dt = time.perf_counter() - t0
+        if status == 0 and math.isfinite(float(x.sum())):
+            self._hint[:n_act] = self._act[:n_act]
+            self._n_hint = n_act
+            return QPSolution(QPStatus.SOLVED, x, iters, dt, 'solved')
+        kind = self._STATUS.get(status, QPStatus.ERROR)
+        return QPSolution(kind, None, iters, dt,
+                          self._MESSAGES.get(status, 'error'))
+
+
+BACKENDS = {'osqp': OsqpBackend, 'daqp': DaqpBackend, 'dense': DenseBackend}
 
 
 def available_backends():
     """Names of the backends whose solver module imports here."""
     out = []
     for name in BACKENDS:
+        if name == 'dense':        # plain Python without numba: always there
+            out.append(name)
+            continue
         try:
             __import__(name)
         except ImportError:
@@ -208,7 +261,7 @@ def available_backends():
 
 
 def make_backend(name, n, mask, **settings):
-    """Build backend ``name`` ('osqp' or 'daqp') for n variables, pattern mask."""
+    """Build backend ``name`` ('osqp', 'daqp', 'dense') for n variables, pattern mask."""
     try:
         cls = BACKENDS[name]
     except KeyError:

@@ -1,0 +1,1279 @@
+r"""
+A dense dual active-set QP solver (Goldfarb-Idnani) for a diagonal Hessian.
+
+Solves::
+
+    minimise    0.5 z' diag(p) z + q' z          (p > 0)
+    subject to  l <= A z <= u                    (row-wise; l = u is an
+                                                  equality, |bound| >= BIG
+                                                  is no bound)
+
+exactly (to rounding): the dual method of Goldfarb and Idnani (1983), as
+in quadprog. It starts from the unconstrained minimiser ``-q / p``, adds
+the most violated constraint at a time and drops the active constraints
+whose multiplier would turn negative, keeping the active normals in a QR
+factorisation ``J' N = [R; 0]`` (``J = L^-T Q``, ``L = diag(sqrt(p))``)
+updated by Givens rotations. Every iterate is the optimum of the QP on the
+constraints in its active set, so the final one is the optimum of the
+whole QP, satisfying the active rows to rounding and the others to the
+tolerance below (1e-12 relative); an infeasible QP is detected (a violated
+constraint that no step can reach), never returned as solved.
+
+For the filter's QP (6 variables, 14-26 rows, see :mod:`.filter`) a solve
+takes a few iterations and about a microsecond compiled. The function is
+plain Python on float64 arrays, compiled by numba when available
+(:mod:`.jit`); the same source runs unjitted otherwise.
+"""
+
+import math
+
+import numpy as np
+
+#: a bound of at least this magnitude is no bound (qp.INF is 1e30)
+BIG = 1.0e29
+#: outcome codes of :func:`qp_solve`
+SOLVED = 0
+INFEASIBLE = 1
+MAX_ITER = 2
+#: a constraint is violated when short by more than this, relative to
+#: ``1 + |bound| + sum_j |a_ij z_j|``
+VIOLATION_RTOL = 1.0e-12
+#: a new normal lies in the span of the active ones when the part of it
+#: outside (in the metric of the Hessian) has at most this squared size
+#: relative to the whole
+DEPENDENT_RTOL = 1.0e-24
+
+
+def _drop(pos, nact, n, jmat, rmat, act, side, mult, is_eq, row_side):
+    """Remove active constraint ``pos``; restore R upper triangular."""
+    row_side[act[pos]] = 0
+    for k in range(pos, nact - 1):
+        for i in range(n):
+            rmat[i, k] = rmat[i, k + 1]
+        act[k] = act[k + 1]
+        side[k] = side[k + 1]
+        mult[k] = mult[k + 1]
+        is_eq[k] = is_eq[k + 1]
+    for i in range(n):
+        rmat[i, nact - 1] = 0.0
+    for j in range(pos, nact - 1):
+        r0 = rmat[j, j]
+        r1 = rmat[j + 1, j]
+        h = math.sqrt(r0 * r0 + r1 * r1)
+        if h == 0.0:
+            continue
+        c = r0 / h
+        s = r1 / h
+        for k in range(j, nact - 1):
+            t0 = rmat[j, k]
+            t1 = rmat[j + 1, k]
+            rmat[j, k] = c * t0 + s * t1
+            rmat[j + 1, k] = -s * t0 + c * t1
+        rmat[j + 1, j] = 0.0
+        for i in range(n):
+            t0 = jmat[i, j]
+            t1 = jmat[i, j + 1]
+            jmat[i, j] = c * t0 + s * t1
+            jmat[i, j + 1] = -s * t0 + c * t1
+    return nact - 1
+
+
+def _active(nact, act, side, act_out):
+    """Write the active set into ``act_out`` (coded as a hint); return its size."""
+    for j in range(nact):
+        act_out[j] = 2 * act[j] + (0 if side[j] > 0.0 else 1)
+    return nact
+
+
+def _add_row(ip, sgn, eq, nact, n, a, lo, hi, x, jmat, rmat, act, side,
+             mult, is_eq, row_side, d, z, r, it, max_iter):
+    """
+    Add constraint ``sgn * a[ip] z >= sgn * bound`` to the active set.
+
+    Takes full steps (constraint added) or partial ones (a blocking
+    constraint dropped, then again). Returns ``(status, nact, it)``.
+    """
+    b = lo[ip] if sgn > 0.0 else hi[ip]
+    u_new = 0.0
+    while True:
+        if it >= max_iter:
+            return MAX_ITER, nact, it
+        it += 1
+        # d = J' n_p, z = J_2 d_2 (primal direction), r = R^-1 d_1 (dual)
+        dd = 0.0
+        for j in range(n):
+            acc = 0.0
+            for i in range(n):
+                acc += jmat[i, j] * a[ip, i]
+            d[j] = sgn * acc
+            dd += d[j] * d[j]
+        zz = 0.0
+        for j in range(nact, n):
+            zz += d[j] * d[j]
+        for i in range(n):
+            acc = 0.0
+            for j in range(nact, n):
+                acc += jmat[i, j] * d[j]
+            z[i] = acc
+        for j in range(nact - 1, -1, -1):
+            acc = d[j]
+            for k in range(j + 1, nact):
+                acc -= rmat[j, k] * r[k]
+            r[j] = acc / rmat[j, j]
+        # the longest dual step that keeps every multiplier >= 0
+        t1 = math.inf
+        k_drop = -1
+        for j in range(nact):
+            if not is_eq[j] and r[j] > 0.0:
+                ratio = mult[j] / r[j]
+                if ratio < t1:
+                    t1 = ratio
+                    k_drop = j
+        # the full step onto the constraint
+        ax = 0.0
+        for i in range(n):
+            ax += a[ip, i] * x[i]
+        s_p = sgn * ax - sgn * b
+        if zz <= DEPENDENT_RTOL * dd:
+            t2 = math.inf
+        else:
+            t2 = max(-s_p, 0.0) / zz
+        if t2 == math.inf:
+            if t1 == math.inf:
+                return INFEASIBLE, nact, it
+            for j in range(nact):
+                mult[j] -= t1 * r[j]
+            u_new += t1
+            nact = _drop(k_drop, nact, n, jmat, rmat, act, side, mult,
+                         is_eq, row_side)
+            continue
+        t = t2 if t2 <= t1 else t1
+        for i in range(n):
+            x[i] += t * z[i]
+        for j in range(nact):
+            mult[j] -= t * r[j]
+        u_new += t
+        if t2 <= t1:
+            # full step: rotate d so that only d[0..nact] is non-zero
+            for j in range(n - 1, nact, -1):
+                d0 = d[j - 1]
+                d1 = d[j]
+                h = math.sqrt(d0 * d0 + d1 * d1)
+                if h == 0.0:
+                    continue
+                c = d0 / h
+                s = d1 / h
+                d[j - 1] = h
+                d[j] = 0.0
+                for i in range(n):
+                    t0 = jmat[i, j - 1]
+                    t1_ = jmat[i, j]
+                    jmat[i, j - 1] = c * t0 + s * t1_
+                    jmat[i, j] = -s * t0 + c * t1_
+            for j in range(nact + 1):
+                rmat[j, nact] = d[j]
+            act[nact] = ip
+            side[nact] = sgn
+            mult[nact] = u_new
+            is_eq[nact] = eq
+            row_side[ip] = 3 if eq else (1 if sgn > 0.0 else 2)
+            return SOLVED, nact + 1, it
+        nact = _drop(k_drop, nact, n, jmat, rmat, act, side, mult, is_eq,
+                     row_side)
+
+
+def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
+    """
+    Solve the QP of the module docstring on the first ``m`` rows.
+
+    Parameters
+    ----------
+    p, q : ndarray (n,)
+        The diagonal of the Hessian (> 0) and the linear term.
+    a : ndarray (>= m, n)
+        The rows, dense.
+    lo, hi : ndarray (>= m,)
+        Their bounds (``|bound| >= BIG``: none; ``lo = hi``: equality).
+    m : int
+        Rows used.
+    max_iter : int
+        Largest number of active-set changes.
+    x : ndarray (n,)
+        Written: the solution (the last iterate if not SOLVED).
+    hint : ndarray of int64
+        Constraints to try first, ``2 * row + side`` (side 0: the lower
+        bound, 1: the upper), e.g. the last solve's active set: each is
+        added, in order, if it is violated at the time. Any order of
+        violated constraints is a valid dual active-set path, so a hint
+        changes the number of iterations, not the answer.
+    n_hint : int
+        Entries of ``hint`` used.
+    act_out : ndarray of int64 (>= n,)
+        Written: the final active set, coded as ``hint``.
+
+    Returns
+    -------
+    (int, int, int)
+        Outcome (SOLVED, INFEASIBLE or MAX_ITER), iterations, and the size
+        of the active set written to ``act_out``.
+
+    """
+    n = p.shape[0]
+    jmat = np.zeros((n, n))
+    rmat = np.zeros((n, n))
+    act = np.zeros(n, dtype=np.int64)
+    side = np.zeros(n)
+    mult = np.zeros(n)
+    is_eq = np.zeros(n, dtype=np.bool_)
+    row_side = np.zeros(m, dtype=np.int64)    # 0 inactive, 1 lo, 2 hi, 3 eq
+    d = np.zeros(n)
+    z = np.zeros(n)
+    r = np.zeros(n)
+    for i in range(n):
+        jmat[i, i] = 1.0 / math.sqrt(p[i])
+        x[i] = -q[i] / p[i]
+    nact = 0
+    it = 0
+    # equalities first: they are never dropped
+    for i in range(m):
+        if lo[i] == hi[i] and abs(lo[i]) < BIG and nact < n:
+            ax = 0.0
+            for k in range(n):
+                ax += a[i, k] * x[k]
+            sgn = -1.0 if ax > lo[i] else 1.0
+            status, nact, it = _add_row(i, sgn, True, nact, n, a, lo, hi,
+                                        x, jmat, rmat, act, side, mult,
+                                        is_eq, row_side, d, z, r, it,
+                                        max_iter)
+            if status != SOLVED:
+                return status, it, _active(nact, act, side, act_out)
+    for h in range(n_hint):
+        i = hint[h] // 2
+        if i >= m or row_side[i] != 0 or nact >= n:
+            continue
+        up = hint[h] % 2 == 1
+        b = hi[i] if up else lo[i]
+        if abs(b) >= BIG:
+            continue
+        ax = 0.0
+        mag = 1.0
+        for k in range(n):
+            v = a[i, k] * x[k]
+            ax += v
+            mag += abs(v)
+        s = b - ax if up else ax - b
+        if s < -VIOLATION_RTOL * (mag + abs(b)):
+            status, nact, it = _add_row(i, -1.0 if up else 1.0, False, nact,
+                                        n, a, lo, hi, x, jmat, rmat, act,
+                                        side, mult, is_eq, row_side, d, z, r,
+                                        it, max_iter)
+            if status != SOLVED:
+                return status, it, _active(nact, act, side, act_out)
+    while True:
+        worst = 0.0
+        ip = -1
+        sgn = 1.0
+        for i in range(m):
+            if row_side[i] != 0:
+                continue
+            ax = 0.0
+            mag = 1.0
+            for k in range(n):
+                v = a[i, k] * x[k]
+                ax += v
+                mag += abs(v)
+            if lo[i] > -BIG:
+                s = ax - lo[i]
+                if s < -VIOLATION_RTOL * (mag + abs(lo[i])) and s < worst:
+                    worst = s
+                    ip = i
+                    sgn = 1.0
+            if hi[i] < BIG:
+                s = hi[i] - ax
+                if s < -VIOLATION_RTOL * (mag + abs(hi[i])) and s < worst:
+                    worst = s
+                    ip = i
+                    sgn = -1.0
+        if ip < 0:
+            return SOLVED, it, _active(nact, act, side, act_out)
+        status, nact, it = _add_row(ip, sgn, False, nact, n, a, lo, hi, x,
+                                    jmat, rmat, act, side, mult, is_eq,
+                                    row_side, d, z, r, it, max_iter)
+        if status != SOLVED:
+            return status, it, _active(nact, act, side, act_out)
+
+
+# -- the disturbance observer's update (see .observer) ------------------------
+#: observer state vector (``ost``): offsets
+OS_HAS_T = 0
+OS_T = 1
+OS_X = 2           # 13: the previous state
+OS_D = 15          # 3: the estimate
+OS_VAR = 18        # 3: running variance of the innovations
+OS_T_RESET = 21
+OS_HAS_ROTOR = 22
+OS_ROTOR = 23      # 4: the observer's copy of the rotor thrusts
+OS_ALPHA = 27      # the last gain (kept over restarts, as before)
+OS_SIZE = 28
+#: observer parameters (``oprm``): offsets
+OP_MASS = 0
+OP_G = 1
+OP_TC = 2
+OP_L = 3
+OP_RATE = 4
+OP_E0 = 5
+OP_TIMEOUT = 6
+OP_SIGMAS = 7
+OP_F_LO = 8
+OP_F_HI = 9
+OP_AINV = 10       # 16: A^-1, row-major
+OP_WINDOW = 26     # NOISE_WINDOW_S
+OP_SIZE = 27
+#: outcome codes of observer_update
+OBS_UPDATED = 0
+OBS_START = 1
+OBS_BACKWARDS = 2
+OBS_GAP = 3
+OBS_NON_FINITE = 4
+
+
+def observer_reset(ost):
+    """Forget everything (the next update restarts); keep the last gain."""
+    for i in range(OS_ALPHA):
+        ost[i] = 0.0
+
+
+def _observer_restart(ost, oprm, t_s, x, est):
+    observer_reset(ost)
+    ost[OS_HAS_T] = 1.0
+    ost[OS_T] = t_s
+    for i in range(13):
+        ost[OS_X + i] = x[i]
+    ost[OS_T_RESET] = t_s
+    for i in range(3):
+        est[i] = 0.0
+        est[3 + i] = oprm[OP_E0]
+
+
+def _observer_estimate(ost, oprm, t_s, est):
+    lam = oprm[OP_L]
+    bound = (oprm[OP_E0] * math.exp(-lam * (t_s - ost[OS_T_RESET]))
+             + oprm[OP_RATE] / lam)
+    alpha = ost[OS_ALPHA]
+    for i in range(3):
+        sigma = alpha * math.sqrt(ost[OS_VAR + i]) / math.sqrt(2.0 - alpha)
+        est[i] = ost[OS_D + i]
+        est[3 + i] = bound + oprm[OP_SIGMAS] * sigma
+
+
+def _mean_thrust(ost, oprm, u, dt):
+    """Mean collective thrust (N) the rotors make over dt with u held."""
+    tc = oprm[OP_TC]
+    if tc <= 0.0:
+        return u[0]
+    f_lo = oprm[OP_F_LO]
+    f_hi = oprm[OP_F_HI]
+    f_cmd = np.empty(4)
+    for i in range(4):
+        acc = 0.0
+        for j in range(4):
+            acc += oprm[OP_AINV + 4 * i + j] * u[j]
+        f_cmd[i] = min(max(acc, f_lo), f_hi)
+    if ost[OS_HAS_ROTOR] == 0.0:
+        ost[OS_HAS_ROTOR] = 1.0
+        total = 0.0
+        for i in range(4):
+            ost[OS_ROTOR + i] = f_cmd[i]
+            total += f_cmd[i]
+        return total
+    k = math.exp(-dt / tc)
+    total = 0.0
+    for i in range(4):
+        f0 = ost[OS_ROTOR + i]
+        total += f_cmd[i] + (f0 - f_cmd[i]) * (tc / dt) * (1.0 - k)
+        ost[OS_ROTOR + i] = f_cmd[i] + (f0 - f_cmd[i]) * k
+    return total
+
+
+def _z_body(x, off):
+    qx = x[off + 6]
+    qy = x[off + 7]
+    qz = x[off + 8]
+    qw = x[off + 9]
+    return (2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx),
+            1.0 - 2.0 * (qx * qx + qy * qy))
+
+
+def observer_update(ost, oprm, t_s, x, u, est):
+    """
+    Take the state x (13,) at t_s and the command u (4,) applied since.
+
+    Writes the estimate and its bound into ``est`` (6,); returns an
+    outcome code (OBS_UPDATED, or why the observer restarted).
+    """
+    if ost[OS_HAS_T] == 0.0:
+        _observer_restart(ost, oprm, t_s, x, est)
+        return OBS_START
+    dt = t_s - ost[OS_T]
+    if dt < 0.0:
+        _observer_restart(ost, oprm, t_s, x, est)
+        return OBS_BACKWARDS
+    if dt > oprm[OP_TIMEOUT]:
+        _observer_restart(ost, oprm, t_s, x, est)
+        return OBS_GAP
+    if dt == 0.0:
+        _observer_estimate(ost, oprm, t_s, est)
+        return OBS_UPDATED
+    m = oprm[OP_MASS]
+    a0, a1, a2 = _z_body(ost, OS_X - 0)
+    b0, b1, b2 = _z_body(x, 0)
+    z0 = a0 + b0
+    z1 = a1 + b1
+    z2 = a2 + b2
+    n = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+    if n > 1e-9:
+        z0 = z0 / n
+        z1 = z1 / n
+        z2 = z2 / n
+    else:
+        z0, z1, z2 = b0, b1, b2
+    thrust = _mean_thrust(ost, oprm, u, dt)
+    force0 = thrust * z0
+    force1 = thrust * z1
+    force2 = thrust * z2 - m * oprm[OP_G]
+    alpha = 1.0 - math.exp(-oprm[OP_L] * dt)
+    d_new = np.empty(3)
+    innov = np.empty(3)
+    finite = True
+    for i in range(3):
+        force = force0 if i == 0 else (force1 if i == 1 else force2)
+        d_meas = m * (x[3 + i] - ost[OS_X + 3 + i]) / dt - force
+        innov[i] = d_meas - ost[OS_D + i]
+        d_new[i] = ost[OS_D + i] + alpha * innov[i]
+        if not math.isfinite(d_new[i]):
+            finite = False
+    if not finite:
+        _observer_restart(ost, oprm, t_s, x, est)
+        return OBS_NON_FINITE
+    beta = 1.0 - math.exp(-dt / oprm[OP_WINDOW])
+    for i in range(3):
+        var = ost[OS_VAR + i]
+        ost[OS_VAR + i] = var + beta * (innov[i] * innov[i] - var)
+        ost[OS_D + i] = d_new[i]
+    ost[OS_ALPHA] = alpha
+    ost[OS_T] = t_s
+    for i in range(13):
+        ost[OS_X + i] = x[i]
+    _observer_estimate(ost, oprm, t_s, est)
+    return OBS_UPDATED
+
+
+# -- the filter's step (see .filter: the QP, _attempt, _solve_rotors) --------
+#: constant vector (``cst``) of one filter: offsets
+C_KRV = 0          # 9 x 6: const = K_rv [r, v] + k_g
+C_KG = 54          # 9
+C_KF = 63          # 9 x 9: thrust coefficients from [z_B / m, b3, a4]
+C_KSNAP = 144      # 9 x 3
+C_IJ = 171         # 3: 1 / J
+C_J = 174          # 3: J
+C_MINV = 177
+C_ROW_LO = 178     # 9: the model's row bounds
+C_ROW_HI = 187     # 9
+C_SCALE = 196      # 9: 1 / Q_k
+C_FGAIN = 205      # 9: Gamma_k2 / m
+C_UMIN = 214       # 4: the input box (= the torque box of the step)
+C_UMAX = 218       # 4
+C_TLIM = 222       # 2: thrust range of the step
+C_W = 224          # 3: weights of f_T, tau_x, tau_y
+C_FLOOR = 227      # thrust_floor_n
+C_REFINE = 228     # objective_refinements
+C_BUF = 229        # buffer_m
+C_TOL = 230        # row_tolerance
+C_MAXIT = 231      # max_iterations
+C_ROTORS = 232     # 1.0 with input_model='rotors'
+C_F_MIN = 233      # rotor thrust range, N
+C_F_MAX = 234
+C_ALPHA = 235      # 4: (A^-1)[i, 0]
+C_BETA = 239       # 4 x 3: (A^-1)[i, 1:4]
+C_AINV = 251       # 4 x 4
+C_ALLOC = 267      # 4 x 4: A
+C_HOVER = 283      # m G, N
+C_FMAX_BOX = 284   # u_max[0] (the pinned-thrust test)
+C_M = 285          # QP rows
+C_NROT = 286       # projected rotor rows
+C_I_ROT = 287      # first rotor row of the QP
+C_QP = 288         # m x 6 template of A, then m of l, m of u, 6 of p, 6 of q
+C_SIZE_FIXED = 288
+#: then the projected rotor rows: NROT x 4 (g0, gx, gy, c)
+
+#: output vector (``out``) of filter_step: offsets
+O_KIND = 0         # -1 not finite, 0 pass-through, 1 solved, 2 no command
+O_CMD = 1          # 4
+O_G = 5            # 9: rows at the command
+O_LO = 14          # 9: the rows' bounds of this step
+O_HI = 23          # 9
+O_C = 32           # 9: lifted rows, constant part (shifted by the estimate)
+O_A = 41           # 9 x 3
+O_EST = 68         # 6: force estimate and its bound
+O_VERIFIED = 74
+O_CONVERGED = 75
+O_ITERS = 76
+O_MESSAGE = 77     # MSG_* code
+O_OBS = 78         # observer outcome code, -1 without the observer
+O_MAX_RES = 79     # largest row violation at the command (>= 0)
+O_SLACK = 80       # largest violation in m (may be < 0)
+O_ROTOR = 81       # rotor violation of the command, N
+O_TIGHT = 82       # largest tightening, m
+O_BEYOND = 83      # 1.0: the estimate is beyond the thrust
+O_SIZE = 84
+#: workspace (``ws``): the last active set of the QP, as a hint
+W_NHINT = 0
+W_HINT = 1         # 6
+W_SIZE = 7
+#: solver messages
+MSG_SOLVED = 0
+MSG_INFEASIBLE = 1
+MSG_MAX_ITER = 2
+MSG_ROTORS_OFF = 3
+MSG_NONE = 4
+MESSAGES = ('solved', 'primal infeasible', 'maximum iterations reached',
+            'thrust pinned at zero: rotors off', '')
+
+INF = 1.0e30
+_THRUST_ROWS = (0, 1, 3, 4, 6, 7)
+
+
+def lifted_rows(x, cst, c, a):
+    """Write the rows c (9,) and a (9, 3) of BarrierModel.lifted_rows."""
+    qx = x[6]
+    qy = x[7]
+    qz = x[8]
+    qw = x[9]
+    p = x[10]
+    q = x[11]
+    r = x[12]
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    ix = cst[C_IJ]
+    iy = cst[C_IJ + 1]
+    iz = cst[C_IJ + 2]
+    jx = cst[C_J]
+    jy = cst[C_J + 1]
+    jz = cst[C_J + 2]
+    m_inv = cst[C_MINV]
+    wi0 = r00 * p + r01 * q + r02 * r
+    wi1 = r10 * p + r11 * q + r12 * r
+    wi2 = r20 * p + r21 * q + r22 * r
+    c0 = wi1 * r22 - wi2 * r12
+    c1 = wi2 * r02 - wi0 * r22
+    c2 = wi0 * r12 - wi1 * r02
+    d0 = (q * jz * r - r * jy * q) * ix
+    d1 = (r * jx * p - p * jz * r) * iy
+    d2 = (p * jy * q - q * jx * p) * iz
+    e0 = r00 * d0 + r01 * d1 + r02 * d2
+    e1 = r10 * d0 + r11 * d1 + r12 * d2
+    e2 = r20 * d0 + r21 * d1 + r22 * d2
+    vec = (r02 * m_inv, r12 * m_inv, r22 * m_inv,
+           c0 * m_inv, c1 * m_inv, c2 * m_inv,
+           (wi1 * c2 - wi2 * c1 - (e1 * r22 - e2 * r12)) * m_inv,
+           (wi2 * c0 - wi0 * c2 - (e2 * r02 - e0 * r22)) * m_inv,
+           (wi0 * c1 - wi1 * c0 - (e0 * r12 - e1 * r02)) * m_inv)
+    sx = ix * m_inv
+    sy = iy * m_inv
+    s00 = -r01 * sx
+    s01 = r00 * sy
+    s10 = -r11 * sx
+    s11 = r10 * sy
+    s20 = -r21 * sx
+    s21 = r20 * sy
+    for i in range(9):
+        acc = 0.0
+        for j in range(6):
+            acc += cst[C_KRV + 6 * i + j] * x[j]
+        c[i] = acc + cst[C_KG + i]
+        acc = 0.0
+        for j in range(9):
+            acc += cst[C_KF + 9 * i + j] * vec[j]
+        a[i, 0] = acc
+        k0 = cst[C_KSNAP + 3 * i]
+        k1 = cst[C_KSNAP + 3 * i + 1]
+        k2 = cst[C_KSNAP + 3 * i + 2]
+        a[i, 1] = k0 * s00 + k1 * s10 + k2 * s20
+        a[i, 2] = k0 * s01 + k1 * s11 + k2 * s21
+
+
+def rows_at(c, a, u, g):
+    """Write the true rows g (9,) at the command u: ``c + a (f, f tau)``."""
+    f = u[0]
+    w1 = f * u[1]
+    w2 = f * u[2]
+    for i in range(9):
+        g[i] = c[i] + (a[i, 0] * f + a[i, 1] * w1 + a[i, 2] * w2)
+
+
+def violation(g, lo, hi):
+    """Return the largest violation of the rows, in row units; <= 0: all hold."""
+    out = -math.inf
+    for i in range(9):
+        out = max(out, lo[i] - g[i], g[i] - hi[i])
+    return out
+
+
+def rotor_violation(u, cst):
+    """Return the largest rotor-thrust violation of u (N), 0 when realizable."""
+    out = 0.0
+    f_min = cst[C_F_MIN]
+    f_max = cst[C_F_MAX]
+    for i in range(4):
+        fi = (cst[C_ALPHA + i] * u[0] + cst[C_BETA + 3 * i] * u[1]
+              + cst[C_BETA + 3 * i + 1] * u[2] + cst[C_BETA + 3 * i + 2] * u[3])
+        out = max(out, f_min - fi, fi - f_max)
+    return out
+
+
+def saturate(u, cst, out):
+    """Write ``A clip(A^-1 u)`` (what the rotors make of u) into out (4,)."""
+    f = np.empty(4)
+    for i in range(4):
+        acc = 0.0
+        for j in range(4):
+            acc += cst[C_AINV + 4 * i + j] * u[j]
+        f[i] = min(max(acc, cst[C_F_MIN]), cst[C_F_MAX])
+    for i in range(4):
+        acc = 0.0
+        for j in range(4):
+            acc += cst[C_ALLOC + 4 * i + j] * f[j]
+        out[i] = acc
+
+
+def realizable(u, cst, out):
+    """Write u clipped to the input box (and what the rotors make of it)."""
+    for i in range(4):
+        out[i] = min(max(u[i], cst[C_UMIN + i]), cst[C_UMAX + i])
+    if cst[C_ROTORS] != 0.0 and rotor_violation(out, cst) > 0.0:
+        tmp = np.empty(4)
+        saturate(out, cst, tmp)
+        for i in range(4):
+            out[i] = min(max(tmp[i], cst[C_UMIN + i]), cst[C_UMAX + i])
+
+
+def yaw_interval(f_t, tx, ty, cst):
+    """Return the tau_z range (lo, hi) keeping every rotor in range (lo > hi: none)."""
+    lo = -math.inf
+    hi = math.inf
+    f_min = cst[C_F_MIN]
+    f_max = cst[C_F_MAX]
+    for i in range(4):
+        base = (cst[C_ALPHA + i] * f_t + cst[C_BETA + 3 * i] * tx
+                + cst[C_BETA + 3 * i + 1] * ty)
+        bz = cst[C_BETA + 3 * i + 2]
+        if bz > 0.0:
+            lo = max(lo, (f_min - base) / bz)
+            hi = min(hi, (f_max - base) / bz)
+        elif bz < 0.0:
+            lo = max(lo, (f_max - base) / bz)
+            hi = min(hi, (f_min - base) / bz)
+        elif not f_min <= base <= f_max:
+            return math.inf, -math.inf
+    return lo, hi
+
+
+def _row_violation_sum(f, a_f, lo_t, hi_t, shift):
+    total = 0.0
+    for k in range(6):
+        ai = a_f[k]
+        li = lo_t[k] - shift
+        hk = hi_t[k] + shift
+        total += max(li - ai * f, ai * f - hk, 0.0)
+    return total
+
+
+def thrust_interval(a_f, lo_t, hi_t, shift, cst):
+    """
+    Return the thrust interval meeting, or least violating, the 1-D rows.
+
+    Rows ``lo_t - shift <= a_f f <= hi_t + shift`` (6 each): as
+    ``SafetyFilter._thrust_interval``. Returns (f_lo, f_hi, ok).
+    """
+    f_min = cst[C_TLIM]
+    f_max = cst[C_TLIM + 1]
+    f_lo = f_min
+    f_hi = f_max
+    ok = True
+    for k in range(6):
+        ai = a_f[k]
+        li = lo_t[k] - shift
+        hk = hi_t[k] + shift
+        if ai > 0.0:
+            f_lo = max(f_lo, li / ai)
+            f_hi = min(f_hi, hk / ai)
+        elif ai < 0.0:
+            f_lo = max(f_lo, hk / ai)
+            f_hi = min(f_hi, li / ai)
+        elif li > 0.0 or hk < 0.0:
+            ok = False
+    if ok and f_lo <= f_hi:
+        return f_lo, f_hi, True
+    # the minimisers of the summed violation: an interval between breakpoints
+    pts = np.empty(14)
+    pts[0] = f_min
+    pts[1] = f_max
+    npts = 2
+    for k in range(6):
+        ai = a_f[k]
+        if ai != 0.0:
+            pts[npts] = min(max((lo_t[k] - shift) / ai, f_min), f_max)
+            pts[npts + 1] = min(max((hi_t[k] + shift) / ai, f_min), f_max)
+            npts += 2
+    best = math.inf
+    for k in range(npts):
+        best = min(best, _row_violation_sum(pts[k], a_f, lo_t, hi_t, shift))
+    lim = best + 1e-12 * max(1.0, best)
+    f_lo = math.inf
+    f_hi = -math.inf
+    for k in range(npts):
+        if _row_violation_sum(pts[k], a_f, lo_t, hi_t, shift) <= lim:
+            f_lo = min(f_lo, pts[k])
+            f_hi = max(f_hi, pts[k])
+    return f_lo, f_hi, False
+
+
+def fill_qp(cst, a_snap, u0, f_ref, tx, ty, region_lo, region_hi, tangent,
+            p, q, aq, lq, uq):
+    """
+    Write the QP of this solve (``SafetyFilter._fill``, ``_fill_rotors``).
+
+    ``aq``, ``lq``, ``uq`` already hold the step's rows 0-6 bounds; this
+    writes the entries that depend on f_ref, the torque guess and (with
+    rotors) the thrust region and the tangent point.
+    """
+    w0 = cst[C_W]
+    w1 = cst[C_W + 1]
+    w2 = cst[C_W + 2]
+    p[0] = 2.0 * w0
+    p[1] = 2.0 * w1
+    p[2] = 2.0 * w2
+    q[0] = -2.0 * w0 * u0[0] - 2.0 * (w1 * (tx - u0[1]) * tx
+                                      + w2 * (ty - u0[2]) * ty) / f_ref
+    q[1] = -2.0 * w1 * u0[1]
+    q[2] = -2.0 * w2 * u0[2]
+    for i in range(3):
+        aq[i, 0] = a_snap[i, 0]
+        aq[i, 1] = a_snap[i, 1] * f_ref
+        aq[i, 2] = a_snap[i, 2] * f_ref
+        for j in range(3):
+            aq[3 + i, j] = aq[i, j]
+    inv = 1.0 / f_ref
+    aq[7, 0] = -cst[C_UMAX + 1] * inv
+    aq[8, 0] = -cst[C_UMIN + 1] * inv
+    aq[9, 0] = -cst[C_UMAX + 2] * inv
+    aq[10, 0] = -cst[C_UMIN + 2] * inv
+    if cst[C_ROTORS] != 0.0:
+        lq[6] = region_lo
+        uq[6] = region_hi
+        # RotorInputSet.lifted_rows: secant over the region (g0 > 0), tangent
+        sec_a = region_lo + region_hi
+        sec_b = region_lo * region_hi
+        tan_a = 2.0 * tangent
+        tan_b = tangent * tangent
+        i_rot = int(cst[C_I_ROT])
+        base = C_QP + int(cst[C_M]) * 8 + 12
+        for k in range(int(cst[C_NROT])):
+            g0 = cst[base + 4 * k]
+            ck = cst[base + 4 * k + 3]
+            k_a = sec_a if g0 > 0.0 else tan_a
+            k_b = sec_b if g0 > 0.0 else tan_b
+            aq[i_rot + k, 0] = (g0 * k_a - ck) * inv
+            aq[i_rot + k, 1] = cst[base + 4 * k + 1]
+            aq[i_rot + k, 2] = cst[base + 4 * k + 2]
+            uq[i_rot + k] = g0 * k_b * inv
+
+
+def recover(z, u0, f_ref, f_lo, f_hi, cst, cmd):
+    """Write the command from a solution (``SafetyFilter._recover``)."""
+    f = min(min(max(max(z[0], f_lo), cst[C_UMIN]), f_hi), cst[C_UMAX])
+    if cst[C_ROTORS] != 0.0:
+        if f > 1e-9:
+            k = f_ref / f
+            tx = z[1] * k
+            ty = z[2] * k
+        else:
+            tx = 0.0
+            ty = 0.0
+        tx = min(max(tx, cst[C_UMIN + 1]), cst[C_UMAX + 1])
+        ty = min(max(ty, cst[C_UMIN + 2]), cst[C_UMAX + 2])
+        z_lo, z_hi = yaw_interval(f, tx, ty, cst)
+        z_lo = max(z_lo, cst[C_UMIN + 3])
+        z_hi = min(z_hi, cst[C_UMAX + 3])
+        if z_lo <= z_hi:
+            tz = min(max(u0[3], z_lo), z_hi)
+        else:
+            tz = min(max(0.5 * (z_lo + z_hi), cst[C_UMIN + 3]),
+                     cst[C_UMAX + 3])
+        cmd[0] = f
+        cmd[1] = tx
+        cmd[2] = ty
+        cmd[3] = tz
+        if rotor_violation(cmd, cst) > 0.0:
+            tmp = np.empty(4)
+            saturate(cmd, cst, tmp)
+            for i in range(4):
+                cmd[i] = min(max(tmp[i], cst[C_UMIN + i]), cst[C_UMAX + i])
+        return
+    if f > 1e-9:
+        k = f_ref / f
+        tx = z[1] * k
+        ty = z[2] * k
+    else:
+        tx = u0[1]
+        ty = u0[2]
+    cmd[0] = f
+    cmd[1] = min(max(tx, cst[C_UMIN + 1]), cst[C_UMAX + 1])
+    cmd[2] = min(max(ty, cst[C_UMIN + 2]), cst[C_UMAX + 2])
+    cmd[3] = min(max(u0[3], cst[C_UMIN + 3]), cst[C_UMAX + 3])
+
+
+def _qp(cst, ws, p, q, aq, lq, uq, z):
+    """Solve the assembled QP, hinted by the last active set; (code, iters)."""
+    hint = np.empty(6, dtype=np.int64)
+    n_hint = int(ws[W_NHINT])
+    for i in range(n_hint):
+        hint[i] = int(ws[W_HINT + i])
+    act = np.empty(6, dtype=np.int64)
+    status, iters, n_act = qp_solve(p, q, aq, lq, uq, int(cst[C_M]),
+                                    int(cst[C_MAXIT]), z, hint, n_hint, act)
+    if status == SOLVED:
+        ws[W_NHINT] = n_act
+        for i in range(n_act):
+            ws[W_HINT + i] = act[i]
+    return status, iters
+
+
+def _cost(u, u0, cst):
+    d0 = u[0] - u0[0]
+    d1 = u[1] - u0[1]
+    d2 = u[2] - u0[2]
+    return (cst[C_W] * d0 * d0 + cst[C_W + 1] * d1 * d1
+            + cst[C_W + 2] * d2 * d2)
+
+
+def _solve_box(cst, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p, q, aq, lq,
+               uq, cmd):
+    """``SafetyFilter._solve``: returns (has_cmd, converged, iters, msg)."""
+    iters = 0
+    tx = min(max(u0[1], cst[C_UMIN + 1]), cst[C_UMAX + 1])
+    ty = min(max(u0[2], cst[C_UMIN + 2]), cst[C_UMAX + 2])
+    z = np.empty(6)
+    prev = np.empty(4)
+    has = False
+    for _ in range(1 + int(cst[C_REFINE])):
+        fill_qp(cst, a_snap, u0, f_ref, tx, ty, 0.0, 0.0, 0.0, p, q, aq, lq,
+                uq)
+        status, it = _qp(cst, ws, p, q, aq, lq, uq, z)
+        iters += it
+        if status != SOLVED:
+            return has and False, False, iters, status
+        had = has
+        for i in range(4):
+            prev[i] = cmd[i]
+        recover(z, u0, f_ref, f_lo, f_hi, cst, cmd)
+        has = True
+        if had and abs(cmd[0] - prev[0]) <= 1e-4 * f_ref and max(
+                abs(cmd[1] - prev[1]), abs(cmd[2] - prev[2])) <= 1e-4:
+            break
+        new_ref = max(cmd[0], cst[C_FLOOR])
+        if not had and abs(new_ref - f_ref) <= 1e-4 * f_ref:
+            break
+        f_ref = new_ref
+        tx = cmd[1]
+        ty = cmd[2]
+    return True, True, iters, MSG_SOLVED
+
+
+def _rotor_try(cst, ws, c, a, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi,
+               has_best, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand, g):
+    """
+    One solve on a thrust region (``SafetyFilter._rotor_try``).
+
+    Writes the candidate into ``cand`` (4,) and returns (solved, ok,
+    rank_0, rank_1, iters, status).
+    """
+    tangent = (0.5 * (reg_lo + reg_hi) if has_best
+               else min(max(f_ref, reg_lo), reg_hi))
+    fill_qp(cst, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi, tangent, p, q,
+            aq, lq, uq)
+    z = np.empty(6)
+    status, it = _qp(cst, ws, p, q, aq, lq, uq, z)
+    if status != SOLVED:
+        return False, False, 2.0, 0.0, it, status
+    recover(z, u0, f_ref, f_lo, f_hi, cst, cand)
+    rows_at(c, a, cand, g)
+    viol = violation(g, lo, hi)
+    ok = viol <= cst[C_TOL]
+    if ok:
+        return True, True, 0.0, _cost(cand, u0, cst), it, status
+    return True, False, 1.0, viol, it, status
+
+
+def _solve_rotors(cst, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi, p, q,
+                  aq, lq, uq, cmd):
+    """``SafetyFilter._solve_rotors``: returns (has_cmd, converged, iters, msg)."""
+    if f_hi <= 1e-9 and cst[C_F_MIN] == 0.0:
+        zero = np.zeros(4)
+        realizable(zero, cst, cmd)
+        return True, True, 0, MSG_ROTORS_OFF
+    floor = cst[C_FLOOR]
+    tau0x = min(max(u0[1], cst[C_UMIN + 1]), cst[C_UMAX + 1])
+    tau0y = min(max(u0[2], cst[C_UMIN + 2]), cst[C_UMAX + 2])
+    half = max(0.5, 0.2 * f_ref)
+    centre = min(max(f_ref, f_lo), f_hi)
+    reg_lo = max(f_lo, centre - half)
+    reg_hi = min(f_hi, centre + half)
+    g = np.empty(9)
+    cand = np.empty(4)
+    # the best candidate: (has, ok, converged, rank, command, region)
+    solved, ok, r0, r1, it, status = _rotor_try(
+        cst, ws, c, a, a_snap, u0, f_ref, tau0x, tau0y, reg_lo, reg_hi,
+        False, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand, g)
+    iters = it
+    b_has = solved
+    b_ok = ok
+    b_conv = solved
+    b_r0 = r0
+    b_r1 = r1
+    b_msg = status
+    b_lo = reg_lo
+    b_hi = reg_hi
+    for i in range(4):
+        cmd[i] = cand[i]
+    if not b_ok and not (reg_lo == f_lo and reg_hi == f_hi):
+        delta = f_hi - f_lo
+        step = delta / 8.0
+        for k in range(8):
+            if step == 0.0:
+                s_lo = k / 8.0 * delta + f_lo
+                s_hi = (k + 1) / 8.0 * delta + f_lo
+            else:
+                s_lo = k * step + f_lo
+                s_hi = (k + 1) * step + f_lo
+            if k == 7:
+                s_hi = f_hi
+            mid = 0.5 * (s_lo + s_hi)
+            solved, ok, r0, r1, it, status = _rotor_try(
+                cst, ws, c, a, a_snap, u0, max(mid, floor), tau0x, tau0y,
+                s_lo, s_hi, True, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand,
+                g)
+            iters += it
+            if solved and (r0 < b_r0 or (r0 == b_r0 and r1 < b_r1)):
+                b_has, b_ok, b_conv, b_r0, b_r1, b_msg = (True, ok, True, r0,
+                                                          r1, status)
+                b_lo = s_lo
+                b_hi = s_hi
+                for i in range(4):
+                    cmd[i] = cand[i]
+        half = 0.5 * (f_hi - f_lo) / 8.0
+    f_max = cst[C_F_MAX]
+    f_min = cst[C_F_MIN]
+    for _ in range(1 + int(cst[C_REFINE])):
+        if not b_has or not b_conv:
+            break
+        new_ref = max(cmd[0], floor)
+        moved = abs(new_ref - f_ref) > 1e-4 * f_ref
+        t_max = -math.inf
+        t_min = math.inf
+        for i in range(4):
+            acc = 0.0
+            for j in range(4):
+                acc += cst[C_AINV + 4 * i + j] * cmd[j]
+            t_max = max(t_max, acc)
+            t_min = min(t_min, acc)
+        at_range = t_max > f_max - 1e-3 or t_min < f_min + 1e-3
+        interior = (b_lo < cmd[0] < b_hi) or (b_lo == f_lo and b_hi == f_hi)
+        if not moved and not (at_range and half > 1e-3 * f_ref):
+            break
+        if not moved or interior:
+            half *= 0.25
+        f_ref = new_ref
+        centre = min(max(cmd[0], f_lo), f_hi)
+        reg_lo = max(f_lo, centre - half)
+        reg_hi = min(f_hi, centre + half)
+        solved, ok, r0, r1, it, status = _rotor_try(
+            cst, ws, c, a, a_snap, u0, f_ref, cmd[1], cmd[2], reg_lo, reg_hi,
+            True, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand, g)
+        iters += it
+        if solved and (r0 < b_r0 or (r0 == b_r0 and r1 < b_r1)):
+            b_has, b_ok, b_conv, b_r0, b_r1, b_msg = (True, ok, True, r0, r1,
+                                                      status)
+            b_lo = reg_lo
+            b_hi = reg_hi
+            for i in range(4):
+                cmd[i] = cand[i]
+    return b_has, b_conv, iters, b_msg
+
+
+def _attempt(cst, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
+    """
+    ``SafetyFilter._attempt`` for rows tightened by buf (m).
+
+    Writes the command and its rows; returns (has_cmd, verified,
+    converged, iters, msg).
+    """
+    m = int(cst[C_M])
+    lo_s = np.empty(9)
+    hi_s = np.empty(9)
+    for i in range(9):
+        lo_s[i] = (lo[i] - c[i]) * cst[C_SCALE + i] + buf
+        hi_s[i] = (hi[i] - c[i]) * cst[C_SCALE + i] - buf
+    a_f = np.empty(6)
+    lo_t = np.empty(6)
+    hi_t = np.empty(6)
+    for k in range(6):
+        i = _THRUST_ROWS[k]
+        a_f[k] = a_s[i, 0]
+        lo_t[k] = lo_s[i]
+        hi_t[k] = hi_s[i]
+    f_lo, f_hi, ok = thrust_interval(a_f, lo_t, hi_t, 0.0, cst)
+    if not ok and buf > 0.0:
+        f_lo0, f_hi0, ok0 = thrust_interval(a_f, lo_t, hi_t, buf, cst)
+        if ok0:
+            f_lo = f_lo0
+            f_hi = f_hi0
+    if f_hi - f_lo < 1e-4 * cst[C_FMAX_BOX]:
+        f_lo = f_hi = 0.5 * (f_lo + f_hi)
+    # the QP of this attempt, from the template
+    aq = np.empty((m, 6))
+    lq = np.empty(m)
+    uq = np.empty(m)
+    p = np.empty(6)
+    q = np.empty(6)
+    for i in range(m):
+        for j in range(6):
+            aq[i, j] = cst[C_QP + 6 * i + j]
+        lq[i] = cst[C_QP + 6 * m + i]
+        uq[i] = cst[C_QP + 7 * m + i]
+    for j in range(6):
+        p[j] = cst[C_QP + 8 * m + j]
+        q[j] = cst[C_QP + 8 * m + 6 + j]
+    a_snap = np.empty((3, 3))
+    for k in range(3):
+        i = 3 * k + 2
+        uq[k] = hi_s[i]
+        lq[3 + k] = lo_s[i]
+        for j in range(3):
+            a_snap[k, j] = a_s[i, j]
+    lq[6] = f_lo
+    uq[6] = f_hi
+    f_ref = max(min(max(u0[0], f_lo), f_hi), cst[C_FLOOR])
+    if cst[C_ROTORS] != 0.0:
+        has, conv, iters, msg = _solve_rotors(cst, ws, c, a, a_snap, u0,
+                                              f_ref, lo, hi, f_lo, f_hi, p,
+                                              q, aq, lq, uq, cmd)
+    else:
+        has, conv, iters, msg = _solve_box(cst, ws, c, a, a_snap, u0, f_ref,
+                                           f_lo, f_hi, p, q, aq, lq, uq, cmd)
+    verified = False
+    if has:
+        rows_at(c, a, cmd, g)
+        verified = violation(g, lo, hi) <= cst[C_TOL]
+    return has, verified, conv, iters, msg
+
+
+def filter_step(x, u0, t_s, use_obs, last, cst, oprm, ost, ws, out):
+    """
+    Run the filter's step up to its decision (``SafetyFilter.step``).
+
+    Rows, observer, pass-through test, and the attempts with and without
+    the buffer, for a filter without the rate and gate rows. Writes
+    ``out`` (see the O_* offsets); the caller decides the status from it.
+    """
+    total = 0.0
+    for i in range(13):
+        total += x[i]
+    for i in range(4):
+        total += u0[i]
+    if not math.isfinite(total):
+        out[O_KIND] = -1.0
+        return
+    c = out[O_C:O_C + 9]
+    a = out[O_A:O_A + 27].reshape((9, 3))
+    lo = out[O_LO:O_LO + 9]
+    hi = out[O_HI:O_HI + 9]
+    g = out[O_G:O_G + 9]
+    cmd = out[O_CMD:O_CMD + 4]
+    est = out[O_EST:O_EST + 6]
+    lifted_rows(x, cst, c, a)
+    if use_obs:
+        out[O_OBS] = observer_update(ost, oprm, t_s, x, last, est)
+        for i in range(9):
+            ax = i // 3
+            gain = cst[C_FGAIN + i]
+            c[i] = c[i] + gain * est[ax]
+            tight = abs(gain) * est[3 + ax]
+            r_lo = cst[C_ROW_LO + i]
+            r_hi = cst[C_ROW_HI + i]
+            mid = 0.5 * (r_lo + r_hi)
+            lo[i] = min(r_lo + tight, mid)
+            hi[i] = max(r_hi - tight, mid)
+    else:
+        out[O_OBS] = -1.0
+        for i in range(6):
+            est[i] = 0.0
+        for i in range(9):
+            lo[i] = cst[C_ROW_LO + i]
+            hi[i] = cst[C_ROW_HI + i]
+    kind = 1.0
+    inside = True
+    for i in range(4):
+        if not (cst[C_UMIN + i] <= u0[i] <= cst[C_UMAX + i]):
+            inside = False
+    if inside and (cst[C_ROTORS] == 0.0
+                   or rotor_violation(u0, cst) <= 1e-9):
+        rows_at(c, a, u0, g)
+        for i in range(9):
+            if not (lo[i] <= g[i] <= hi[i]):
+                inside = False
+        if inside:
+            kind = 0.0
+            for i in range(4):
+                cmd[i] = u0[i]
+            out[O_VERIFIED] = 1.0
+            out[O_CONVERGED] = 1.0
+            out[O_ITERS] = 0.0
+            out[O_MESSAGE] = MSG_NONE
+    if kind == 1.0:
+        a_s = np.empty((9, 3))
+        for i in range(9):
+            for j in range(3):
+                a_s[i, j] = a[i, j] * cst[C_SCALE + i]
+        buf = cst[C_BUF]
+        has, ver, conv, iters, msg = _attempt(cst, ws, c, a, a_s, u0, lo, hi,
+                                              buf, cmd, g)
+        if not ver and buf > 0.0:
+            cmd0 = np.empty(4)
+            g0 = np.empty(9)
+            has0, ver0, conv0, it0, msg0 = _attempt(cst, ws, c, a, a_s, u0,
+                                                    lo, hi, 0.0, cmd0, g0)
+            iters += it0
+            if has0 and (not has or ver0 or violation(g0, lo, hi)
+                         < violation(g, lo, hi)):
+                has, ver, conv, msg = has0, ver0, conv0, msg0
+                for i in range(4):
+                    cmd[i] = cmd0[i]
+                for i in range(9):
+                    g[i] = g0[i]
+        if not has:
+            kind = 2.0
+        out[O_VERIFIED] = 1.0 if ver else 0.0
+        out[O_CONVERGED] = 1.0 if conv else 0.0
+        out[O_ITERS] = iters
+        out[O_MESSAGE] = msg
+    out[O_KIND] = kind
+    if kind != 2.0:
+        summarise(cmd, g, lo, hi, est, cst, out)
+
+
+def summarise(cmd, g, lo, hi, est, cst, out):
+    """Write the result's figures for the command: residual, slack, rotors."""
+    max_res = 0.0
+    slack = -math.inf
+    tight = -math.inf
+    for i in range(9):
+        d = max(lo[i] - g[i], g[i] - hi[i])
+        max_res = max(max_res, d)
+        slack = max(slack, d * cst[C_SCALE + i])
+        tight = max(tight, (lo[i] - cst[C_ROW_LO + i]) * cst[C_SCALE + i])
+    out[O_MAX_RES] = max_res
+    out[O_SLACK] = slack
+    out[O_TIGHT] = tight
+    out[O_ROTOR] = rotor_violation(cmd, cst)
+    n0 = -est[0]
+    n1 = -est[1]
+    n2 = cst[C_HOVER] - est[2]
+    out[O_BEYOND] = (1.0 if math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+                     > cst[C_TLIM + 1] else 0.0)
+
+
+#: every kernel, for :func:`.jit.compiled`
+KERNELS = ('qp_solve', '_active', '_add_row', '_drop', 'observer_reset',
+           '_observer_restart', '_observer_estimate', '_mean_thrust',
+           '_z_body', 'observer_update', 'lifted_rows', 'rows_at',
+           'violation', 'rotor_violation', 'saturate', 'realizable',
+           'yaw_interval', '_row_violation_sum', 'thrust_interval', 'fill_qp',
+           'recover', '_qp', '_cost', '_solve_box', '_rotor_try',
+           '_solve_rotors', '_attempt', 'filter_step', 'summarise')
+
+
+def kernels():
+    """
+    Return the kernels, compiled with numba when possible (a namespace).
+
+    See :mod:`.jit`; attribute ``compiled`` tells which.
+    """
+    from .jit import compiled
+    return compiled('filter', {name: globals()[name] for name in KERNELS})
+
+
+def constants(filt):
+    """
+    Pack the constant vector ``cst`` of a SafetyFilter (plain Python).
+
+    Reads the filter's model, configuration, rotors and the QP template
+    built by ``SafetyFilter._build_problem``.
+    """
+    cfg = filt.config
+    veh = cfg.vehicle
+    model = filt.model
+    m = filt._a_qp.shape[0]
+    rot = filt._rotors
+    n_rot = rot.rows if rot is not None else 0
+    cst = np.zeros(C_SIZE_FIXED + 8 * m + 12 + 4 * n_rot)
+    cst[C_KRV:C_KRV + 54] = model._k_rv.reshape(54)
+    cst[C_KG:C_KG + 9] = model._k_g
+    cst[C_KF:C_KF + 81] = model._k_f.reshape(81)
+    cst[C_KSNAP:C_KSNAP + 27] = model._k_snap.reshape(27)
+    cst[C_IJ:C_IJ + 3] = model._ijt
+    cst[C_J:C_J + 3] = model._jt
+    cst[C_MINV] = model._m_inv
+    cst[C_ROW_LO:C_ROW_LO + 9] = model.row_lower
+    cst[C_ROW_HI:C_ROW_HI + 9] = model.row_upper
+    cst[C_SCALE:C_SCALE + 9] = filt._inv_scale
+    cst[C_FGAIN:C_FGAIN + 9] = model.force_gain
+    cst[C_UMIN:C_UMIN + 4] = filt._limits[0]
+    cst[C_UMAX:C_UMAX + 4] = filt._limits[1]
+    cst[C_TLIM:C_TLIM + 2] = filt._thrust_limits
+    cst[C_W:C_W + 3] = filt._wt[:3]
+    cst[C_FLOOR] = cfg.thrust_floor_n
+    cst[C_REFINE] = cfg.objective_refinements
+    cst[C_BUF] = cfg.buffer_m
+    cst[C_TOL] = cfg.row_tolerance
+    cst[C_MAXIT] = cfg.max_iterations
+    cst[C_ROTORS] = 1.0 if rot is not None else 0.0
+    check = filt._rotor_check
+    cst[C_F_MIN] = check.f_min
+    cst[C_F_MAX] = check.f_max
+    cst[C_ALPHA:C_ALPHA + 4] = check.alpha
+    cst[C_BETA:C_BETA + 12] = np.asarray(check.beta).reshape(12)
+    cst[C_AINV:C_AINV + 16] = np.asarray(check._inv).reshape(16)
+    cst[C_ALLOC:C_ALLOC + 16] = np.asarray(check._a).reshape(16)
+    cst[C_HOVER] = veh.hover_thrust_n
+    cst[C_FMAX_BOX] = filt._limits[1][0]
+    cst[C_M] = m
+    cst[C_NROT] = n_rot
+    cst[C_I_ROT] = 11
+    base = C_QP
+    cst[base:base + 6 * m] = filt._a_qp.reshape(6 * m)
+    cst[base + 6 * m:base + 7 * m] = filt._l_qp
+    cst[base + 7 * m:base + 8 * m] = filt._u_qp
+    cst[base + 8 * m:base + 8 * m + 6] = filt._p_qp
+    cst[base + 8 * m + 6:base + 8 * m + 12] = filt._q_qp
+    if n_rot:
+        rows = np.concatenate([rot.proj_g, rot.proj_c[:, None]], axis=1)
+        cst[base + 8 * m + 12:] = rows.reshape(4 * n_rot)
+    return cst
