@@ -170,7 +170,9 @@ class FilterConfig:
     margin_m : float >= 0
         The box is shrunk by this much on every face.
     solver : str
-        'osqp' (default) or 'daqp'.
+        'osqp' (default), 'daqp' or 'dense' (the package's dual active-set
+        solver, :func:`.filter_kernel.qp_solve`; with it the step runs
+        compiled, :func:`.filter_kernel.filter_step`).
     row_tolerance : float > 0
         Largest true-row violation (row units) accepted as satisfied.
     thrust_floor_n : float > 0
@@ -607,8 +609,7 @@ class SafetyFilter:
         self._f_interval = self._thrust_limits
         self._last_command = self.hover_command()
         self._kernel = None
-        if (cfg.solver == 'dense' and self._rate is None
-                and self._gate is None):
+        if cfg.solver == 'dense':
             self._setup_kernel()
 
     def _setup_kernel(self):
@@ -617,15 +618,24 @@ class SafetyFilter:
 
         It implements :meth:`step` up to the decision (rows, observer,
         pass-through test, the attempts and their QPs, solved with
-        :func:`.filter_kernel.qp_solve`) for a filter without the rate and
-        gate rows; the decision, the recovery and the fallback stay here.
-        One step on a hover state, on scratch copies of the workspaces,
-        compiles (or loads) the machine code now rather than on the first
-        real step.
+        :func:`.filter_kernel.qp_solve`, and without the recoverability
+        rows when they cannot be met); the rate barrier's torque box and
+        the gate's row are formed here (:meth:`_set_rate_box`,
+        :meth:`_set_gate_row`), and the decision, the recovery and the
+        fallback stay here too. One step on a hover state, on scratch
+        copies of the workspaces, compiles (or loads) the machine code now
+        rather than on the first real step.
         """
         self._kernel = fk.kernels()
+        self._kernel_qp = self._qp
         self._cst = fk.constants(self)
         self._ws = np.zeros(fk.W_SIZE)
+        sin = np.zeros(fk.S_SIZE)
+        sin[fk.S_TLO:fk.S_TLO + 4] = self._limits[0]
+        sin[fk.S_THI:fk.S_THI + 4] = self._limits[1]
+        sin[fk.S_HAS_RATE] = self._rate is not None
+        sin[fk.S_HAS_GATE] = self._gate is not None
+        self._sin = sin
         obs = self._observer
         self._obs_arrays = ((obs.params, obs.state) if obs is not None else
                             (np.zeros(fk.OP_SIZE), np.zeros(fk.OS_SIZE)))
@@ -636,8 +646,8 @@ class SafetyFilter:
         prm, ost = self._obs_arrays
         self._kernel.filter_step(x, self.hover_command(), 0.0,
                                  obs is not None, self._last_command.copy(),
-                                 self._cst, prm.copy(), ost.copy(),
-                                 self._ws.copy(), out)
+                                 self._cst, sin.copy(), prm.copy(),
+                                 ost.copy(), self._ws.copy(), out)
 
     # -- set-up ----------------------------------------------------------
     def _build_problem(self):
@@ -759,7 +769,9 @@ class SafetyFilter:
 
         """
         t0 = time.perf_counter()
-        if self._kernel is not None:
+        if self._kernel is not None and self._qp is self._kernel_qp:
+            # (a backend put in place of the filter's own, as the tests do
+            # with a failing one, is used through the Python step)
             return self._step_kernel(x, u_nominal, t_s, t0)
         x = np.asarray(x, dtype=float)
         u0 = np.asarray(u_nominal, dtype=float)
@@ -876,9 +888,27 @@ class SafetyFilter:
         out = np.empty(fk.O_SIZE)
         prm, ost = self._obs_arrays
         use_obs = t_s is not None and self._observer is not None
+        sin = self._sin
+        extra = self._rate is not None or self._gate is not None
+        if extra:
+            if not math.isfinite(float(x.sum()) + float(u0.sum())):
+                raise ValueError('filter: state or nominal command is not '
+                                 'finite')
+            if self._rate is not None:
+                self._set_rate_box(x)
+                b = self._rate_bounds
+                sin[fk.S_RATE:fk.S_RATE + 4] = (b[0], b[1], b[2], b[3])
+            lo_t, hi_t = self._tbox
+            sin[fk.S_TLO:fk.S_TLO + 4] = lo_t
+            sin[fk.S_THI:fk.S_THI + 4] = hi_t
+            if self._gate is not None:
+                self._set_gate_row(x)
+                sin[fk.S_GATE:fk.S_GATE + 4] = self._gate_row
+                sin[fk.S_GATE_TAU] = self._gate_tau
+                sin[fk.S_GATE_ACTIVE] = True
         self._kernel.filter_step(x, u0, float(t_s) if use_obs else 0.0,
-                                 use_obs, self._last_command, self._cst, prm,
-                                 ost, self._ws, out)
+                                 use_obs, self._last_command, self._cst, sin,
+                                 prm, ost, self._ws, out)
         kind = out[fk.O_KIND]
         if kind < 0.0:
             raise ValueError('filter: state or nominal command is not finite')
@@ -886,13 +916,20 @@ class SafetyFilter:
         hi = out[fk.O_HI:fk.O_HI + 9]
         g = out[fk.O_G:fk.O_G + 9]
         self._row_lo, self._row_hi = lo, hi
-        if kind == 0.0 or (kind == 1.0 and out[fk.O_VERIFIED] == 1.0):
+        if extra and sin[fk.S_GATE_ACTIVE] == 0.0:
+            # solved without the recoverability rows: as _solve_rows leaves it
+            self._tbox = self._limits
+            self._gate_active = False
+        if kind == 0.0 or (kind == 1.0 and out[fk.O_VERIFIED] == 1.0 and (
+                not extra
+                or out[fk.O_EXTRA] <= self.config.row_tolerance)):
             # pass_through or active: the kernel summarised the command
             self._recovering = False
             cmd = out[fk.O_CMD:fk.O_CMD + 4]
             self._last_command = cmd
-            max_res, slack, rotor, tight, beyond = \
-                out[fk.O_MAX_RES:fk.O_BEYOND + 1].tolist()
+            max_res, slack, rotor, tight, beyond, res_x = \
+                out[fk.O_MAX_RES:fk.O_EXTRA + 1].tolist()
+            max_res = max(max_res, res_x)
             if use_obs:
                 dist = out[fk.O_EST:fk.O_EST + 3]
                 bound = out[fk.O_EST + 3:fk.O_EST + 6]
@@ -906,6 +943,8 @@ class SafetyFilter:
                 status = FilterStatus.ACTIVE
                 iters = int(out[fk.O_ITERS])
                 message = fk.MESSAGES[int(out[fk.O_MESSAGE])]
+                if sin[fk.S_WITHOUT] == 1.0:
+                    message = f'{message}; without the recoverability rows'
             return _new_result(cmd, status, True, 0.0, max_res,
                                time.perf_counter() - t0, iters, message,
                                False, rotor, dist, bound, tight, beyond, x, g,
@@ -918,12 +957,13 @@ class SafetyFilter:
         c = out[fk.O_C:fk.O_C + 9]
         a = out[fk.O_A:fk.O_A + 27].reshape(9, 3)
         cmd = out[fk.O_CMD:fk.O_CMD + 4] if kind == 1.0 else None
+        message = fk.MESSAGES[int(out[fk.O_MESSAGE])]
+        if sin[fk.S_WITHOUT] == 1.0:
+            message = f'{message}; without the recoverability rows'
         return self._conclude(x, c, a, u0, cmd, g,
                               out[fk.O_VERIFIED] == 1.0,
                               out[fk.O_CONVERGED] == 1.0,
-                              int(out[fk.O_ITERS]),
-                              fk.MESSAGES[int(out[fk.O_MESSAGE])], False,
-                              False, t0)
+                              int(out[fk.O_ITERS]), message, False, extra, t0)
 
     #: a least relaxation missing the rows by more than this (m) hands over
     #: to the backup controller
@@ -1115,6 +1155,8 @@ class SafetyFilter:
     _ROTOR_ACTIVE_N = 1e-3
     #: thrust segments searched when the rows cannot be met near the start
     _SEGMENTS = 8
+    #: an answer this close (relative) to its region's end lies on it
+    _AT_END = 1e-9
 
     def _solve_rotors(self, backend, a_snap, u0, f_ref):
         """
@@ -1174,7 +1216,11 @@ class SafetyFilter:
             at_range = (thrusts.max() > self._rotors.f_max - self._ROTOR_ACTIVE_N
                         or thrusts.min() < self._rotors.f_min + self._ROTOR_ACTIVE_N)
             reg = best[7]
-            interior = reg[0] < cmd[0] < reg[1] or reg == (f_lo, f_hi)
+            # strictly inside the region (by more than rounding: an answer
+            # on a region's end is there to the solver's last bits only)
+            tol = self._AT_END * max(1.0, float(cmd[0]))
+            interior = (reg[0] + tol < cmd[0] < reg[1] - tol
+                        or reg == (f_lo, f_hi))
             if not moved and not (at_range and half > 1e-3 * f_ref):
                 break
             if not moved or interior:

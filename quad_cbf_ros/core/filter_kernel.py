@@ -35,6 +35,7 @@ BIG = 1.0e29
 SOLVED = 0
 INFEASIBLE = 1
 MAX_ITER = 2
+INVALID = 3        # non-finite data, or a Hessian entry <= 0
 #: a constraint is violated when short by more than this, relative to
 #: ``1 + |bound| + sum_j |a_ij z_j|``
 VIOLATION_RTOL = 1.0e-12
@@ -214,11 +215,20 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
     Returns
     -------
     (int, int, int)
-        Outcome (SOLVED, INFEASIBLE or MAX_ITER), iterations, and the size
-        of the active set written to ``act_out``.
+        Outcome (SOLVED, INFEASIBLE, MAX_ITER or INVALID), iterations, and
+        the size of the active set written to ``act_out``.
 
     """
     n = p.shape[0]
+    for i in range(n):
+        if not (math.isfinite(q[i]) and p[i] > 0.0 and p[i] < math.inf):
+            return INVALID, 0, 0
+    for i in range(m):
+        if math.isnan(lo[i]) or math.isnan(hi[i]):
+            return INVALID, 0, 0
+        for k in range(n):
+            if not math.isfinite(a[i, k]):
+                return INVALID, 0, 0
     jmat = np.zeros((n, n))
     rmat = np.zeros((n, n))
     act = np.zeros(n, dtype=np.int64)
@@ -501,7 +511,7 @@ C_HOVER = 283      # m G, N
 C_FMAX_BOX = 284   # u_max[0] (the pinned-thrust test)
 C_M = 285          # QP rows
 C_NROT = 286       # projected rotor rows
-C_I_ROT = 287      # first rotor row of the QP
+C_I_ROT = 287      # first rotor row of the QP; the gate's row is the last
 C_QP = 288         # m x 6 template of A, then m of l, m of u, 6 of p, 6 of q
 C_SIZE_FIXED = 288
 #: then the projected rotor rows: NROT x 4 (g0, gx, gy, c)
@@ -525,7 +535,22 @@ O_SLACK = 80       # largest violation in m (may be < 0)
 O_ROTOR = 81       # rotor violation of the command, N
 O_TIGHT = 82       # largest tightening, m
 O_BEYOND = 83      # 1.0: the estimate is beyond the thrust
-O_SIZE = 84
+O_EXTRA = 84       # largest violation of the rate and gate rows (>= 0)
+O_SIZE = 85
+#: the step's input and state (``sin``): the torque box of the step and the
+#: recoverability rows, as SafetyFilter._set_rate_box and _set_gate_row
+#: form them
+S_TLO = 0          # 4: the input box of this step (tightened by the rate
+S_THI = 4          # 4:  barrier); reset to the input box without the rows
+S_RATE = 8         # 4: the rate barrier's torque bounds
+S_GATE = 12        # 4: the gate's row (c0, c_f, c_x, c_y)
+S_HAS_RATE = 16
+S_HAS_GATE = 17
+S_GATE_TAU = 18    # the gate's row depends on the torque
+S_GATE_ACTIVE = 19  # written: False once solved without the rows
+S_GATE_BUF = 20    # the gate's buffer in this attempt (m)
+S_WITHOUT = 21     # written: 1.0 when the answer is the one without them
+S_SIZE = 22
 #: workspace (``ws``): the last active set of the QP, as a hint
 W_NHINT = 0
 W_HINT = 1         # 6
@@ -534,9 +559,11 @@ W_SIZE = 7
 MSG_SOLVED = 0
 MSG_INFEASIBLE = 1
 MSG_MAX_ITER = 2
-MSG_ROTORS_OFF = 3
-MSG_NONE = 4
+MSG_INVALID = 3
+MSG_ROTORS_OFF = 4
+MSG_NONE = 5
 MESSAGES = ('solved', 'primal infeasible', 'maximum iterations reached',
+            'non-finite or invalid QP data',
             'thrust pinned at zero: rotors off', '')
 
 INF = 1.0e30
@@ -745,8 +772,8 @@ def thrust_interval(a_f, lo_t, hi_t, shift, cst):
     return f_lo, f_hi, False
 
 
-def fill_qp(cst, a_snap, u0, f_ref, tx, ty, region_lo, region_hi, tangent,
-            p, q, aq, lq, uq):
+def fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, region_lo, region_hi,
+            tangent, f_lo, f_hi, p, q, aq, lq, uq):
     """
     Write the QP of this solve (``SafetyFilter._fill``, ``_fill_rotors``).
 
@@ -771,10 +798,10 @@ def fill_qp(cst, a_snap, u0, f_ref, tx, ty, region_lo, region_hi, tangent,
         for j in range(3):
             aq[3 + i, j] = aq[i, j]
     inv = 1.0 / f_ref
-    aq[7, 0] = -cst[C_UMAX + 1] * inv
-    aq[8, 0] = -cst[C_UMIN + 1] * inv
-    aq[9, 0] = -cst[C_UMAX + 2] * inv
-    aq[10, 0] = -cst[C_UMIN + 2] * inv
+    aq[7, 0] = -sin[S_THI + 1] * inv
+    aq[8, 0] = -sin[S_TLO + 1] * inv
+    aq[9, 0] = -sin[S_THI + 2] * inv
+    aq[10, 0] = -sin[S_TLO + 2] * inv
     if cst[C_ROTORS] != 0.0:
         lq[6] = region_lo
         uq[6] = region_hi
@@ -794,11 +821,90 @@ def fill_qp(cst, a_snap, u0, f_ref, tx, ty, region_lo, region_hi, tangent,
             aq[i_rot + k, 1] = cst[base + 4 * k + 1]
             aq[i_rot + k, 2] = cst[base + 4 * k + 2]
             uq[i_rot + k] = g0 * k_b * inv
+    if sin[S_HAS_GATE] != 0.0:
+        i = int(cst[C_M]) - 1
+        if sin[S_GATE_ACTIVE] != 0.0 and sin[S_GATE_TAU] != 0.0:
+            fill_gate_row(sin, inv, f_lo, f_hi, i, aq, lq)
+        else:
+            lq[i] = -INF
 
 
-def recover(z, u0, f_ref, f_lo, f_hi, cst, cmd):
+def fill_gate_row(sin, inv, f_lo, f_hi, i, aq, lq):
+    """Write the gate's torque row times f_T / f_ref (``_fill_gate_row``)."""
+    c0 = sin[S_GATE] - sin[S_GATE_BUF]
+    c_f = sin[S_GATE + 1]
+    c_x = sin[S_GATE + 2]
+    c_y = sin[S_GATE + 3]
+    if c_f >= 0.0:
+        t = min(max(1.0 / inv, f_lo), f_hi)
+        lin = c0 + 2.0 * c_f * t
+        rhs = c_f * t * t
+    else:
+        lin = c0 + c_f * (f_lo + f_hi)
+        rhs = c_f * f_lo * f_hi
+    best = (max(c_x * sin[S_TLO + 1], c_x * sin[S_THI + 1])
+            + max(c_y * sin[S_TLO + 2], c_y * sin[S_THI + 2]))
+    if c0 + min(c_f, 0.0) * f_lo + best < 0.0:
+        lq[i] = -INF
+        return
+    aq[i, 0] = lin * inv
+    aq[i, 1] = c_x
+    aq[i, 2] = c_y
+    lq[i] = rhs * inv
+
+
+def gate_interval(sin, f_lo, f_hi, buf):
+    """Intersect the thrust interval with the gate's thrust-only row."""
+    c0 = sin[S_GATE] - buf
+    c_f = sin[S_GATE + 1]
+    lo = f_lo
+    hi = f_hi
+    if c_f > 0.0:
+        lo = max(lo, -c0 / c_f)
+    elif c_f < 0.0:
+        hi = min(hi, -c0 / c_f)
+    elif c0 < 0.0:
+        return f_lo, f_hi
+    if lo <= hi:
+        return lo, hi
+    return f_lo, f_hi
+
+
+def gate_torque(sin, tx, ty):
+    """Return a torque meeting the gate's torque row near (tx, ty) (``_gate_torque``)."""
+    c0 = sin[S_GATE]
+    c_x = sin[S_GATE + 2]
+    c_y = sin[S_GATE + 3]
+    short = sin[S_GATE_BUF] - (c0 + c_x * tx + c_y * ty)
+    if short > 0.0:
+        k = short / (c_x * c_x + c_y * c_y)
+        tx += k * c_x
+        ty += k * c_y
+    tx = min(max(tx, sin[S_TLO + 1]), sin[S_THI + 1])
+    ty = min(max(ty, sin[S_TLO + 2]), sin[S_THI + 2])
+    if c0 + c_x * tx + c_y * ty < 0.0:
+        tx = sin[S_THI + 1] if c_x > 0.0 else sin[S_TLO + 1]
+        ty = sin[S_THI + 2] if c_y > 0.0 else sin[S_TLO + 2]
+    return tx, ty
+
+
+def extra_residual(sin, u):
+    """Return the largest violation of the rate and gate rows at u (>= 0)."""
+    out = 0.0
+    if sin[S_HAS_RATE] != 0.0:
+        tx = u[1]
+        ty = u[2]
+        out = max(sin[S_RATE] - tx, tx - sin[S_RATE + 1],
+                  sin[S_RATE + 2] - ty, ty - sin[S_RATE + 3], 0.0)
+    if sin[S_HAS_GATE] != 0.0:
+        out = max(out, -(sin[S_GATE] + sin[S_GATE + 1] * u[0]
+                         + sin[S_GATE + 2] * u[1] + sin[S_GATE + 3] * u[2]))
+    return out
+
+
+def recover(z, u0, f_ref, f_lo, f_hi, cst, sin, cmd):
     """Write the command from a solution (``SafetyFilter._recover``)."""
-    f = min(min(max(max(z[0], f_lo), cst[C_UMIN]), f_hi), cst[C_UMAX])
+    f = min(min(max(max(z[0], f_lo), sin[S_TLO]), f_hi), sin[S_THI])
     if cst[C_ROTORS] != 0.0:
         if f > 1e-9:
             k = f_ref / f
@@ -807,16 +913,16 @@ def recover(z, u0, f_ref, f_lo, f_hi, cst, cmd):
         else:
             tx = 0.0
             ty = 0.0
-        tx = min(max(tx, cst[C_UMIN + 1]), cst[C_UMAX + 1])
-        ty = min(max(ty, cst[C_UMIN + 2]), cst[C_UMAX + 2])
+        tx = min(max(tx, sin[S_TLO + 1]), sin[S_THI + 1])
+        ty = min(max(ty, sin[S_TLO + 2]), sin[S_THI + 2])
         z_lo, z_hi = yaw_interval(f, tx, ty, cst)
-        z_lo = max(z_lo, cst[C_UMIN + 3])
-        z_hi = min(z_hi, cst[C_UMAX + 3])
+        z_lo = max(z_lo, sin[S_TLO + 3])
+        z_hi = min(z_hi, sin[S_THI + 3])
         if z_lo <= z_hi:
             tz = min(max(u0[3], z_lo), z_hi)
         else:
-            tz = min(max(0.5 * (z_lo + z_hi), cst[C_UMIN + 3]),
-                     cst[C_UMAX + 3])
+            tz = min(max(0.5 * (z_lo + z_hi), sin[S_TLO + 3]),
+                     sin[S_THI + 3])
         cmd[0] = f
         cmd[1] = tx
         cmd[2] = ty
@@ -825,7 +931,7 @@ def recover(z, u0, f_ref, f_lo, f_hi, cst, cmd):
             tmp = np.empty(4)
             saturate(cmd, cst, tmp)
             for i in range(4):
-                cmd[i] = min(max(tmp[i], cst[C_UMIN + i]), cst[C_UMAX + i])
+                cmd[i] = min(max(tmp[i], sin[S_TLO + i]), sin[S_THI + i])
         return
     if f > 1e-9:
         k = f_ref / f
@@ -834,10 +940,12 @@ def recover(z, u0, f_ref, f_lo, f_hi, cst, cmd):
     else:
         tx = u0[1]
         ty = u0[2]
+        if sin[S_GATE_ACTIVE] != 0.0 and sin[S_GATE_TAU] != 0.0:
+            tx, ty = gate_torque(sin, tx, ty)
     cmd[0] = f
-    cmd[1] = min(max(tx, cst[C_UMIN + 1]), cst[C_UMAX + 1])
-    cmd[2] = min(max(ty, cst[C_UMIN + 2]), cst[C_UMAX + 2])
-    cmd[3] = min(max(u0[3], cst[C_UMIN + 3]), cst[C_UMAX + 3])
+    cmd[1] = min(max(tx, sin[S_TLO + 1]), sin[S_THI + 1])
+    cmd[2] = min(max(ty, sin[S_TLO + 2]), sin[S_THI + 2])
+    cmd[3] = min(max(u0[3], sin[S_TLO + 3]), sin[S_THI + 3])
 
 
 def _qp(cst, ws, p, q, aq, lq, uq, z):
@@ -864,26 +972,26 @@ def _cost(u, u0, cst):
             + cst[C_W + 2] * d2 * d2)
 
 
-def _solve_box(cst, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p, q, aq, lq,
-               uq, cmd):
+def _solve_box(cst, sin, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p, q, aq,
+               lq, uq, cmd):
     """``SafetyFilter._solve``: returns (has_cmd, converged, iters, msg)."""
     iters = 0
-    tx = min(max(u0[1], cst[C_UMIN + 1]), cst[C_UMAX + 1])
-    ty = min(max(u0[2], cst[C_UMIN + 2]), cst[C_UMAX + 2])
+    tx = min(max(u0[1], sin[S_TLO + 1]), sin[S_THI + 1])
+    ty = min(max(u0[2], sin[S_TLO + 2]), sin[S_THI + 2])
     z = np.empty(6)
     prev = np.empty(4)
     has = False
     for _ in range(1 + int(cst[C_REFINE])):
-        fill_qp(cst, a_snap, u0, f_ref, tx, ty, 0.0, 0.0, 0.0, p, q, aq, lq,
-                uq)
+        fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, 0.0, 0.0, 0.0, f_lo, f_hi,
+                p, q, aq, lq, uq)
         status, it = _qp(cst, ws, p, q, aq, lq, uq, z)
         iters += it
         if status != SOLVED:
-            return has and False, False, iters, status
+            return False, False, iters, status
         had = has
         for i in range(4):
             prev[i] = cmd[i]
-        recover(z, u0, f_ref, f_lo, f_hi, cst, cmd)
+        recover(z, u0, f_ref, f_lo, f_hi, cst, sin, cmd)
         has = True
         if had and abs(cmd[0] - prev[0]) <= 1e-4 * f_ref and max(
                 abs(cmd[1] - prev[1]), abs(cmd[2] - prev[2])) <= 1e-4:
@@ -897,7 +1005,7 @@ def _solve_box(cst, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p, q, aq, lq,
     return True, True, iters, MSG_SOLVED
 
 
-def _rotor_try(cst, ws, c, a, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi,
+def _rotor_try(cst, sin, ws, c, a, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi,
                has_best, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand, g):
     """
     One solve on a thrust region (``SafetyFilter._rotor_try``).
@@ -907,13 +1015,13 @@ def _rotor_try(cst, ws, c, a, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi,
     """
     tangent = (0.5 * (reg_lo + reg_hi) if has_best
                else min(max(f_ref, reg_lo), reg_hi))
-    fill_qp(cst, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi, tangent, p, q,
-            aq, lq, uq)
+    fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi, tangent, f_lo,
+            f_hi, p, q, aq, lq, uq)
     z = np.empty(6)
     status, it = _qp(cst, ws, p, q, aq, lq, uq, z)
     if status != SOLVED:
         return False, False, 2.0, 0.0, it, status
-    recover(z, u0, f_ref, f_lo, f_hi, cst, cand)
+    recover(z, u0, f_ref, f_lo, f_hi, cst, sin, cand)
     rows_at(c, a, cand, g)
     viol = violation(g, lo, hi)
     ok = viol <= cst[C_TOL]
@@ -922,16 +1030,16 @@ def _rotor_try(cst, ws, c, a, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi,
     return True, False, 1.0, viol, it, status
 
 
-def _solve_rotors(cst, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi, p, q,
-                  aq, lq, uq, cmd):
+def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
+                  p, q, aq, lq, uq, cmd):
     """``SafetyFilter._solve_rotors``: returns (has_cmd, converged, iters, msg)."""
     if f_hi <= 1e-9 and cst[C_F_MIN] == 0.0:
         zero = np.zeros(4)
         realizable(zero, cst, cmd)
         return True, True, 0, MSG_ROTORS_OFF
     floor = cst[C_FLOOR]
-    tau0x = min(max(u0[1], cst[C_UMIN + 1]), cst[C_UMAX + 1])
-    tau0y = min(max(u0[2], cst[C_UMIN + 2]), cst[C_UMAX + 2])
+    tau0x = min(max(u0[1], sin[S_TLO + 1]), sin[S_THI + 1])
+    tau0y = min(max(u0[2], sin[S_TLO + 2]), sin[S_THI + 2])
     half = max(0.5, 0.2 * f_ref)
     centre = min(max(f_ref, f_lo), f_hi)
     reg_lo = max(f_lo, centre - half)
@@ -940,7 +1048,7 @@ def _solve_rotors(cst, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi, p, q,
     cand = np.empty(4)
     # the best candidate: (has, ok, converged, rank, command, region)
     solved, ok, r0, r1, it, status = _rotor_try(
-        cst, ws, c, a, a_snap, u0, f_ref, tau0x, tau0y, reg_lo, reg_hi,
+        cst, sin, ws, c, a, a_snap, u0, f_ref, tau0x, tau0y, reg_lo, reg_hi,
         False, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand, g)
     iters = it
     b_has = solved
@@ -967,7 +1075,7 @@ def _solve_rotors(cst, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi, p, q,
                 s_hi = f_hi
             mid = 0.5 * (s_lo + s_hi)
             solved, ok, r0, r1, it, status = _rotor_try(
-                cst, ws, c, a, a_snap, u0, max(mid, floor), tau0x, tau0y,
+                cst, sin, ws, c, a, a_snap, u0, max(mid, floor), tau0x, tau0y,
                 s_lo, s_hi, True, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand,
                 g)
             iters += it
@@ -995,7 +1103,9 @@ def _solve_rotors(cst, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi, p, q,
             t_max = max(t_max, acc)
             t_min = min(t_min, acc)
         at_range = t_max > f_max - 1e-3 or t_min < f_min + 1e-3
-        interior = (b_lo < cmd[0] < b_hi) or (b_lo == f_lo and b_hi == f_hi)
+        tol = 1e-9 * max(1.0, cmd[0])      # SafetyFilter._AT_END
+        interior = ((b_lo + tol < cmd[0] < b_hi - tol)
+                    or (b_lo == f_lo and b_hi == f_hi))
         if not moved and not (at_range and half > 1e-3 * f_ref):
             break
         if not moved or interior:
@@ -1005,7 +1115,7 @@ def _solve_rotors(cst, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi, p, q,
         reg_lo = max(f_lo, centre - half)
         reg_hi = min(f_hi, centre + half)
         solved, ok, r0, r1, it, status = _rotor_try(
-            cst, ws, c, a, a_snap, u0, f_ref, cmd[1], cmd[2], reg_lo, reg_hi,
+            cst, sin, ws, c, a, a_snap, u0, f_ref, cmd[1], cmd[2], reg_lo, reg_hi,
             True, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand, g)
         iters += it
         if solved and (r0 < b_r0 or (r0 == b_r0 and r1 < b_r1)):
@@ -1018,7 +1128,7 @@ def _solve_rotors(cst, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi, p, q,
     return b_has, b_conv, iters, b_msg
 
 
-def _attempt(cst, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
+def _attempt(cst, sin, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
     """
     ``SafetyFilter._attempt`` for rows tightened by buf (m).
 
@@ -1047,6 +1157,9 @@ def _attempt(cst, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
             f_hi = f_hi0
     if f_hi - f_lo < 1e-4 * cst[C_FMAX_BOX]:
         f_lo = f_hi = 0.5 * (f_lo + f_hi)
+    sin[S_GATE_BUF] = buf
+    if sin[S_GATE_ACTIVE] != 0.0 and sin[S_GATE_TAU] == 0.0:
+        f_lo, f_hi = gate_interval(sin, f_lo, f_hi, buf)
     # the QP of this attempt, from the template
     aq = np.empty((m, 6))
     lq = np.empty(m)
@@ -1072,12 +1185,13 @@ def _attempt(cst, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
     uq[6] = f_hi
     f_ref = max(min(max(u0[0], f_lo), f_hi), cst[C_FLOOR])
     if cst[C_ROTORS] != 0.0:
-        has, conv, iters, msg = _solve_rotors(cst, ws, c, a, a_snap, u0,
+        has, conv, iters, msg = _solve_rotors(cst, sin, ws, c, a, a_snap, u0,
                                               f_ref, lo, hi, f_lo, f_hi, p,
                                               q, aq, lq, uq, cmd)
     else:
-        has, conv, iters, msg = _solve_box(cst, ws, c, a, a_snap, u0, f_ref,
-                                           f_lo, f_hi, p, q, aq, lq, uq, cmd)
+        has, conv, iters, msg = _solve_box(cst, sin, ws, c, a, a_snap, u0,
+                                           f_ref, f_lo, f_hi, p, q, aq, lq,
+                                           uq, cmd)
     verified = False
     if has:
         rows_at(c, a, cmd, g)
@@ -1085,13 +1199,41 @@ def _attempt(cst, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
     return has, verified, conv, iters, msg
 
 
-def filter_step(x, u0, t_s, use_obs, last, cst, oprm, ost, ws, out):
+def _solve_rows(cst, sin, ws, c, a, a_s, u0, lo, hi, cmd, g):
+    """
+    ``SafetyFilter._solve_rows``: with the buffer, then without it.
+
+    Writes the command and its rows; returns (has_cmd, verified,
+    converged, iters, msg).
+    """
+    buf = cst[C_BUF]
+    has, ver, conv, iters, msg = _attempt(cst, sin, ws, c, a, a_s, u0, lo,
+                                          hi, buf, cmd, g)
+    if not ver and buf > 0.0:
+        cmd0 = np.empty(4)
+        g0 = np.empty(9)
+        has0, ver0, conv0, it0, msg0 = _attempt(cst, sin, ws, c, a, a_s, u0,
+                                                lo, hi, 0.0, cmd0, g0)
+        iters += it0
+        if has0 and (not has or ver0 or violation(g0, lo, hi)
+                     < violation(g, lo, hi)):
+            has, ver, conv, msg = has0, ver0, conv0, msg0
+            for i in range(4):
+                cmd[i] = cmd0[i]
+            for i in range(9):
+                g[i] = g0[i]
+    return has, ver, conv, iters, msg
+
+
+def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
     """
     Run the filter's step up to its decision (``SafetyFilter.step``).
 
-    Rows, observer, pass-through test, and the attempts with and without
-    the buffer, for a filter without the rate and gate rows. Writes
-    ``out`` (see the O_* offsets); the caller decides the status from it.
+    Rows, observer, pass-through test, the attempts with and without the
+    buffer and, with the rate and gate rows (formed by the caller into
+    ``sin``), the solve without them when they cannot be met. Writes
+    ``out`` (see the O_* offsets) and the step's torque box and gate state
+    into ``sin``; the caller decides the status from them.
     """
     total = 0.0
     for i in range(13):
@@ -1128,6 +1270,8 @@ def filter_step(x, u0, t_s, use_obs, last, cst, oprm, ost, ws, out):
         for i in range(9):
             lo[i] = cst[C_ROW_LO + i]
             hi[i] = cst[C_ROW_HI + i]
+    extra = sin[S_HAS_RATE] != 0.0 or sin[S_HAS_GATE] != 0.0
+    sin[S_WITHOUT] = 0.0
     kind = 1.0
     inside = True
     for i in range(4):
@@ -1139,7 +1283,7 @@ def filter_step(x, u0, t_s, use_obs, last, cst, oprm, ost, ws, out):
         for i in range(9):
             if not (lo[i] <= g[i] <= hi[i]):
                 inside = False
-        if inside:
+        if inside and (not extra or extra_residual(sin, u0) == 0.0):
             kind = 0.0
             for i in range(4):
                 cmd[i] = u0[i]
@@ -1152,22 +1296,28 @@ def filter_step(x, u0, t_s, use_obs, last, cst, oprm, ost, ws, out):
         for i in range(9):
             for j in range(3):
                 a_s[i, j] = a[i, j] * cst[C_SCALE + i]
-        buf = cst[C_BUF]
-        has, ver, conv, iters, msg = _attempt(cst, ws, c, a, a_s, u0, lo, hi,
-                                              buf, cmd, g)
-        if not ver and buf > 0.0:
-            cmd0 = np.empty(4)
-            g0 = np.empty(9)
-            has0, ver0, conv0, it0, msg0 = _attempt(cst, ws, c, a, a_s, u0,
-                                                    lo, hi, 0.0, cmd0, g0)
-            iters += it0
-            if has0 and (not has or ver0 or violation(g0, lo, hi)
+        has, ver, conv, iters, msg = _solve_rows(cst, sin, ws, c, a, a_s, u0,
+                                                 lo, hi, cmd, g)
+        if extra and not (has and ver):
+            # the recoverability rows must never cost a box row: solve
+            # without them (the step is relaxed if the box then holds)
+            for i in range(4):
+                sin[S_TLO + i] = cst[C_UMIN + i]
+                sin[S_THI + i] = cst[C_UMAX + i]
+            sin[S_GATE_ACTIVE] = 0.0
+            cmd1 = np.empty(4)
+            g1 = np.empty(9)
+            has1, ver1, conv1, it1, msg1 = _solve_rows(
+                cst, sin, ws, c, a, a_s, u0, lo, hi, cmd1, g1)
+            iters += it1
+            if has1 and (not has or ver1 or violation(g1, lo, hi)
                          < violation(g, lo, hi)):
-                has, ver, conv, msg = has0, ver0, conv0, msg0
+                has, ver, conv, msg = has1, ver1, conv1, msg1
                 for i in range(4):
-                    cmd[i] = cmd0[i]
+                    cmd[i] = cmd1[i]
                 for i in range(9):
-                    g[i] = g0[i]
+                    g[i] = g1[i]
+                sin[S_WITHOUT] = 1.0
         if not has:
             kind = 2.0
         out[O_VERIFIED] = 1.0 if ver else 0.0
@@ -1177,6 +1327,7 @@ def filter_step(x, u0, t_s, use_obs, last, cst, oprm, ost, ws, out):
     out[O_KIND] = kind
     if kind != 2.0:
         summarise(cmd, g, lo, hi, est, cst, out)
+        out[O_EXTRA] = extra_residual(sin, cmd) if extra else 0.0
 
 
 def summarise(cmd, g, lo, hi, est, cst, out):
@@ -1207,7 +1358,9 @@ KERNELS = ('qp_solve', '_active', '_add_row', '_drop', 'observer_reset',
            'violation', 'rotor_violation', 'saturate', 'realizable',
            'yaw_interval', '_row_violation_sum', 'thrust_interval', 'fill_qp',
            'recover', '_qp', '_cost', '_solve_box', '_rotor_try',
-           '_solve_rotors', '_attempt', 'filter_step', 'summarise')
+           '_solve_rotors', '_attempt', '_solve_rows', 'filter_step',
+           'summarise', 'fill_gate_row', 'gate_interval', 'gate_torque',
+           'extra_residual')
 
 
 def kernels():
@@ -1267,6 +1420,8 @@ def constants(filt):
     cst[C_M] = m
     cst[C_NROT] = n_rot
     cst[C_I_ROT] = 11
+    if filt._gate is not None:
+        assert filt._i_gate == m - 1
     base = C_QP
     cst[base:base + 6 * m] = filt._a_qp.reshape(6 * m)
     cst[base + 6 * m:base + 7 * m] = filt._l_qp

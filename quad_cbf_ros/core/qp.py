@@ -202,9 +202,10 @@ class DenseBackend:
     name = 'dense'
 
     _MESSAGES = {0: 'solved', 1: 'primal infeasible',
-                 2: 'maximum iterations reached'}
+                 2: 'maximum iterations reached',
+                 3: 'non-finite or invalid QP data'}
     _STATUS = {0: QPStatus.SOLVED, 1: QPStatus.INFEASIBLE,
-               2: QPStatus.MAX_ITER}
+               2: QPStatus.MAX_ITER, 3: QPStatus.ERROR}
 
     def __init__(self, n, mask, max_iter=500):
         """Keep the sizes; the solver needs no set-up."""
