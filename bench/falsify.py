@@ -463,7 +463,7 @@ def _violation(r, lo, hi):
     return math.sqrt(out), margin
 
 
-def run_trial(seed, duration_s=None, solver='osqp', trace=False, kind=None,
+def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
               vehicle_model='rotors', filter_options=()):
     """
     Simulate trial ``seed``; return its record (a JSON-able dict).
@@ -631,7 +631,7 @@ RECORD_TIMING_FIELDS = ('wall_s', 'max_step_time_s')
 DASK_IN_FLIGHT = 4096
 
 
-def run_campaign(trials, seed, workers=None, duration_s=None, solver='osqp',
+def run_campaign(trials, seed, workers=None, duration_s=None, solver='dense',
                  progress=None, kind=None, dask_scheduler=None,
                  dask_timeout_s=10.0, vehicle_model='rotors', filter_options=()):
     """
@@ -1159,8 +1159,10 @@ def main(argv=None):
     ap.add_argument('--duration-s', type=float, default=None,
                     help='trial duration (default: drawn per trial, 5..10 s);'
                     ' pass the same value to a replay')
-    ap.add_argument('--solver', choices=('osqp', 'daqp'), default='osqp',
-                    help='filter solver (osqp uses the DAQP rescue)')
+    ap.add_argument('--solver', choices=('dense', 'osqp', 'daqp'),
+                    default='dense',
+                    help="filter solver (default dense, the filter's default; "
+                    'osqp uses the DAQP rescue)')
     ap.add_argument('--kind', choices=NOMINAL_KINDS + ('hover',),
                     help='force this nominal kind on every trial (hover: a '
                     'benign baseline); pass the same value to a replay')

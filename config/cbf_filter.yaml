@@ -42,8 +42,8 @@ cbf_filter:
     margin_m: 0.0
     # The QP aims this far inside each row, m (>= 0).
     buffer_m: 0.001
-    # QP solver: 'osqp' (default) or 'daqp'.
-    solver: 'osqp'
+    # QP solver: 'dense' (default, exact active set), 'osqp' or 'daqp'.
+    solver: 'dense'
     # With osqp: hand a QP OSQP stops short on to DAQP.
     exact_rescue: true
     # Iteration limit of the QP solver (> 0).

@@ -26,6 +26,7 @@ scenario:
       p_xy: [1.0, 4.0, 5.0, 5.0]
       p_z: [1.0, 5.0, 10.0, 10.0]
     input_model: box          # the input box of Table I (paper)
+    solver: osqp              # the paper reproduction's solver (bit-identical runs)
     disturbance_initial_bound_n: 0.0   # the paper's ideal model: no force to expect
     weights: [1.0, 1.0, 1.0, 1.0]   # the paper's unweighted norm
   nominal:

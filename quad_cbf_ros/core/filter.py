@@ -170,9 +170,11 @@ class FilterConfig:
     margin_m : float >= 0
         The box is shrunk by this much on every face.
     solver : str
-        'osqp' (default), 'daqp' or 'dense' (the package's dual active-set
-        solver, :func:`.filter_kernel.qp_solve`; with it the step runs
-        compiled, :func:`.filter_kernel.filter_step`).
+        'dense' (default): the package's dual active-set solver
+        (:func:`.filter_kernel.qp_solve`, exact, compiled with numba when
+        installed), and without the rate and gate rows the whole step as
+        one compiled kernel (:func:`.filter_kernel.filter_step`); 'osqp'
+        (the paper reproduction's: ADMM with the DAQP rescue) or 'daqp'.
     row_tolerance : float > 0
         Largest true-row violation (row units) accepted as satisfied.
     thrust_floor_n : float > 0
@@ -246,7 +248,7 @@ class FilterConfig:
     weights: tuple = (1.0, 1.0, 1.0, 1.0)
     slack_penalty: float = 1.0e5
     margin_m: float = 0.0
-    solver: str = 'osqp'
+    solver: str = 'dense'
     row_tolerance: float = 1.0e-6
     thrust_floor_n: float = 1.0
     objective_refinements: int = 3

@@ -62,7 +62,7 @@ PARAMETERS = {
     'slack_penalty': (_F.slack_penalty, 'Cost of relaxing a row, per m of slack (> 0).'),
     'margin_m': (_F.margin_m, 'Shrink the safe box by this on every face, m (>= 0).'),
     'buffer_m': (_F.buffer_m, 'The QP aims this far inside each row, m (>= 0).'),
-    'solver': (_F.solver, "QP solver: 'osqp' (default) or 'daqp'."),
+    'solver': (_F.solver, "QP solver: 'dense' (default, exact active set), 'osqp' or 'daqp'."),
     'exact_rescue': (_F.exact_rescue, 'With osqp: hand a QP OSQP stops short on to DAQP.'),
     'max_iterations': (_F.max_iterations, 'Iteration limit of the QP solver (> 0).'),
     'rate_limit_rps': (0.0, 'Body-rate barrier |omega_x|, |omega_y| <= this, rad/s; '
