@@ -1,0 +1,318 @@
+"""
+The dense solver (``solver='dense'``, the default) and the compiled step.
+
+* :func:`qp_solve` against DAQP on thousands of the filter's own QPs
+  (recorded from steps on random states: active, degenerate, relaxed, the
+  rotor regions and the input box), and on hand-made degenerate ones;
+* the compiled step (:func:`filter_step`) against the Python step on the
+  same solver: the same statuses and commands, with and without the
+  observer, rotors and input box, the rate barrier and the flip gate;
+* without numba the same source gives the same answers, bit for bit;
+* a process after the first loads the machine code from numba's cache.
+"""
+
+from dataclasses import replace
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from quad_cbf_ros.core import filter_kernel as fk
+from quad_cbf_ros.core import qp
+from quad_cbf_ros.core.barriers import SafeBox
+from quad_cbf_ros.core.dynamics import State
+from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BOX = SafeBox((-1.0, -1.0, 2.0), (1.0, 1.0, 6.0))
+K = fk.kernels()
+
+
+def random_pairs(rng, n, wild=False):
+    """States in (or near) the box and nominal commands, as the tests draw them."""
+    out = []
+    for _ in range(n):
+        if wild:
+            x = State.from_euler(rng.uniform([-1.2, -1.2, 1.8], [1.2, 1.2, 6.2]),
+                                 rng.uniform(-3, 3, 3), rng.uniform(-3, 3, 3),
+                                 rng.uniform(-6, 6, 3)).to_array()
+        else:
+            x = State.from_euler(rng.uniform([-0.95, -0.95, 2.05], [0.95, 0.95, 5.95]),
+                                 rng.uniform(-1.0, 1.0, 3), rng.uniform(-0.6, 0.6, 3),
+                                 rng.uniform(-2, 2, 3)).to_array()
+        u0 = np.array([rng.uniform(-5, 45), *rng.uniform(-6, 6, 2),
+                       rng.uniform(-0.05, 0.05)])
+        out.append((x, u0))
+    return out
+
+
+def recorded_qps():
+    """Return the QPs the filter hands DAQP on random steps (rotors and box)."""
+    pytest.importorskip('daqp')
+    rec = []
+
+    class Recorder(qp.DaqpBackend):
+        def solve(self, p, q, a, lower, upper):
+            sol = super().solve(p, q, a, lower, upper)
+            rec.append((p.copy(), q.copy(), a.copy(), lower.copy(),
+                        upper.copy(), sol))
+            return sol
+
+    rng = np.random.default_rng(5)
+    for im in ('rotors', 'box'):
+        for wild in (False, True):
+            f = SafetyFilter(FilterConfig(box=BOX, solver='daqp', input_model=im))
+            f._qp = Recorder(6, f._a_qp != 0.0)
+            for x, u0 in random_pairs(rng, 500, wild):
+                f.step(x, u0)
+    return rec
+
+
+@pytest.fixture(scope='module')
+def qps():
+    return recorded_qps()
+
+
+def test_the_solver_is_exact_on_the_filters_qps(qps):
+    assert len(qps) > 3000
+    hint = np.zeros(6, dtype=np.int64)
+    act = np.zeros(6, dtype=np.int64)
+    n_hint = 0
+    worse = 0
+    for p, q, a, lo, hi, sol in qps:
+        x = np.empty(6)
+        status, iters, n_act = K.qp_solve(p, q, a, lo, hi, a.shape[0], 500, x,
+                                          hint, n_hint, act)
+        assert sol.status is qp.QPStatus.SOLVED
+        assert status == fk.SOLVED and iters < 100
+        g = a @ x
+        scale = 1.0 + np.abs(a) @ np.abs(x)
+        # feasible to rounding (DAQP's own answers miss by up to ~1e-6)
+        assert np.all(g >= lo - 1e-11 * scale) and np.all(g <= hi + 1e-11 * scale)
+
+        def cost(z):
+            return 0.5 * z @ (p * z) + q @ z
+
+        # the optimum: no worse than DAQP's (which may be infeasible by a
+        # hair and so cheaper by as little), and equal to it
+        assert cost(x) <= cost(sol.x) + 1e-7 * (1.0 + abs(cost(sol.x)))
+        worse += cost(x) > cost(sol.x) + 1e-12 * (1.0 + abs(cost(sol.x)))
+        assert np.abs(x - sol.x).max() <= 1e-3 * (1.0 + np.abs(sol.x).max())
+        hint, n_hint = act.copy(), n_act          # warm start the next one
+    assert worse <= 0.02 * len(qps)
+
+
+def test_the_hint_changes_the_path_not_the_answer(qps):
+    rng = np.random.default_rng(2)
+    for k in rng.choice(len(qps), 300, replace=False):
+        p, q, a, lo, hi, _ = qps[k]
+        m = a.shape[0]
+        x0, x1 = np.empty(6), np.empty(6)
+        act = np.zeros(6, dtype=np.int64)
+        K.qp_solve(p, q, a, lo, hi, m, 500, x0, act, 0, act)
+        codes = rng.integers(0, 2 * m, 6)     # any rows, any sides
+        assert K.qp_solve(p, q, a, lo, hi, m, 500, x1, codes, 6, act)[0] == fk.SOLVED
+        assert np.abs(x1 - x0).max() <= 1e-9 * (1.0 + np.abs(x0).max())
+
+
+def solve(p, q, a, lo, hi):
+    x = np.empty(len(p))
+    act = np.zeros(len(p), dtype=np.int64)
+    status, _, _ = K.qp_solve(np.asarray(p, float), np.asarray(q, float),
+                              np.ascontiguousarray(a, float), np.asarray(lo, float),
+                              np.asarray(hi, float), len(lo), 50, x, act, 0, act)
+    return status, x
+
+
+def test_degenerate_and_infeasible_qps():
+    big = qp.INF
+    # min |z - (3, 3)|^2: an equality, a duplicate row, a dependent row
+    a = [[1.0, 0.0], [1.0, 1.0], [1.0, 1.0], [2.0, 2.0], [0.0, 1.0]]
+    status, x = solve([2, 2], [-6, -6], a, [1.0, -big, -big, -big, -big],
+                      [1.0, 2.0, 2.0, 4.0, big])
+    assert status == fk.SOLVED and np.allclose(x, (1.0, 1.0), atol=1e-12)
+    # three rows through one vertex in 2-D (degenerate)
+    a = [[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]
+    status, x = solve([2, 2], [-6, -6], a, [-big] * 3, [0.0, 0.0, 0.0])
+    assert status == fk.SOLVED and np.allclose(x, 0.0, atol=1e-12)
+    # infeasible: z >= 1 and z <= 0; an all-zero row that cannot hold
+    assert solve([2.0], [0.0], [[1.0], [1.0]], [1.0, -big], [big, 0.0])[0] == \
+        fk.INFEASIBLE
+    assert solve([2.0, 2.0], [0.0, 0.0], [[0.0, 0.0]], [1.0], [big])[0] == \
+        fk.INFEASIBLE
+    # the iteration limit is reported as such
+    a = np.eye(2)
+    x = np.empty(2)
+    act = np.zeros(2, dtype=np.int64)
+    assert K.qp_solve(np.ones(2), -np.ones(2) * 5, a, np.full(2, -big),
+                      np.zeros(2), 2, 1, x, act, 0, act)[0] == fk.MAX_ITER
+
+
+def test_the_dense_backend_reports_failures_as_statuses():
+    b = qp.DenseBackend(2, np.ones((2, 2), dtype=bool))
+    sol = b.solve(np.array([2.0, 2.0]), np.zeros(2), np.array([[1.0, 0.0], [1.0, 0.0]]),
+                  np.array([1.0, -qp.INF]), np.array([qp.INF, 0.0]))
+    assert sol.status is qp.QPStatus.INFEASIBLE and sol.x is None
+    sol = b.solve(np.array([2.0, 2.0]), np.zeros(2), np.array([[np.nan, 1.0], [0.0, 1.0]]),
+                  np.array([0.0, 0.0]), np.array([1.0, 1.0]))
+    assert sol.status is not qp.QPStatus.SOLVED
+
+
+# -- the compiled step against the Python step -------------------------------
+
+def python_twin(cfg):
+    """Return the same filter, stepping in Python (its QPs on the same solver)."""
+    f = SafetyFilter(cfg)
+    f._kernel = None
+    return f
+
+
+def assert_same_steps(cfg, pairs, tol=1e-9, share=0.005):
+    """
+    Step a compiled and a Python filter through ``pairs``; compare them.
+
+    The two compute the same QPs with the same solver, but numpy's BLAS
+    sums a row in another order than the kernel's loops, so the data can
+    differ in the last bits, and a decision on a knife edge (a region end,
+    two candidates of equal cost) can then go the other way: at most
+    ``share`` of the steps may differ by more than ``tol``; each of those
+    is a valid answer of its own status. Returns the statuses seen.
+    """
+    fk_, fp = SafetyFilter(cfg), python_twin(cfg)
+    assert fk_._kernel is not None and fp._kernel is None
+    seen = set()
+    differ = 0
+    for i, (x, u0, t) in enumerate(pairs):
+        rk, rp = fk_.step(x, u0, t), fp.step(x, u0, t)
+        seen.add(rk.status)
+        assert rk.rescued is False and type(rk.slack_m) is float
+        assert rk.rotor_violation_n <= 1e-6 or cfg.input_model == 'box'
+        if rk.guarantee:
+            assert rk.max_residual <= cfg.row_tolerance and rk.slack_m == 0.0
+        if rk.status is not rp.status or np.abs(rk.command - rp.command).max() > tol:
+            differ += 1
+            continue
+        assert rk.guarantee == rp.guarantee
+        for name in ('slack_m', 'max_residual', 'rotor_violation_n', 'tightening_m'):
+            assert getattr(rk, name) == pytest.approx(getattr(rp, name), rel=1e-9, abs=1e-8), name
+            assert type(getattr(rk, name)) is float
+        assert rk.disturbance_beyond_authority == rp.disturbance_beyond_authority
+        assert np.allclose(rk.disturbance_n, rp.disturbance_n, atol=1e-8)
+        assert np.allclose(rk.disturbance_bound_n, rp.disturbance_bound_n, atol=1e-8)
+        assert np.allclose(rk.barriers, rp.barriers, atol=1e-7)
+        assert rk.active_faces == rp.active_faces
+        assert rk.solver_message.split(';')[0] == rp.solver_message.split(';')[0]
+    assert differ <= share * len(pairs), differ
+    return seen
+
+
+@pytest.mark.parametrize('input_model', ['rotors', 'box'])
+@pytest.mark.parametrize('recovery', ['backup', 'least_violation'])
+def test_the_compiled_step_is_the_python_step(input_model, recovery):
+    cfg = FilterConfig(box=BOX, input_model=input_model, recovery=recovery)
+    assert cfg.solver == 'dense'
+    rng = np.random.default_rng(7)
+    pairs = random_pairs(rng, 600) + random_pairs(rng, 300, True)
+    for x, u0 in pairs[:150]:               # near hover, inside
+        x[:] = State.from_euler(rng.uniform([-0.5, -0.5, 3.0], [0.5, 0.5, 5.0]),
+                                rng.uniform(-0.1, 0.1, 3), rng.uniform(-0.05, 0.05, 3),
+                                rng.uniform(-0.1, 0.1, 3)).to_array()
+        u0[:] = (rng.normal(14.7, 0.5), *rng.normal(0.0, 0.01, 2), 0.0)
+    pairs = [(x, u0, 0.005 * i if i % 3 else None)   # with and without t_s
+             for i, (x, u0) in enumerate(pairs)]
+    seen = assert_same_steps(cfg, pairs)
+    assert {FilterStatus.PASS_THROUGH, FilterStatus.ACTIVE,
+            FilterStatus.RELAXED} <= seen
+
+
+@pytest.fixture(scope='module')
+def barrel_roll_steps():
+    """Return the barrel roll's states, times and nominals (offline, 8 s)."""
+    from quad_cbf_ros.core.scenario import load_scenario
+    from quad_cbf_ros.core.simulation import run_offline
+    sc = load_scenario('barrel_roll').with_overrides(duration_s=8.0)
+    log = run_offline(sc)
+    return sc.filter_config, list(zip(log.state, log.u_nom, log.t.tolist()))
+
+
+@pytest.mark.parametrize('rows', ['rate and gate', 'rate', 'gate', 'box input'])
+def test_the_compiled_step_with_the_recoverability_rows(barrel_roll_steps, rows):
+    cfg, pairs = barrel_roll_steps
+    cfg = {'rate and gate': cfg,
+           'rate': replace(cfg, flip_guard_tilt_deg=None),
+           'gate': replace(cfg, rate_limit_rps=None),
+           'box input': replace(cfg, input_model='box')}[rows]
+    seen = assert_same_steps(cfg, pairs)
+    assert FilterStatus.ACTIVE in seen
+
+
+def test_a_replaced_backend_is_used_through_the_python_step():
+    f = SafetyFilter(FilterConfig(box=BOX, rate_limit_rps=14.0))
+    assert f._kernel is not None and isinstance(f._qp, qp.DenseBackend)
+    x = State(position_m=(0.0, 0.0, 5.95), velocity_mps=(0.0, 0.0, 0.3)).to_array()
+    u0 = np.array([25.0, 0.0, 0.0, 0.0])
+    res = f.step(x, u0)
+    assert res.status is FilterStatus.ACTIVE and res.guarantee
+    f._qp = qp.DaqpBackend(6, f._a_qp != 0.0) if 'daqp' in qp.available_backends() \
+        else qp.DenseBackend(6, f._a_qp != 0.0)
+    again = f.step(x, u0)
+    assert again.status is FilterStatus.ACTIVE
+    assert np.allclose(again.command, res.command, atol=1e-6)
+
+
+def _run_digest(jit):
+    code = (
+        'import hashlib, numpy as np\n'
+        'from quad_cbf_ros.core import filter_kernel\n'
+        'from quad_cbf_ros.core.scenario import load_scenario\n'
+        'from quad_cbf_ros.core.simulation import run_offline\n'
+        's = load_scenario("spiral").with_overrides(duration_s=3.0)\n'
+        'log = run_offline(s)\n'
+        'st = {str(v) for v in log.status}\n'
+        'print(filter_kernel.kernels().compiled, sorted(st), '
+        'hashlib.sha256(np.ascontiguousarray(log.u_safe).tobytes()).hexdigest())\n')
+    env = dict(os.environ, PYTHONPATH=ROOT, QUAD_CBF_JIT=jit)
+    proc = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
+                          text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout.split(maxsplit=1)
+
+
+def test_without_numba_the_same_source_gives_the_same_commands():
+    pytest.importorskip('numba')
+    compiled, rest = _run_digest('1')
+    plain, rest_plain = _run_digest('0')
+    assert (compiled, plain) == ('True', 'False')
+    assert rest == rest_plain          # statuses and commands, bit for bit
+    assert 'active' in rest
+
+
+def test_a_second_process_loads_the_compiled_step_from_the_cache():
+    pytest.importorskip('numba')
+    code = (
+        'import json\n'
+        'from quad_cbf_ros.core.filter import SafetyFilter\n'
+        'f = SafetyFilter()\n'
+        'k = f._kernel.filter_step\n'
+        'print(json.dumps([f._kernel.compiled, sum(k.stats.cache_hits.values()),'
+        ' sum(k.stats.cache_misses.values())]))\n')
+    env = dict(os.environ, PYTHONPATH=ROOT, QUAD_CBF_JIT='1')
+    runs = []
+    for _ in range(2):
+        proc = subprocess.run([sys.executable, '-c', code], env=env,
+                              capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    # the first may compile (a fresh checkout); the second must not
+    assert runs[1] == [True, 1, 0]
+
+
+def test_a_paper_scenario_keeps_osqp():
+    from quad_cbf_ros.core.scenario import load_scenario
+    for name in ('spiral_paper', 'barrel_roll_paper'):
+        cfg = load_scenario(name).filter_config
+        assert cfg.solver == 'osqp' and cfg.input_model == 'box'
+    assert load_scenario('spiral').filter_config.solver == 'dense'
+    assert replace(FilterConfig(), solver='osqp').solver == 'osqp'
