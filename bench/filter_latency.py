@@ -1,33 +1,43 @@
 """
 Time the CBF safety filter's step, and the same QP written naively in cvxpy.
 
-The spiral scenario is run offline once; its (state, nominal command) pairs
-are then fed, in order (warm starts are part of the real use), to a full
-``SafetyFilter.step`` (rows, solves, checks, result) for each solver
-configuration, after a warm-up pass over the same data:
+Two scenarios are run offline once each, and their (state, time, nominal
+command) triples are then fed, in order (warm starts and the observer are
+part of the real use), to a full ``SafetyFilter.step(x, u0, t_s=t)`` (rows,
+observer, solves, checks, result) for each solver configuration, after a
+warm-up pass over the same data:
 
-* ``osqp``: the default, OSQP with the exact DAQP rescue;
-* ``osqp-norescue``: OSQP alone (``exact_rescue=False``);
-* ``daqp``: DAQP alone.
+* ``spiral``: the default configuration (the rotor input set, the
+  disturbance observer fed the state's time, ``solver='dense'``) on the
+  rotor-level spiral; the headline numbers and the goals are this one's;
+* ``spiral_paper``: the paper's configuration (the input box, OSQP with the
+  DAQP rescue, as config/spiral_paper.yaml pins it) on the paper's spiral.
 
-For a subsample of the steps where the filter was active, the paper's QP in
-the lifted variables is also built and solved with cvxpy on every call (no
+Each scenario is timed as its YAML configures it (``scenario``) and with
+the other solvers: ``dense``, ``osqp`` (with the exact DAQP rescue),
+``osqp-norescue`` and ``daqp``.
+
+For a subsample of the steps where the filter was active, the lifted QP on
+the input box is also built and solved with cvxpy on every call (no
 parameters, no reuse: that is what "naive" means), with cvxpy's default
 solver, with OSQP (eps 1e-6, polishing) and with Clarabel; the answers are
-checked against the true rows and against the filter's command. They are
-not expected to be identical: the filter aims ``buffer_m`` (1 mm) inside
-every row and makes its torque objective exact at the answer, while the
-naive QP uses the rows themselves and the surrogate ``w / f0``.
+checked against the true rows and compared with the filter's command. They
+are not expected to be identical: the filter aims ``buffer_m`` (1 mm)
+inside every row, makes its torque objective exact at the answer and, on
+the rotor spiral, keeps every command realizable by the rotors and shifts
+the rows by the observer's estimate, while the naive QP uses the model's
+rows on the input box and the surrogate ``w / f0``.
 
 This is a benchmark, not a test: it asserts nothing and the numbers depend
-on the machine; the JSON records the machine, the library versions, the git
-commit and the modified source files.
+on the machine; the JSON records the machine, the library versions (numba
+included: whether the kernels were compiled), the git commit and the
+modified source files.
 
 Usage::
 
     PYTHONPATH=. python bench/filter_latency.py --json latency.json
     PYTHONPATH=. python bench/filter_latency.py --json f.json --repeat 5
-    PYTHONPATH=. python bench/filter_latency.py --json f.json --solver daqp
+    PYTHONPATH=. python bench/filter_latency.py --json f.json --solver dense
 
 Times are wall-clock (``time.perf_counter_ns`` around each call) on a
 machine that may run other work: compare medians of several runs.
@@ -54,22 +64,31 @@ from quad_cbf_ros.core.filter import FilterStatus, SafetyFilter  # noqa: E402
 from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
 from quad_cbf_ros.core.simulation import run_offline  # noqa: E402
 
+#: The scenarios: name -> the configuration its YAML gives is the one of
+#: the row 'scenario'.
+SCENARIOS = ('spiral', 'spiral_paper')
 #: Solver configurations: name -> FilterConfig overrides.
 CONFIGS = {
+    'scenario': {},
+    'dense': {'solver': 'dense'},
     'osqp': {'solver': 'osqp', 'exact_rescue': True},
     'osqp-norescue': {'solver': 'osqp', 'exact_rescue': False},
     'daqp': {'solver': 'daqp'},
 }
 #: What --solver selects.
 SELECTIONS = {
-    'osqp': ('osqp', 'osqp-norescue'),
-    'daqp': ('daqp',),
-    'all': ('osqp', 'osqp-norescue', 'daqp'),
+    'dense': ('scenario', 'dense'),
+    'osqp': ('scenario', 'osqp', 'osqp-norescue'),
+    'daqp': ('scenario', 'daqp'),
+    'all': ('scenario', 'dense', 'osqp', 'osqp-norescue', 'daqp'),
 }
-#: The configuration the headline numbers and the goals refer to.
-DEFAULT_CONFIG = 'osqp'
-#: Goals of the project for the default configuration.
-GOALS = {'median_us': 40.0, 'p99_us': 120.0, 'speedup_vs_cvxpy': 25.0}
+#: The scenario and configuration the headline numbers and the goals
+#: refer to: the default configuration on the rotor spiral.
+HEADLINE = ('spiral', 'scenario')
+#: Goals of the project for the headline configuration (issue 10).
+GOALS = {'median_us': 30.0, 'p99_us': 100.0, 'speedup_vs_cvxpy': 100.0}
+#: ... and the moonshot.
+MOONSHOT = {'median_us': 15.0, 'p99_us': 50.0}
 #: cvxpy runs: name -> solve() keyword arguments.
 CVXPY_RUNS = {
     'default': {},
@@ -88,7 +107,8 @@ def latency_stats(ns):
     Returns count, median, p90, p99, max and mean (us), and the fraction of
     the calls within each latency goal (``fraction_at_most_us``).
     """
-    limits = (GOALS['median_us'], GOALS['p99_us'])
+    limits = (MOONSHOT['median_us'], GOALS['median_us'], MOONSHOT['p99_us'],
+              GOALS['p99_us'])
     if len(ns) == 0:
         return {'count': 0, 'median_us': None, 'p90_us': None,
                 'p99_us': None, 'max_us': None, 'mean_us': None,
@@ -102,16 +122,14 @@ def latency_stats(ns):
                                     for v in limits}}
 
 
-def record_run():
-    """Run the spiral offline once; return (scenario, states, nominal, log)."""
-    scenario = load_scenario('spiral')
+def record_run(name):
+    """Run scenario ``name`` offline once; return (scenario, log)."""
+    scenario = load_scenario(name)
     log = run_offline(scenario)
-    states = np.ascontiguousarray(log.state, dtype=float)
-    nominal = np.ascontiguousarray(log.u_nom, dtype=float)
-    return scenario, states, nominal, log
+    return scenario, log
 
 
-def time_filter(scenario, name, states, nominal, repeat, keep):
+def time_filter(scenario, name, states, times, nominal, repeat, keep):
     """
     Time ``SafetyFilter.step`` over every pair, in order, ``repeat`` times.
 
@@ -127,9 +145,10 @@ def time_filter(scenario, name, states, nominal, repeat, keep):
     n = len(states)
     xs = list(states)          # rows as arrays: no indexing in the timed loop
     us = list(nominal)
+    ts = [float(t) for t in times]
     step = SafetyFilter(cfg).step
     for i in range(n):
-        step(xs[i], us[i])
+        step(xs[i], us[i], ts[i])
     clock = time.perf_counter_ns
     total = np.empty(repeat * n, dtype=np.int64)
     status = np.empty(repeat * n, dtype=object)
@@ -144,7 +163,7 @@ def time_filter(scenario, name, states, nominal, repeat, keep):
         step = SafetyFilter(cfg).step
         for i in range(n):
             t0 = clock()
-            res = step(xs[i], us[i])
+            res = step(xs[i], us[i], ts[i])
             t1 = clock()
             j = base + i
             total[j] = t1 - t0
@@ -159,7 +178,10 @@ def time_filter(scenario, name, states, nominal, repeat, keep):
     fallback = status == FilterStatus.FALLBACK.value
     passes = [slice(r * n, (r + 1) * n) for r in range(repeat)]
     block = {
-        'config': {'solver': cfg.solver, 'exact_rescue': cfg.exact_rescue},
+        'config': {'solver': cfg.solver, 'exact_rescue': cfg.exact_rescue,
+                   'input_model': cfg.input_model,
+                   'disturbance_observer': cfg.disturbance_observer,
+                   'fed_t_s': True},
         'steps_per_pass': n,
         'timed_passes': repeat,
         'all_steps': latency_stats(total),
@@ -369,8 +391,8 @@ def machine_info():
         'python': sys.version.split()[0],
         'python_implementation': platform.python_implementation(),
         'versions': {name: package_version(name)
-                     for name in ('numpy', 'scipy', 'osqp', 'daqp', 'cvxpy',
-                                  'clarabel')},
+                     for name in ('numpy', 'scipy', 'osqp', 'daqp', 'numba',
+                                  'cvxpy', 'clarabel')},
         'load_average_start': list(os.getloadavg()),
     }
 
@@ -405,14 +427,16 @@ def finite(value):
 def parse_args(argv=None):
     """Parse the command line."""
     parser = argparse.ArgumentParser(
-        description='Time the CBF safety filter step on the spiral scenario '
-                    'and compare it with a naive cvxpy formulation.')
+        description='Time the CBF safety filter step on the rotor spiral '
+                    '(default configuration) and the paper spiral, and '
+                    'compare it with a naive cvxpy formulation.')
     parser.add_argument('--json', metavar='FILE', required=True,
                         help='write the results as JSON to FILE')
     parser.add_argument('--solver', choices=sorted(SELECTIONS),
                         default='all',
-                        help="configurations to time: 'osqp' (osqp and "
-                             "osqp-norescue), 'daqp' or 'all' (default)")
+                        help="configurations to time besides each scenario's "
+                             "own: 'dense', 'osqp' (osqp and osqp-norescue), "
+                             "'daqp' or 'all' (default)")
     parser.add_argument('--repeat', type=int, default=3, metavar='R',
                         help='timed passes over the run per configuration, '
                              'after one warm-up pass (default 3)')
@@ -430,27 +454,84 @@ def parse_args(argv=None):
 
 def print_summary(report):
     """Print the main numbers in a few lines."""
-    for name, block in report['configurations'].items():
-        a = block['all_steps']
-        q = block['qp_steps']
-        print(f"{name:14s} all: median {a['median_us']:7.1f} us  p90 "
-              f"{a['p90_us']:7.1f}  p99 {a['p99_us']:7.1f}  max "
-              f"{a['max_us']:8.1f} | QP steps: median "
-              f"{q['median_us']:7.1f}  p99 {q['p99_us']:7.1f} | rescued "
-              f"{block['rescued_count']} | fallback "
-              f"{block['status_count']['fallback']}")
-    for name, block in report.get('cvxpy', {}).items():
-        lat = block['latency']
-        diff = block['difference_to_filter'].get(
-            report['headline_configuration'], {})
-        print(f"cvxpy {name:8s} ({', '.join(block['solver_names'])}): "
-              f"median {lat['median_us']:9.1f} us  p99 {lat['p99_us']:9.1f}"
-              f" | feasible {block['feasible_fraction']} | max |df| "
-              f"{diff.get('max_abs_thrust_n')} N, |dtau| "
-              f"{diff.get('max_abs_torque_nm')} N m")
+    for sc_name, sc in report['scenarios'].items():
+        for name, block in sc['configurations'].items():
+            a = block['all_steps']
+            q = block['qp_steps']
+            cfg = block['config']
+            print(f"{sc_name:12s} {name:13s} ({cfg['solver']:5s}) all: median "
+                  f"{a['median_us']:7.1f} us  p99 {a['p99_us']:7.1f}  max "
+                  f"{a['max_us']:8.1f} | QP steps: median "
+                  f"{q['median_us']:7.1f}  p99 {q['p99_us']:7.1f} | rescued "
+                  f"{block['rescued_count']} | relaxed "
+                  f"{block['status_count']['relaxed']} | fallback "
+                  f"{block['status_count']['fallback']}")
+        for name, block in sc.get('cvxpy', {}).items():
+            lat = block['latency']
+            diff = block['difference_to_filter'].get('scenario', {})
+            print(f'{sc_name:12s} cvxpy {name:8s} '
+                  f"({', '.join(block['solver_names'])}): median "
+                  f"{lat['median_us']:9.1f} us  p99 {lat['p99_us']:9.1f} | "
+                  f"feasible {block['feasible_fraction']} | max |df| "
+                  f"{diff.get('max_abs_thrust_n')} N, |dtau| "
+                  f"{diff.get('max_abs_torque_nm')} N m")
+        if sc.get('speedup_vs_cvxpy') is not None:
+            print(f'{sc_name:12s} speed-up over naive cvxpy: '
+                  f"{sc['speedup_vs_cvxpy']:.0f}x (median), QP steps "
+                  f"{sc['speedup_vs_cvxpy_qp_steps']:.0f}x")
     for key, goal in report['goals'].items():
-        print(f"goal {key} ({report['headline_configuration']}): measured "
+        print(f"goal {key} ({' / '.join(report['headline'])}): measured "
               f"{goal['measured']}, met {goal['met']}")
+
+
+def run_scenario(name, args):
+    """Record scenario ``name``, time its configurations and cvxpy."""
+    t0 = time.perf_counter()
+    scenario, log = record_run(name)
+    states = np.ascontiguousarray(log.state, dtype=float)
+    nominal = np.ascontiguousarray(log.u_nom, dtype=float)
+    status = np.asarray(log.status, dtype=object)
+    active = np.flatnonzero(status != FilterStatus.PASS_THROUGH.value)
+    cfg = scenario.filter_config
+    out = {
+        'steps': int(len(states)),
+        'filter_config': {'solver': cfg.solver, 'input_model': cfg.input_model,
+                          'disturbance_observer': cfg.disturbance_observer},
+        'recorded_status_count': {s: int(np.sum(status == s))
+                                  for s in STATUSES},
+        'record_time_s': time.perf_counter() - t0,
+    }
+    n_cvx = min(args.cvxpy_samples, len(active))
+    idx = (active[np.unique(np.linspace(0, len(active) - 1, n_cvx)
+                            .round().astype(int))] if n_cvx else
+           np.zeros(0, dtype=int))
+    configs = {}
+    commands = {}
+    for conf in SELECTIONS[args.solver]:
+        block, cmds = time_filter(scenario, conf, states, log.t, nominal,
+                                  args.repeat, idx)
+        configs[conf] = block
+        commands[conf] = cmds
+    out['configurations'] = configs
+    head = configs['scenario']
+    out['median_us'] = head['all_steps']['median_us']
+    out['p99_us'] = head['all_steps']['p99_us']
+    out['qp_steps_median_us'] = head['qp_steps']['median_us']
+    out['qp_steps_p99_us'] = head['qp_steps']['p99_us']
+    out['cvxpy_median_us'] = None
+    out['speedup_vs_cvxpy'] = None
+    out['speedup_vs_cvxpy_qp_steps'] = None
+    if len(idx):
+        cvx = time_cvxpy(scenario, states, nominal, idx, commands)
+        out['cvxpy'] = cvx
+        out['cvxpy_sample_indices'] = [int(i) for i in idx]
+        med = cvx['default']['latency']['median_us']
+        out['cvxpy_median_us'] = med
+        out['speedup_vs_cvxpy'] = med / out['median_us']
+        out['speedup_vs_cvxpy_qp_steps'] = (
+            med / out['qp_steps_median_us']
+            if out['qp_steps_median_us'] else None)
+    return out
 
 
 def main(argv=None):
@@ -459,48 +540,28 @@ def main(argv=None):
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     report = {'command_line': shlex.join([sys.executable] + sys.argv),
               'machine': machine_info(), 'source': source_info()}
+    try:
+        from quad_cbf_ros.core import filter_kernel
+        compiled = filter_kernel.kernels().compiled
+    except ImportError:                # a checkout before the dense solver
+        compiled = None
+    report['machine']['kernels_compiled'] = compiled
     t_start = time.perf_counter()
-    scenario, states, nominal, log = record_run()
-    status = np.asarray(log.status, dtype=object)
-    active = np.flatnonzero(status != FilterStatus.PASS_THROUGH.value)
-    report['scenario'] = {
-        'name': 'spiral', 'steps': int(len(states)),
-        'recorded_status_count': {s: int(np.sum(status == s))
-                                  for s in STATUSES},
-        'record_time_s': time.perf_counter() - t_start,
-    }
-    n_cvx = min(args.cvxpy_samples, len(active))
-    idx = (active[np.unique(np.linspace(0, len(active) - 1, n_cvx)
-                            .round().astype(int))] if n_cvx else
-           np.zeros(0, dtype=int))
-    configs = {}
-    commands = {}
-    for name in SELECTIONS[args.solver]:
-        block, cmds = time_filter(scenario, name, states, nominal,
-                                  args.repeat, idx)
-        configs[name] = block
-        commands[name] = cmds
-    report['configurations'] = configs
-    head = DEFAULT_CONFIG if DEFAULT_CONFIG in configs else next(iter(configs))
-    report['headline_configuration'] = head
-    report['goals_configuration'] = head
-    report['median_us'] = configs[head]['all_steps']['median_us']
-    report['p99_us'] = configs[head]['all_steps']['p99_us']
-    report['qp_steps_median_us'] = configs[head]['qp_steps']['median_us']
-    report['cvxpy_median_us'] = None
-    report['speedup_vs_cvxpy'] = None
-    report['speedup_vs_cvxpy_qp_steps'] = None
-    if len(idx):
-        cvx = time_cvxpy(scenario, states, nominal, idx, commands)
-        report['cvxpy'] = cvx
-        report['cvxpy_sample_indices'] = [int(i) for i in idx]
-        med = cvx['default']['latency']['median_us']
-        report['cvxpy_median_us'] = med
-        report['speedup_vs_cvxpy'] = med / report['median_us']
-        report['speedup_vs_cvxpy_qp_steps'] = (
-            med / report['qp_steps_median_us']
-            if report['qp_steps_median_us'] else None)
+    report['scenarios'] = {name: run_scenario(name, args)
+                           for name in SCENARIOS}
+    sc_name, conf = HEADLINE
+    head = report['scenarios'][sc_name]
+    report['headline'] = [sc_name, conf]
+    report['median_us'] = head['median_us']
+    report['p99_us'] = head['p99_us']
+    report['qp_steps_median_us'] = head['qp_steps_median_us']
+    report['qp_steps_p99_us'] = head['qp_steps_p99_us']
+    report['cvxpy_median_us'] = head['cvxpy_median_us']
+    report['speedup_vs_cvxpy'] = head['speedup_vs_cvxpy']
     report['goals'] = goals_report(report)
+    report['moonshot'] = {k: {'target_at_most': v, 'measured': report[k],
+                              'met': report[k] <= v}
+                          for k, v in MOONSHOT.items()}
     report['machine']['load_average_end'] = list(os.getloadavg())
     report['wall_time_s'] = time.perf_counter() - t_start
     with open(args.json, 'w', encoding='utf-8') as fh:
