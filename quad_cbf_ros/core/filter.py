@@ -60,6 +60,16 @@ priority, lowest order first (they are closest to the position itself):
 So there is one always-feasible QP per step, and no solver infeasibility
 detection (slow and unreliable on these nearly degenerate problems).
 
+Solvers. The QP above is solved by ``solver='dense'`` (the default), the
+package's dual active-set method (:func:`.filter_kernel.qp_solve`, exact to
+rounding), and then the whole step up to its decision (rows, observer,
+pass-through test, thrust interval, the QP's assembly, the rotor regions,
+recovery and verification of the command) runs as one compiled kernel,
+:func:`.filter_kernel.filter_step`: the same QP and the same steps as the
+methods below, in plain floats (``test/test_dense_qp.py`` holds the two
+against each other). ``'osqp'`` (ADMM, with the exact DAQP rescue) and
+``'daqp'`` solve the same QP through the methods below.
+
 The step, cheapest first:
 
 1. **pass_through**: u0 inside the input box and on the safe side of every
