@@ -316,3 +316,21 @@ def test_a_paper_scenario_keeps_osqp():
         assert cfg.solver == 'osqp' and cfg.input_model == 'box'
     assert load_scenario('spiral').filter_config.solver == 'dense'
     assert replace(FilterConfig(), solver='osqp').solver == 'osqp'
+
+
+def test_a_numba_that_fails_to_compile_falls_back_to_plain_python(monkeypatch):
+    from quad_cbf_ros.core import jit
+
+    def broken(functions):
+        raise TypeError('cannot compile')
+
+    monkeypatch.setattr(jit, '_jit_all', broken)
+    monkeypatch.delenv(jit.JIT_ENV, raising=False)
+    with pytest.warns(RuntimeWarning, match='plain Python'):
+        space = jit.compiled('test-broken', {'violation': fk.violation})
+    assert space.compiled is False and space.violation is fk.violation
+    monkeypatch.setenv(jit.JIT_ENV, '1')
+    with pytest.raises(TypeError):
+        jit.compiled('test-broken-strict', {'violation': fk.violation})
+    monkeypatch.setenv(jit.JIT_ENV, '0')
+    assert jit.compiled('test-off', {'violation': fk.violation}).compiled is False
