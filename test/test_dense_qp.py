@@ -334,3 +334,16 @@ def test_a_numba_that_fails_to_compile_falls_back_to_plain_python(monkeypatch):
         jit.compiled('test-broken-strict', {'violation': fk.violation})
     monkeypatch.setenv(jit.JIT_ENV, '0')
     assert jit.compiled('test-off', {'violation': fk.violation}).compiled is False
+
+
+def test_the_step_leaves_the_torque_box_as_the_python_step_does(barrel_roll_steps):
+    """After a step the filter's torque box is the rate barrier's, or the input box."""
+    cfg, pairs = barrel_roll_steps
+    for rows in ({'flip_guard_tilt_deg': None}, {}):
+        c = replace(cfg, **rows)
+        fk_, fp = SafetyFilter(c), python_twin(c)
+        for x, u0, t in pairs[::4]:
+            rk, rp = fk_.step(x, u0, t), fp.step(x, u0, t)
+            if rk.status is rp.status and np.allclose(rk.command, rp.command, atol=1e-9):
+                assert fk_._tbox == fp._tbox
+                assert fk_._gate_active == fp._gate_active

@@ -913,11 +913,11 @@ class SafetyFilter:
             lo_t, hi_t = self._tbox
             sin[fk.S_TLO:fk.S_TLO + 4] = lo_t
             sin[fk.S_THI:fk.S_THI + 4] = hi_t
+            sin[fk.S_GATE_ACTIVE] = True      # the rows in force
             if self._gate is not None:
                 self._set_gate_row(x)
                 sin[fk.S_GATE:fk.S_GATE + 4] = self._gate_row
                 sin[fk.S_GATE_TAU] = self._gate_tau
-                sin[fk.S_GATE_ACTIVE] = True
         self._kernel.filter_step(x, u0, float(t_s) if use_obs else 0.0,
                                  use_obs, self._last_command, self._cst, sin,
                                  prm, ost, self._ws, out)

@@ -547,7 +547,7 @@ S_GATE = 12        # 4: the gate's row (c0, c_f, c_x, c_y)
 S_HAS_RATE = 16
 S_HAS_GATE = 17
 S_GATE_TAU = 18    # the gate's row depends on the torque
-S_GATE_ACTIVE = 19  # written: False once solved without the rows
+S_GATE_ACTIVE = 19  # the rows are in force; False once solved without them
 S_GATE_BUF = 20    # the gate's buffer in this attempt (m)
 S_WITHOUT = 21     # written: 1.0 when the answer is the one without them
 S_SIZE = 22
@@ -940,7 +940,8 @@ def recover(z, u0, f_ref, f_lo, f_hi, cst, sin, cmd):
     else:
         tx = u0[1]
         ty = u0[2]
-        if sin[S_GATE_ACTIVE] != 0.0 and sin[S_GATE_TAU] != 0.0:
+        if (sin[S_HAS_GATE] != 0.0 and sin[S_GATE_ACTIVE] != 0.0
+                and sin[S_GATE_TAU] != 0.0):
             tx, ty = gate_torque(sin, tx, ty)
     cmd[0] = f
     cmd[1] = min(max(tx, sin[S_TLO + 1]), sin[S_THI + 1])
@@ -1158,7 +1159,8 @@ def _attempt(cst, sin, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
     if f_hi - f_lo < 1e-4 * cst[C_FMAX_BOX]:
         f_lo = f_hi = 0.5 * (f_lo + f_hi)
     sin[S_GATE_BUF] = buf
-    if sin[S_GATE_ACTIVE] != 0.0 and sin[S_GATE_TAU] == 0.0:
+    if (sin[S_HAS_GATE] != 0.0 and sin[S_GATE_ACTIVE] != 0.0
+            and sin[S_GATE_TAU] == 0.0):
         f_lo, f_hi = gate_interval(sin, f_lo, f_hi, buf)
     # the QP of this attempt, from the template
     aq = np.empty((m, 6))
