@@ -25,7 +25,7 @@ BOX = SafeBox((-4.0, -4.0, 2.0), (4.0, 4.0, 13.0))
 TOL = 1e-6
 # the finite-difference trajectories of the box-row tests (H = 2 ms samples)
 from test_barriers import H, trajectory  # noqa: E402, I100
-SOLVERS = ['osqp'] + (['daqp'] if 'daqp' in available_backends() else [])
+SOLVERS = ['dense', 'osqp'] + (['daqp'] if 'daqp' in available_backends() else [])
 
 
 def roll_config(**kw):

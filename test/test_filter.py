@@ -18,10 +18,11 @@ from quad_cbf_ros.core.vehicle import IF750A
 from scipy.optimize import linprog
 
 BOX = SafeBox((-1.0, -1.0, 2.0), (1.0, 1.0, 6.0))
-SOLVERS = [{'solver': 'osqp'}, {'solver': 'osqp', 'exact_rescue': False}]
+SOLVERS = [{'solver': 'dense'}, {'solver': 'osqp'},
+           {'solver': 'osqp', 'exact_rescue': False}]
 if 'daqp' in available_backends():
     SOLVERS.append({'solver': 'daqp'})
-IDS = ['osqp+rescue', 'osqp', 'daqp'][:len(SOLVERS)]
+IDS = ['dense', 'osqp+rescue', 'osqp', 'daqp'][:len(SOLVERS)]
 U_MIN = np.array(IF750A.u_min)
 U_MAX = np.array(IF750A.u_max)
 TOL = 1e-6      # largest accepted true-row violation (row units)
@@ -176,7 +177,7 @@ def test_osqp_backend_reports_garbage_as_a_status():
 
 
 def test_solvers_agree_on_active_steps():
-    if len(SOLVERS) < 3:
+    if len(SOLVERS) < 4:
         pytest.skip('daqp not installed')
     rng = np.random.default_rng(3)
     fo, fd = make_filter(solver='osqp', exact_rescue=False), \

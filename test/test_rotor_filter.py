@@ -26,7 +26,7 @@ BOX = SafeBox((-1.0, -1.0, 2.0), (1.0, 1.0, 6.0))
 GAINS = BarrierGains()
 TOL_N = 1e-6     # a rotor thrust may be this far outside its range, N
 TOL = 1e-6       # largest accepted true-row violation (row units)
-SOLVERS = ['osqp'] + (['daqp'] if 'daqp' in available_backends() else [])
+SOLVERS = ['dense', 'osqp'] + (['daqp'] if 'daqp' in available_backends() else [])
 
 
 def x_layout():
