@@ -104,3 +104,21 @@ def test_command_line_writes_the_json(tmp_path, capsys):
         assert key in summary
     assert summary['trials'] == 2 and len(data['trials']) == 2
     assert 'violating' in capsys.readouterr().out
+
+
+def test_recovery_levels_before_it_brakes():
+    """
+    The campaign's worst trial once: an inverted vehicle, a rotor set.
+
+    Trial 3321066254939518 (seed 1 of the 1000-trial campaign) starts at
+    126 deg of tilt with a tracker chasing a point far below the box: no
+    command meets the rows from 0.06 s on. With a thrust-first mixer the
+    backup's full-thrust braking left no torque to level with, and the
+    vehicle fell 220 m; the attitude-first mixer levels, then brakes.
+    """
+    rec = falsify.run_trial(3321066254939518)
+    assert rec['relaxed_steps'] > 0 and not rec['guarantee_every_step']
+    assert rec['max_violation_m'] <= 0.05
+    least = falsify.run_trial(3321066254939518,
+                              filter_options=(('recovery', 'least_violation'),))
+    assert least['max_violation_m'] > 1.0

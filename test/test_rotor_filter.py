@@ -231,3 +231,44 @@ def test_allocation_is_equation_three():
     assert IF750A.rotor_violation([39.0, 5.13, 0.0, 0.0]) > 1.0
     assert IF750A.rotor_violation([0.0, 0.0, 0.0, 0.024]) > 1.0
     assert IF750A.is_realizable([IF750A.hover_thrust_n, 0.0, 0.0, 0.0])
+
+
+# -- the mixer of the recovery -------------------------------------------------
+
+@pytest.mark.parametrize('name', sorted(GEOMETRIES))
+def test_attitude_priority_gives_thrust_for_torque(name):
+    """
+    At full thrust no torque is left: the attitude-first mixer lowers it.
+
+    The thrust-first mixer keeps the asked thrust and scales the torque to
+    zero at full thrust; the attitude-first one keeps the roll/pitch torque
+    whenever some thrust makes it, at the thrust nearest the one asked, and
+    otherwise keeps the largest fraction of it that any thrust makes.
+    """
+    veh = GEOMETRIES[name]
+    rs = RotorInputSet(veh)
+    # the most thrust with no roll/pitch torque (all rotors at their top
+    # on a symmetric frame)
+    f_max = rs._thrust_window(0.0, 0.0, 0.0, *rs.thrust_range)[1]
+    u = np.array([f_max, 1.0, -0.6, 0.0])
+    thrust_first = rs.allocate(u)
+    assert thrust_first[0] == pytest.approx(f_max, abs=1e-9)
+    assert abs(thrust_first[1]) + abs(thrust_first[2]) < 1e-6
+    out = rs.allocate(u, priority='attitude')
+    assert veh.rotor_violation(out) <= TOL_N
+    assert out[1:3] == pytest.approx(u[1:3], abs=1e-9)
+    # the thrust moved only as far as the torque needs: to the top of the
+    # thrusts that make it
+    lo, hi = rs._thrust_window(1.0, u[1], u[2], *rs.thrust_range)
+    assert lo <= hi < f_max - 0.1
+    assert out[0] == pytest.approx(hi, abs=1e-9)
+    # a torque no thrust makes: the largest realizable fraction, direction kept
+    huge = np.array([0.5 * f_max, 40.0, 25.0, 0.0])
+    out = rs.allocate(huge, priority='attitude')
+    assert veh.rotor_violation(out) <= TOL_N
+    s = out[1] / huge[1]
+    assert 0.0 < s < 1.0 and out[2] == pytest.approx(s * huge[2], rel=1e-9)
+    lo, hi = rs._thrust_window(s * (1.0 + 1e-6), huge[1], huge[2], *rs.thrust_range)
+    assert lo > hi
+    with pytest.raises(ValueError, match='priority'):
+        rs.allocate(u, priority='yaw')

@@ -241,10 +241,11 @@ class BackupController:
       horizontal body axis when opposite), the yaw rate damped.
 
     The command is made realizable by the caller (the filter's priority
-    mixer, :meth:`.rotor_set.RotorInputSet.allocate`).
+    mixer with the attitude first,
+    :meth:`.rotor_set.RotorInputSet.allocate`).
     """
 
-    def __init__(self, vehicle, box, kp=2.0, kv=4.0, inset_m=0.3,
+    def __init__(self, vehicle, box, kp=2.0, kv=6.0, inset_m=0.3,
                  max_tilt_rad=math.radians(45.0), authority_floor=0.5,
                  att_freq_rps=16.0, att_damping=0.9):
         """Keep the gains (1/s^2, 1/s), the box and the vehicle."""

@@ -982,10 +982,17 @@ class SafetyFilter:
     _RECOVERY_SLACK_M = 0.1
 
     def _admissible(self, u):
-        """Return u (4,) made admissible: the priority mixer with rotors."""
+        """
+        Return the backup's u (4,) made admissible.
+
+        With rotors, the priority mixer with attitude first: the backup
+        must turn the vehicle, and at full thrust the rotors have no torque
+        left (the thrust gives way instead).
+        """
         veh = self.config.vehicle
         if self._rotors is not None:
-            return self._rotors.allocate(u, veh.u_min, veh.u_max)
+            return self._rotors.allocate(u, veh.u_min, veh.u_max,
+                                         priority='attitude')
         return veh.clip(u)
 
     #: natural frequency (rad/s) and damping of the righting torque

@@ -167,15 +167,21 @@ class RotorInputSet:
         return bool((lo >= np.asarray(u_min[1:4]) - 1e-12).all()
                     and (hi <= np.asarray(u_max[1:4]) + 1e-12).all())
 
-    def allocate(self, u, box_min=None, box_max=None):
+    def allocate(self, u, box_min=None, box_max=None, priority='thrust'):
         """
-        Return a realizable command close to u (4,): thrust, then roll/pitch.
+        Return a realizable command close to u (4,), by priorities.
 
-        A mixer with priorities (as PX4's): the thrust is clipped to what
-        the rotors (and the box ``box_min``/``box_max``, 4 each, optional)
-        allow, the roll and pitch torques are scaled down together until the
-        projected rows hold at that thrust (direction kept), and the yaw
-        torque is clipped into the interval the rotors leave it.
+        A mixer with priorities, as PX4's. ``priority='thrust'``: the
+        thrust is clipped to what the rotors (and the box ``box_min``/
+        ``box_max``, 4 each, optional) allow, then the roll and pitch
+        torques are scaled down together until the projected rows hold at
+        that thrust (direction kept). ``priority='attitude'`` (what a
+        vehicle that must turn needs; PX4's desaturation): the roll and
+        pitch torques are kept if any thrust in range makes them, and the
+        thrust moves as little as that takes; otherwise they are scaled
+        down to the largest fraction some thrust makes, at the thrust
+        closest to the one asked. Either way the yaw torque is clipped last
+        into the interval the rotors leave it.
         """
         u = np.asarray(u, dtype=float)
         f_lo, f_hi = self.thrust_range
@@ -188,12 +194,19 @@ class RotorInputSet:
         f = min(max(float(u[0]), f_lo), f_hi)
         tx = min(max(float(u[1]), t_lo[0]), t_hi[0])
         ty = min(max(float(u[2]), t_lo[1]), t_hi[1])
-        scale = 1.0
-        for (g0, gx, gy), c in zip(self.proj_g, self.proj_c):
-            need = gx * tx + gy * ty
-            room = c - g0 * f
-            if need > room:
-                scale = min(scale, max(room, 0.0) / need if need > 0.0 else 0.0)
+        if priority == 'attitude':
+            scale, lo, hi = self._torque_fraction(tx, ty, f_lo, f_hi)
+            f = min(max(f, lo), hi)
+        elif priority != 'thrust':
+            raise ValueError(f"allocate: priority must be 'thrust' or "
+                             f"'attitude', got {priority!r}")
+        else:
+            scale = 1.0
+            for (g0, gx, gy), c in zip(self.proj_g, self.proj_c):
+                need = gx * tx + gy * ty
+                room = c - g0 * f
+                if need > room:
+                    scale = min(scale, max(room, 0.0) / need if need > 0.0 else 0.0)
         tx, ty = tx * scale, ty * scale
         z_lo, z_hi = self.yaw_interval(f, tx, ty)
         z_lo, z_hi = max(z_lo, t_lo[2]), min(z_hi, t_hi[2])
@@ -202,6 +215,42 @@ class RotorInputSet:
         if self.violation(out) > 0.0:          # rounding: the rotors' own clip
             out = self.saturate(out)
         return out
+
+    def _thrust_window(self, s, tx, ty, f_lo, f_hi):
+        """Return the thrusts (lo, hi) making (s tau_x, s tau_y); lo > hi: none."""
+        lo, hi = f_lo, f_hi
+        for (g0, gx, gy), c in zip(self.proj_g, self.proj_c):
+            room = c - s * (gx * tx + gy * ty)
+            if g0 > 0.0:
+                hi = min(hi, room / g0)
+            elif g0 < 0.0:
+                lo = max(lo, room / g0)
+            elif room < 0.0:
+                return math.inf, -math.inf
+        return lo, hi
+
+    def _torque_fraction(self, tx, ty, f_lo, f_hi):
+        """
+        Return (s, lo, hi): the largest s in [0, 1] some thrust makes s tau.
+
+        The thrust window of ``s (tau_x, tau_y)`` is an intersection of
+        half-lines affine in s, so the s that leave it non-empty form an
+        interval containing 0 (zero torque at any thrust in range):
+        bisection finds its end to 1e-9.
+        """
+        lo, hi = self._thrust_window(1.0, tx, ty, f_lo, f_hi)
+        if lo <= hi:
+            return 1.0, lo, hi
+        a, b = 0.0, 1.0
+        while b - a > 1e-9:
+            mid = 0.5 * (a + b)
+            lo, hi = self._thrust_window(mid, tx, ty, f_lo, f_hi)
+            if lo <= hi:
+                a = mid
+            else:
+                b = mid
+        lo, hi = self._thrust_window(a, tx, ty, f_lo, f_hi)
+        return a, lo, hi
 
     # -- the filter's rows --------------------------------------------------
     def yaw_interval(self, f_t, tx, ty):
