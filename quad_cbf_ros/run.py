@@ -28,14 +28,15 @@ ANIMATION_FILE = 'animation.gif'
 
 def build_parser():
     """Return the argparse parser of quad_cbf_run."""
+    from .core.scenario import BUILTIN_SCENARIOS
     p = argparse.ArgumentParser(
         prog='quad_cbf_run',
         description='Run a quadrotor CBF scenario and write log.csv, '
                     'metrics.json and figures.')
     src = p.add_mutually_exclusive_group()
     src.add_argument('--scenario', default=None,
-                     help='built-in scenario: spiral, barrel_roll, '
-                          'barrel_roll_paper (default: spiral)')
+                     help='built-in scenario: ' + ', '.join(BUILTIN_SCENARIOS)
+                          + ' (default: spiral)')
     src.add_argument('--config', default=None, metavar='FILE',
                      help='scenario YAML file')
     p.add_argument('--backend', choices=BACKENDS, default=BACKENDS[0],
