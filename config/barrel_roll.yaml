@@ -48,6 +48,7 @@ scenario:
       p_xy: [1.0, 4.0, 5.0, 5.0]
       p_z: [1.0, 5.0, 10.0, 10.0]
     input_model: rotors             # every command realizable by the rotors
+    disturbance_rate_bound_nps: 0.0 # still air: no changing force to allow for
     weights: [0.2, 1.0, 1.0, 1.0]   # thrust gives way before torque
     rate_limit_rps: 13.0            # body-rate barrier on omega_x, omega_y
     rate_gain: 10.0                 # 1/s

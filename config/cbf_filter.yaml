@@ -69,7 +69,7 @@ cbf_filter:
     # Bandwidth L of the disturbance observer, rad/s (> 0).
     disturbance.bandwidth_rps: 3.0
     # Assumed bound on the rate of change of the force, N/s per axis (>= 0); adds rate / L to the bound.
-    disturbance.rate_bound_nps: 0.0
+    disturbance.rate_bound_nps: 1.0
     # Assumed bound on the force when the observer (re)starts, N per axis (>= 0).
     disturbance.initial_bound_n: 2.0
     # A gap in the odometry longer than this restarts the observer, s (> 0).

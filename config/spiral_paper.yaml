@@ -28,6 +28,7 @@ scenario:
     input_model: box          # the input box of Table I (paper)
     solver: osqp              # the paper reproduction's solver (bit-identical runs)
     disturbance_initial_bound_n: 0.0   # the paper's ideal model: no force to expect
+    disturbance_rate_bound_nps: 0.0    # nor one that changes
     weights: [1.0, 1.0, 1.0, 1.0]   # the paper's unweighted norm
   nominal:
     type: pd_tracker

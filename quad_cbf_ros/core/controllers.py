@@ -225,7 +225,10 @@ class BackupController:
     The filter uses it when no command meets the rows (``recovery:
     backup``). A cascaded controller with large-angle attitude control:
 
-    * desired acceleration ``a_d = k_p (p_ref - r) - k_v v + G z_I``, its
+    * desired acceleration ``a_d = k_p (p_ref - r) - k_v v + G z_I - d / m``
+      (``d``: the disturbance observer's force estimate, world frame, when
+      the filter has one: without it a steady wind would hold the vehicle
+      ``|d| / (m k_p)`` off its reference, outside the box), its
       vertical part at least 0 (braking downwards at most as hard as
       gravity does), its horizontal part at most ``tan(max_tilt)`` times
       the vertical one,
@@ -260,14 +263,21 @@ class BackupController:
         self._wn, self._zeta = float(att_freq_rps), float(att_damping)
         self._j = np.asarray(vehicle.inertia_kgm2)
 
-    def __call__(self, t, x):
-        """Return the backup command (4,) at flat state x (13,)."""
+    def __call__(self, t, x, force_n=None):
+        """
+        Return the backup command (4,) at flat state x (13,).
+
+        ``force_n`` (3,), optional: the estimated external force (world
+        frame, N), compensated.
+        """
         veh = self.vehicle
         r, v = x[0:3], x[3:6]
         R = rotation_matrix(x[6:10])
         w = np.asarray(x[10:13], dtype=float)
         p_ref = np.minimum(np.maximum(r, self._lo), self._hi)
         a_d = self.kp * (p_ref - r) - self.kv * v
+        if force_n is not None:
+            a_d = a_d - np.asarray(force_n, dtype=float) / veh.mass_kg
         a_d[2] = max(a_d[2] + veh.gravity_mps2, 0.0)
         horiz = math.hypot(a_d[0], a_d[1])
         limit = self._tan * a_d[2]

@@ -231,7 +231,9 @@ class FilterConfig:
     disturbance_bandwidth_rps : float > 0
         L of the observer, rad/s (its estimate follows d with ``1 / L``).
     disturbance_rate_bound_nps : float >= 0
-        Assumed bound on |d'| per axis, N/s; adds ``b_d / L`` to the bound.
+        Assumed bound on |d'| per axis, N/s; adds ``b_d / L`` to the bound
+        (default 1 N/s: gusts; 0 for a force held constant, as the paper
+        scenarios' ideal model has none).
     disturbance_initial_bound_n : float >= 0
         Assumed bound on |d| per axis when the observer (re)starts, N.
     disturbance_timeout_s : float > 0
@@ -275,7 +277,7 @@ class FilterConfig:
     flip_gains: tuple = (10.0, 10.0)
     disturbance_observer: bool = True
     disturbance_bandwidth_rps: float = 3.0
-    disturbance_rate_bound_nps: float = 0.0
+    disturbance_rate_bound_nps: float = 1.0
     disturbance_initial_bound_n: float = 2.0
     disturbance_timeout_s: float = 0.1
     disturbance_noise_sigmas: float = 3.0
@@ -849,7 +851,7 @@ class SafetyFilter:
             status = FilterStatus.RELAXED      # the least relaxation
             slack = float((np.maximum(self._row_lo - g, g - self._row_hi)
                            * self._inv_scale).max())
-            backup = None if self._backup is None else self._backup(0.0, x)
+            backup = None if self._backup is None else self._backup_command(x)
             if backup is not None and (
                     self._recovering or slack > self._RECOVERY_SLACK_M):
                 # far from any command that meets the rows, the least
@@ -882,7 +884,7 @@ class SafetyFilter:
             status = FilterStatus.FALLBACK
             if self._recovering:
                 # the solver failed during a recovery: keep recovering
-                cmd = self._admissible(self._backup(0.0, x))
+                cmd = self._admissible(self._backup_command(x))
                 g = self._rows_at(c, a, cmd)
                 message = f'{message}; recovery: backup (level and brake)'
         if status is FilterStatus.ACTIVE:
@@ -980,6 +982,11 @@ class SafetyFilter:
     #: a least relaxation missing the rows by more than this (m) hands over
     #: to the backup controller
     _RECOVERY_SLACK_M = 0.1
+
+    def _backup_command(self, x):
+        """Return the backup controller's command (4,), given the force estimate."""
+        est = self._est
+        return self._backup(0.0, x, None if est is None else est.force_n)
 
     def _admissible(self, u):
         """

@@ -17,6 +17,7 @@ scenario:
     # no force to expect at the start: without the observer's start-up
     # bound the filter passes the climb through until the ceiling is near
     disturbance_initial_bound_n: 0.0
+    disturbance_rate_bound_nps: 0.0
   nominal:
     type: pd_tracker
     reference: {radial_rate_mps: 0.1, angular_rate_rps: 0.5, z0_m: 4.0,
