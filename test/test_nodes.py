@@ -11,6 +11,7 @@ rclpy = pytest.importorskip('rclpy')
 from geometry_msgs.msg import WrenchStamped  # noqa: E402, I100
 from nav_msgs.msg import Odometry  # noqa: E402
 from quad_cbf_ros.core.dynamics import State  # noqa: E402
+from quad_cbf_ros.core.filter import FilterConfig  # noqa: E402
 from quad_cbf_ros.core.rotation import quaternion_from_euler  # noqa: E402
 from quad_cbf_ros.nodes import cbf_filter_node  # noqa: E402
 from quad_cbf_ros.nodes.common import (  # noqa: E402
@@ -275,7 +276,10 @@ def test_the_disturbance_estimate_is_reported(ctx):
         d = [float(v) for v in vals['disturbance_n'].split()]
         assert d == pytest.approx([0.0, 0.0, HOVER], abs=0.05)
         bound = [float(v) for v in vals['disturbance_bound_n'].split()]
-        assert all(0.0 <= b < 0.1 for b in bound)
+        # decayed from the start-up bound to the rate bound's b_d / L
+        cfg = FilterConfig()
+        floor = cfg.disturbance_rate_bound_nps / cfg.disturbance_bandwidth_rps
+        assert all(floor - 1e-3 <= b < floor + 0.1 for b in bound), bound  # 4 digits
         assert float(vals['tightening_m']) >= 0.0
         h.spin(0.5)
         dv = {kv.key: kv.value for kv in diags[-1].status[0].values}

@@ -50,9 +50,13 @@ def test_estimate_converges_to_a_constant_force():
     assert res.disturbance_n == pytest.approx(force, abs=0.02)
     t13 = out[int(1.3 / DT_C)][0]
     assert np.abs(t13.disturbance_n - force).max() < 0.04 * np.abs(force).max() + 0.02
-    # the bound started at 2 N per axis and fell with exp(-L t)
+    # the bound started at 2 N per axis and fell with exp(-L t) to the
+    # rate bound's share, b_d / L
+    cfg = FilterConfig()
+    floor = cfg.disturbance_rate_bound_nps / cfg.disturbance_bandwidth_rps
     assert out[0][0].disturbance_bound_n == pytest.approx([2.0] * 3)
-    assert np.all(res.disturbance_bound_n < 0.02)
+    assert np.all(res.disturbance_bound_n >= floor)
+    assert np.all(res.disturbance_bound_n < floor + 0.02)
     assert np.all(np.abs(res.disturbance_n - force) <= out[int(0.5 / DT_C)][0]
                   .disturbance_bound_n)
 
@@ -178,24 +182,33 @@ def test_rows_with_the_estimate_match_a_disturbed_trajectory(seed):
     assert np.abs(plain - np.array(expected)).max() > 0.05
 
 
+def last_tightening(out):
+    """Return the tightening in force at the last step of a loop, m."""
+    return out[-1][0].tightening_m
+
+
 def test_noise_does_not_make_the_rows_chatter_on_a_hover():
     """
     Hover noisily near the ceiling: the CBF rows do not chatter.
 
-    A hover 0.5 m below the ceiling of the spiral's box, the state noisy
+    A hover 0.6 m below the ceiling of the spiral's box, the state noisy
     (1 cm, 5 cm/s, 0.5 deg, 0.05 rad/s, one sigma, white at 200 Hz): the
     filter never changes the thrust or the roll/pitch torques (it only clips
     the noisy yaw torque of the hover controller to what the rotors leave),
-    and the vehicle stays inside.
+    and the vehicle stays inside. The rows' tightening here is 0.54 m (the
+    noise's 3 sigma and the default rate bound's b_d / L, about 1 N of
+    bound): a hover 0.5 m below the ceiling is at the edge of the tightened
+    set, and there the filter acts on one step in 600.
     """
     box = SafeBox((-1.0, -1.0, 2.0), (1.0, 1.0, 6.0))
-    out = hover_loop(IF750A, None, 5.0, box=box, start_z=5.5, noise=True,
+    out = hover_loop(IF750A, None, 5.0, box=box, start_z=5.4, noise=True,
                      filt=SafetyFilter(FilterConfig(box=box)))
     steady = out[int(2.0 / DT_C):]               # after the start-up bound
     changed = [np.abs(r.command[0:3] - u0[0:3]).max() > 1e-9 for r, u0, _ in steady]
     assert sum(changed) == 0
     assert all(r.status is not FilterStatus.RELAXED for r, _, _ in steady)
     assert max(x[2] for _, _, x in out) < 6.0
+    assert 0.5 < last_tightening(out) < 0.6
     # the noise shows in the bound (the innovations), not as a force
     last = out[-1][0]
     assert np.abs(last.disturbance_n).max() < 0.5

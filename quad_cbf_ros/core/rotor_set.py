@@ -214,6 +214,12 @@ class RotorInputSet:
         out = np.array((f, tx, ty, tz))
         if self.violation(out) > 0.0:          # rounding: the rotors' own clip
             out = self.saturate(out)
+            # ... which may leave the box by as much (the command stays
+            # within rounding, far below 1e-6 N, of the rotor set)
+            if box_min is not None:
+                out = np.maximum(out, box_min)
+            if box_max is not None:
+                out = np.minimum(out, box_max)
         return out
 
     def _thrust_window(self, s, tx, ty, f_lo, f_hi):
