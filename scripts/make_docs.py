@@ -190,7 +190,10 @@ def write_results(m, reg, use, path):
         '`spiral`, `barrel_roll`: the simulators fly four rotors (the allocation '
         'inverse, a 30 ms first-order thrust lag, each rotor in [0, 9.75] N, PyBullet '
         "applying each rotor's force at its arm), and the filter returns only commands "
-        'the rotors can make (`input_model: rotors`) with its disturbance observer on. '
+        'the rotors can make (`input_model: rotors`) with its disturbance observer on '
+        '(the spiral: the default bounds, 2 N at the start, 1 N/s of force change, so '
+        'the rows are tightened from the first step and the vehicle keeps about 0.1 m '
+        'from the box; the barrel roll: still air, no force change allowed for). '
         'The barrel roll adds the recoverability barriers of docs/barrel_roll.md.',
         '',
     ] + head + _rows(m, reg, use, '(several)', 'spiral', 'barrel_roll')
