@@ -52,7 +52,7 @@ cbf_filter:
     rate_limit_rps: 0.0
     # alpha of the body-rate barrier, 1/s (> 0).
     rate_gain: 10.0
-    # Flip gate: brake the tilt before this unless a thrust-off flip is covered, deg; 0 disables.
+    # Flip gate: brake the tilt before this unless a backup flip (one the rotors can fly) is covered, deg; 0 disables.
     flip_guard_tilt_deg: 0.0
     # Flip gate: tilt on the far side where thrust counts again, deg.
     flip_exit_tilt_deg: 90.0

@@ -63,9 +63,12 @@ DISAGREE = """
   violates the triangle inequality of every rigid body; PyBullet would zero it,
   so the simulator sets the exact values after loading (see the README).
 * **ROS against offline.** The two backends use different integrators
-  (PyBullet's semi-implicit Euler at 1 kHz, RK4 at 1 kHz): the spiral agrees to
-  the control step, the barrel roll's smallest margin differs by about 0.2 m
-  because each flip is timed by the flip gate on slightly different states.
+  (PyBullet's semi-implicit Euler at 1 kHz, RK4 at 1 kHz): the spirals agree
+  to the control step and the margin to 0.1 mm; the rotor barrel roll flips
+  once on both, but its flip gate times the flip on slightly different
+  states, and the number of relaxed steps differs by about 40 %
+  (docs/barrel_roll.md counts which of them gave up only a recoverability
+  row and which a box row).
 """
 
 
@@ -207,12 +210,15 @@ def write_results(m, reg, use, path):
                 lines.append(f'![{name} animation](figures/{name}/{ANIMATIONS[name]})')
         lines.append('')
     lines += ['## Run facts', '', '| run | steps | real-time factor | lockstep misses | '
-              'bag complete |', '| --- | --- | --- | --- | --- |']
+              'bag complete | filter step in the node: median / p99 |',
+              '| --- | --- | --- | --- | --- | --- |']
     for name in SCENARIOS:
         mm = m[('ros', name)]
         lines.append(f"| {name} (ROS) | {mm['steps']} | {fmt(mm['real_time_factor'])} "
                      f"(loop {fmt(mm.get('loop_real_time_factor'))}) | "
-                     f"{mm.get('lockstep_misses')} | {mm.get('bag_complete')} |")
+                     f"{mm.get('lockstep_misses')} | {mm.get('bag_complete')} | "
+                     f"{fmt(mm.get('filter_median_us'), ' us', 0)} / "
+                     f"{fmt(mm.get('filter_p99_us'), ' us', 0)} |")
     with open(path, 'w', encoding='utf-8') as fh:
         fh.write('\n'.join(lines) + '\n')
 

@@ -69,7 +69,8 @@ PARAMETERS = {
                             '0 disables (docs/barrel_roll.md).'),
     'rate_gain': (_F.rate_gain, 'alpha of the body-rate barrier, 1/s (> 0).'),
     'flip_guard_tilt_deg': (0.0, 'Flip gate: brake the tilt before this unless a '
-                                 'thrust-off flip is covered, deg; 0 disables.'),
+                                 'backup flip (one the rotors can fly) is covered, '
+                                 'deg; 0 disables.'),
     'flip_exit_tilt_deg': (_F.flip_exit_tilt_deg, 'Flip gate: tilt on the far side '
                                                   'where thrust counts again, deg.'),
     'flip_commit_rate_rps': (_F.flip_commit_rate_rps, 'Flip gate: body rate of the '
