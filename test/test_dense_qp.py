@@ -117,6 +117,56 @@ def test_the_hint_changes_the_path_not_the_answer(qps):
         assert np.abs(x1 - x0).max() <= 1e-9 * (1.0 + np.abs(x0).max())
 
 
+# (x, u0) of four consecutive property-test examples on the asymmetric frame
+HINT_SEQUENCE = [
+    ([-0.1364315982992368, -2.1117709793653767e-45, 5.124746421402621, -4.970579948787262e-305,
+      -1.1371256963407546, 0.025, 0.5058382693209403, 8.490963149339758e-305,
+      -0.862628335548048, -4.902068811112585e-305, -1.2747684830594906e-167, 2.069373648218077,
+      -0.024],
+     [-0.1364315982992368, -2.1117709793653767e-45, 5.124746421402621, -4.970579948787262e-305]),
+    ([-0.1364315982992368, -2.1117709793653767e-45, 5.124746421402621, -4.970579948787262e-305,
+      -1.1371256963407546, 0.025, -1.0, -1.5478606171083683e-44, 0.0, -3.6432761990262987e-304,
+      -1.2747684830594906e-167, 2.069373648218077, -0.024],
+     [-0.1364315982992368, -2.1117709793653767e-45, 5.124746421402621, -4.970579948787262e-305]),
+    ([-0.1364315982992368, -2.1117709793653767e-45, 5.124746421402621, -4.970579948787262e-305,
+      -1.1371256963407546, 0.025, -1.0, -1.5478606171083683e-44, 0.0, -3.6432761990262987e-304,
+      -4.970579948787262e-305, -1.1371256963407546, 0.025],
+     [-0.1364315982992368, -2.1117709793653767e-45, 5.124746421402621, -4.970579948787262e-305]),
+    ([0.03987639058187953, -3.940812127706583e-168, 2.558302819266941, -0.20787813562765267,
+      0.6997710607194891, -0.4958536196834391, -0.80591779170563, -0.5913951508007164,
+      -3.1927499626983224e-158, 0.027354864681052856, 4.0, 1.9209813119058573e-61,
+      6.049403960721167e-276],
+     [37.89215507368589, 6.28893849092937e-96, -1.0242611665961867, -2.60207409148579e-84]),
+]
+
+
+def test_a_hint_that_ends_infeasible_is_solved_again_without_it():
+    """
+    A property test's sequence on an asymmetric frame, once a fallback.
+
+    After three relaxed steps the last active set, tried first on the
+    fourth step's QP (nearly dependent rotor rows), made the hinted path end
+    "primal infeasible" on a feasible QP; the step fell back. The unhinted
+    path solves it: the fourth step is the answer of a filter without a
+    hint, to rounding.
+    """
+    from quad_cbf_ros.core.vehicle import IF750A
+    veh = replace(IF750A, rotor_positions_m=((0.6, 0.05), (-0.02, 0.45),
+                                             (-0.5, -0.03), (0.04, -0.55)),
+                  km_over_kf_m=2.0e-3, rotor_thrust_min_n=0.3,
+                  rotor_thrust_max_n=11.0)
+    cfg = FilterConfig(box=BOX, vehicle=veh, solver='dense')
+    filt = SafetyFilter(cfg)
+    for x, u0 in HINT_SEQUENCE:
+        res = filt.step(np.array(x), np.array(u0))
+        assert res.status is not FilterStatus.FALLBACK, res.solver_message
+    fresh = SafetyFilter(cfg)
+    fresh._recovering = filt._recovering
+    ref = fresh.step(np.array(HINT_SEQUENCE[-1][0]), np.array(HINT_SEQUENCE[-1][1]))
+    assert res.status is ref.status
+    assert np.abs(res.command - ref.command).max() <= 1e-9 * (1.0 + np.abs(ref.command).max())
+
+
 def solve(p, q, a, lo, hi):
     x = np.empty(len(p))
     act = np.zeros(len(p), dtype=np.int64)

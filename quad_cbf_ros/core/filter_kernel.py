@@ -205,8 +205,10 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
         Constraints to try first, ``2 * row + side`` (side 0: the lower
         bound, 1: the upper), e.g. the last solve's active set: each is
         added, in order, if it is violated at the time. Any order of
-        violated constraints is a valid dual active-set path, so a hint
-        changes the number of iterations, not the answer.
+        violated constraints is a valid dual active-set path, so in exact
+        arithmetic a hint changes the number of iterations, not the answer
+        (in floating point a hinted path on nearly dependent rows can end
+        infeasible: the caller, ``_qp``, then solves again unhinted).
     n_hint : int
         Entries of ``hint`` used.
     act_out : ndarray of int64 (>= n,)
@@ -958,6 +960,13 @@ def _qp(cst, ws, p, q, aq, lq, uq, z):
     act = np.empty(6, dtype=np.int64)
     status, iters, n_act = qp_solve(p, q, aq, lq, uq, int(cst[C_M]),
                                     int(cst[C_MAXIT]), z, hint, n_hint, act)
+    if status != SOLVED and status != INVALID and n_hint > 0:
+        # A hinted path that ends infeasible (or long) on a feasible QP was
+        # seen on nearly dependent rotor rows, where rounding decides a
+        # dependency: the unhinted path (most violated row first) decides.
+        status, more, n_act = qp_solve(p, q, aq, lq, uq, int(cst[C_M]),
+                                       int(cst[C_MAXIT]), z, hint, 0, act)
+        iters += more
     if status == SOLVED:
         ws[W_NHINT] = n_act
         for i in range(n_act):
