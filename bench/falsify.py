@@ -79,6 +79,7 @@ import os
 import platform
 import signal
 import sys
+import threading
 import time
 import uuid
 
@@ -844,6 +845,11 @@ def _dask_trials(jobs, address, timeout_s, engine):
         raise DaskCampaignError(f'cannot reach the Dask scheduler at '
                                 f'{address}: {exc}') from None
     pending = {}
+    interrupted = []
+    restore = None
+    if threading.current_thread() is threading.main_thread():
+        restore = signal.signal(signal.SIGINT,
+                                lambda signum, frame: interrupted.append(signum))
     try:
         try:
             client.wait_for_workers(1, timeout=timeout_s)
@@ -883,24 +889,44 @@ def _dask_trials(jobs, address, timeout_s, engine):
 
         for job in itertools.islice(todo, DASK_IN_FLIGHT):
             submit(job)
-        for fut in done:
-            _, job = pending.pop(fut.key)
-            try:
-                index, record = fut.result()
-            except KilledWorker as exc:
-                raise DaskCampaignError(
-                    f'trial {job[0]} (seed {job[1]}) killed the workers that '
-                    f'ran it ({exc}); replay it here with --replay '
-                    f'{job[1]}') from None
-            except mod.DaskCampaignError as exc:
-                raise DaskCampaignError(str(exc)) from None
-            for nxt in itertools.islice(todo, 1):
-                submit(nxt)
-            yield index, record
+        while pending:
+            # Ctrl-C is taken here, between results: raised anywhere else
+            # (inside distributed's own waits) it was seen to be swallowed,
+            # the campaign going on
+            if interrupted:
+                raise KeyboardInterrupt
+            batch = done.next_batch(block=False)
+            if not batch:
+                time.sleep(0.02)
+                continue
+            for fut in batch:
+                yield from _dask_result(fut, pending, todo, submit, mod,
+                                        DaskCampaignError, KilledWorker)
+                if interrupted:
+                    raise KeyboardInterrupt
     finally:
+        if restore is not None:
+            signal.signal(signal.SIGINT, restore)
         if pending:
             client.cancel([fut for fut, _ in pending.values()], force=True)
         client.close()
+
+
+def _dask_result(fut, pending, todo, submit, mod, error, killed):
+    """Yield the (index, record) of a finished trial; submit the next one."""
+    _, job = pending.pop(fut.key)
+    try:
+        index, record = fut.result()
+    except killed as exc:
+        raise error(
+            f'trial {job[0]} (seed {job[1]}) killed the workers that '
+            f'ran it ({exc}); replay it here with --replay '
+            f'{job[1]}') from None
+    except mod.DaskCampaignError as exc:
+        raise error(str(exc)) from None
+    for nxt in itertools.islice(todo, 1):
+        submit(nxt)
+    yield index, record
 
 
 def summarize(records, seed, workers, elapsed_s, duration_s, solver,

@@ -154,6 +154,10 @@ def node_parameters(scenario):
         # lockstep runs faster than real time: a silent controller is one
         # that has not answered for half a second of wall time
         'command_timeout_s': 0.5,
+        # the simulator and the recorder take wrench_safe: a restarted
+        # filter answers only once both have matched it (else the bag and
+        # the log miss its first answers)
+        'startup_subscribers': 2,
     })
     st = scenario.initial_state
     sim = dict(plant, **{

@@ -120,6 +120,10 @@ PARAMETERS = {
     'diagnostics_period_s': (1.0, 'Period of /diagnostics, wall-clock s (> 0).'),
     'status_marker_period_s': (0.2, 'Period of cbf_status_marker, wall-clock s '
                                     '(>= 0); 0 disables it.'),
+    'startup_subscribers': (0, 'At start, wait (up to 5 s wall clock) until '
+                               'wrench_safe has this many subscribers before taking '
+                               'any input (>= 0; read at start): a restarted filter '
+                               'then answers no one a recorder has not matched yet.'),
 }
 
 STALE_FALLBACKS = ('level_hover', 'zero_thrust', 'hold_last')
@@ -255,7 +259,11 @@ def settings_from_parameters(values):
         'command_timeout_s': as_float('command_timeout_s', v['command_timeout_s']),
         'stale_fallback': as_str('stale_fallback', v['stale_fallback']),
         'on_command_timeout': as_str('on_command_timeout', v['on_command_timeout']),
+        'startup_subscribers': as_int('startup_subscribers', v['startup_subscribers']),
     }
+    if node['startup_subscribers'] < 0:
+        raise ParameterError('parameter startup_subscribers: expected an integer '
+                             f">= 0, got {node['startup_subscribers']!r}")
     for name, allowed in (('stale_fallback', STALE_FALLBACKS),
                           ('on_command_timeout', ('hover', 'silent'))):
         if node[name] not in allowed:
@@ -328,6 +336,7 @@ def make_node(**node_kwargs):
                                                      'cbf_status', COMMAND_QOS)
             self._diag_pub = self.create_publisher(DiagnosticArray,
                                                    '/diagnostics', 10)
+            self._wait_for_subscribers(self._settings['startup_subscribers'])
             self.create_subscription(Odometry, 'odom', self._on_odom, ODOM_QOS,
                                      raw=True)
             self.create_subscription(WrenchStamped, 'wrench_nominal',
@@ -341,6 +350,28 @@ def make_node(**node_kwargs):
             self.get_logger().info(
                 f'filtering with box {list(cfg.box.min_m)}..{list(cfg.box.max_m)}, '
                 f'solver {cfg.solver}, enabled {self._settings["enabled"]}')
+
+        def _wait_for_subscribers(self, need, timeout_s=5.0):
+            """
+            Wait until wrench_safe has ``need`` subscribers (DDS matches them).
+
+            Volatile topics reach only the subscribers matched when a message
+            is published: a filter restarted in a running graph that answers
+            before a recorder has discovered it loses those answers for the
+            recorder. Subscribing only afterwards keeps the first command
+            from arriving earlier. Warns and goes on after ``timeout_s``.
+            """
+            if need <= 0:
+                return
+            end = time.monotonic() + timeout_s
+            while self._pub.get_subscription_count() < need:
+                if time.monotonic() >= end:
+                    self.get_logger().warning(
+                        f'wrench_safe has {self._pub.get_subscription_count()} '
+                        f'subscribers after {timeout_s} s, {need} expected; '
+                        'going on')
+                    return
+                time.sleep(0.005)
 
         # -- parameters -------------------------------------------------
         def _on_set_parameters(self, params):
