@@ -154,10 +154,6 @@ def node_parameters(scenario):
         # lockstep runs faster than real time: a silent controller is one
         # that has not answered for half a second of wall time
         'command_timeout_s': 0.5,
-        # the simulator and the recorder take wrench_safe: a restarted
-        # filter answers only once both have matched it (else the bag and
-        # the log miss its first answers)
-        'startup_subscribers': 2,
     })
     st = scenario.initial_state
     sim = dict(plant, **{
@@ -613,7 +609,14 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                         f'{max(rec.sim_time_ns, 0) * 1e-9:.3f} s simulation time')
                 if c.name == 'cbf_filter' and restarts < max_filter_restarts:
                     restarts += 1
-                    children.append(Child(c.name, c.argv, env,
+                    # the simulator and the recorder take wrench_safe: the
+                    # new filter answers only once both have matched it
+                    # (else the bag and the log miss its first answers; at
+                    # the first start the simulator starts after the filter)
+                    argv = list(c.argv)
+                    if 'startup_subscribers:=2' not in argv:    # a restart's own
+                        argv += ['-p', 'startup_subscribers:=2']
+                    children.append(Child(c.name, argv, env,
                                           c.log_path + f'.restart{restarts}',
                                           c.stats_path + f'.restart{restarts}'))
                     note += f'; restarted it ({restarts}/{max_filter_restarts})'

@@ -188,6 +188,7 @@ BAD_PARAMETERS = [
     ('stale_fallback', 'pray', 'stale_fallback'),
     ('on_command_timeout', 'panic', 'on_command_timeout'),
     ('command_timeout_s', -1.0, 'command_timeout_s'),
+    ('startup_subscribers', -1, 'startup_subscribers'),
 ]
 
 
