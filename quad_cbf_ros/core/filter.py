@@ -248,8 +248,10 @@ class FilterConfig:
         attitude control needs at the vehicle's tilt, with the levelling
         torques of :class:`.controllers.BackupController`; beyond, and
         until a step meets the rows again, the backup's level-and-brake
-        command itself; 'least_violation': the least relaxation alone (and,
-        at zero thrust with the input box, a righting torque).
+        command itself (the force estimate compensated; on rotors made
+        realizable attitude first: roll/pitch torque, then thrust, then
+        yaw); 'least_violation': the least relaxation alone (and, at zero
+        thrust with the input box, a righting torque).
 
     """
 

@@ -122,8 +122,8 @@ PARAMETERS = {
                                     '(>= 0); 0 disables it.'),
     'startup_subscribers': (0, 'At start, wait (up to 5 s wall clock) until '
                                'wrench_safe has this many subscribers before taking '
-                               'any input (>= 0; read at start): a restarted filter '
-                               'then answers no one a recorder has not matched yet.'),
+                               'any input (>= 0; read at start), so that the first '
+                               'answers of a restarted filter reach a recorder too.'),
 }
 
 STALE_FALLBACKS = ('level_hover', 'zero_thrust', 'hold_last')
