@@ -167,6 +167,39 @@ def test_a_hint_that_ends_infeasible_is_solved_again_without_it():
     assert np.abs(res.command - ref.command).max() <= 1e-9 * (1.0 + np.abs(ref.command).max())
 
 
+def test_a_dense_failure_is_rescued_by_daqp():
+    """
+    An inverted vehicle 0.5 m above the floor, asymmetric frame: DAQP rescues.
+
+    The dense solver reports this step's (always feasible) QP infeasible:
+    the compiled step hands the same rows to DAQP, which finds the least
+    relaxation; the step is relaxed and rescued, not a fallback, and its
+    command realizable. (Found by the realizability property test.)
+    """
+    if 'daqp' not in qp.available_backends():
+        pytest.skip('daqp not installed')
+    from quad_cbf_ros.core.vehicle import IF750A
+    veh = replace(IF750A, rotor_positions_m=((0.6, 0.05), (-0.02, 0.45),
+                                             (-0.5, -0.03), (0.04, -0.55)),
+                  km_over_kf_m=2.0e-3, rotor_thrust_min_n=0.3,
+                  rotor_thrust_max_n=11.0)
+    x = np.array([0.0, 0.0, 2.5, 0.0, 0.0, 0.0, 0.9544764364125844,
+                  0.2982738863789326, 0.0027241581344718984, 0.0, 0.0, 0.0, 0.0])
+    u0 = np.array([0.0, 1.0, 0.0, 0.0])
+    ref = SafetyFilter(FilterConfig(box=BOX, vehicle=veh, solver='daqp',
+                                    recovery='least_violation')).step(x, u0)
+    for recovery in ('least_violation', 'backup'):
+        res = SafetyFilter(FilterConfig(box=BOX, vehicle=veh, solver='dense',
+                                        recovery=recovery)).step(x, u0)
+        assert res.status is FilterStatus.RELAXED and res.rescued
+        assert veh.rotor_violation(res.command) <= 1e-6
+        if recovery == 'least_violation':
+            assert res.slack_m == pytest.approx(ref.slack_m, rel=1e-6)
+    off = SafetyFilter(FilterConfig(box=BOX, vehicle=veh, solver='dense',
+                                    exact_rescue=False)).step(x, u0)
+    assert off.status is FilterStatus.FALLBACK and not off.rescued
+
+
 def solve(p, q, a, lo, hi):
     x = np.empty(len(p))
     act = np.zeros(len(p), dtype=np.int64)

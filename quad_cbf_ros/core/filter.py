@@ -198,7 +198,10 @@ class FilterConfig:
         Iteration limit of the QP solver (bounds the step's time).
     exact_rescue : bool
         With ``solver='osqp'``: when OSQP returns no verified command, solve
-        the same QP with DAQP (if installed) before falling back.
+        the same QP with DAQP (if installed) before falling back; with
+        ``solver='dense'``: when the compiled step's solver fails (reports
+        an always-feasible QP infeasible, rounding on nearly dependent
+        rows), the same with DAQP. ``FilterResult.rescued`` says so.
     rate_limit_rps : float > 0 or None
         omega_max of the body-rate barrier ``h_i = omega_max^2 - omega_i^2``
         (i = x, y); None (default) leaves it out. See :mod:`.extra_barriers`.
@@ -738,6 +741,11 @@ class SafetyFilter:
         if (self.config.solver == 'osqp' and self.config.exact_rescue
                 and 'daqp' in available_backends()):
             self._rescue = make_backend('daqp', n, mask, max_iter=iters)
+        # the compiled step's rescue when its dense solver fails (rare)
+        self._exact = None
+        if (self.config.solver == 'dense' and self.config.exact_rescue
+                and 'daqp' in available_backends()):
+            self._exact = make_backend('daqp', n, mask, max_iter=iters)
 
     def hover_command(self):
         """
@@ -976,10 +984,52 @@ class SafetyFilter:
         message = fk.MESSAGES[int(out[fk.O_MESSAGE])]
         if sin[fk.S_WITHOUT] == 1.0:
             message = f'{message}; without the recoverability rows'
-        return self._conclude(x, c, a, u0, cmd, g,
-                              out[fk.O_VERIFIED] == 1.0,
-                              out[fk.O_CONVERGED] == 1.0,
-                              int(out[fk.O_ITERS]), message, False, extra, t0)
+        verified = out[fk.O_VERIFIED] == 1.0
+        converged = out[fk.O_CONVERGED] == 1.0
+        iters = int(out[fk.O_ITERS])
+        rescued = False
+        if (cmd is None or not converged) and self._exact is not None:
+            # The dense solver failed on the step's always-feasible QP (a
+            # dependency decided by rounding on nearly dependent rotor rows,
+            # found by the realizability property test): the exact DAQP
+            # solves the same QPs through the Python step's methods, on the
+            # rows (and observer estimate) the kernel formed.
+            alt = self._exact_rescue(x, c, a, u0, extra)
+            if alt is not None:
+                cmd, g, verified, converged, more, msg = alt
+                iters += more
+                rescued = True
+                message = f'{message}; exact rescue: {msg}'
+        return self._conclude(x, c, a, u0, cmd, g, verified, converged,
+                              iters, message, rescued, extra, t0)
+
+    def _exact_rescue(self, x, c, a, u0, extra):
+        """
+        Solve the step's QPs again with DAQP; None if it finds no command.
+
+        Returns (cmd, rows at cmd, verified, converged, iterations, message).
+        """
+        a_s = a * self._inv_scale[:, None]
+        own = self._qp
+        self._qp = self._exact
+        try:
+            cmd, g, verified, converged, iters, message, _ = \
+                self._solve_rows(c, a, a_s, u0)
+            if extra and not (cmd is not None and verified):
+                self._tbox = self._limits
+                self._gate_active = False
+                alt = self._solve_rows(c, a, a_s, u0)
+                iters += alt[4]
+                if alt[0] is not None and (
+                        cmd is None or alt[2]
+                        or self._violation(alt[1]) < self._violation(g)):
+                    cmd, g, verified, converged, _, message, _ = alt
+                    message = f'{message}; without the recoverability rows'
+        finally:
+            self._qp = own
+        if cmd is None:
+            return None
+        return cmd, g, verified, converged, iters, message
 
     #: a least relaxation missing the rows by more than this (m) hands over
     #: to the backup controller
