@@ -829,6 +829,17 @@ class SafetyFilter:
                 self._recovering = False
                 return self._result(x, u0.copy(), FilterStatus.PASS_THROUGH,
                                     g, t0, 0, '')
+        cmd, g, verified, converged, iters, message, rescued = \
+            self._solve_step_rows(c, a, u0, extra)
+        return self._conclude(x, c, a, u0, cmd, g, verified, converged, iters,
+                              message, rescued, extra, t0)
+
+    def _solve_step_rows(self, c, a, u0, extra):
+        """
+        Solve the step's rows, with the recoverability rows if ``extra``.
+
+        Returns what :meth:`_attempt` returns, iterations summed.
+        """
         a_s = a * self._inv_scale[:, None]
         cmd, g, verified, converged, iters, message, rescued = \
             self._solve_rows(c, a, a_s, u0)
@@ -845,8 +856,7 @@ class SafetyFilter:
                     or self._violation(alt[1]) < self._violation(g)):
                 cmd, g, verified, converged, _, message, rescued = alt
                 message = f'{message}; without the recoverability rows'
-        return self._conclude(x, c, a, u0, cmd, g, verified, converged, iters,
-                              message, rescued, extra, t0)
+        return cmd, g, verified, converged, iters, message, rescued
 
     def _conclude(self, x, c, a, u0, cmd, g, verified, converged, iters,
                   message, rescued, extra, t0):
@@ -994,7 +1004,7 @@ class SafetyFilter:
             # found by the realizability property test): the exact DAQP
             # solves the same QPs through the Python step's methods, on the
             # rows (and observer estimate) the kernel formed.
-            alt = self._exact_rescue(x, c, a, u0, extra)
+            alt = self._exact_rescue(c, a, u0, extra)
             if alt is not None:
                 cmd, g, verified, converged, more, msg = alt
                 iters += more
@@ -1003,28 +1013,17 @@ class SafetyFilter:
         return self._conclude(x, c, a, u0, cmd, g, verified, converged,
                               iters, message, rescued, extra, t0)
 
-    def _exact_rescue(self, x, c, a, u0, extra):
+    def _exact_rescue(self, c, a, u0, extra):
         """
         Solve the step's QPs again with DAQP; None if it finds no command.
 
         Returns (cmd, rows at cmd, verified, converged, iterations, message).
         """
-        a_s = a * self._inv_scale[:, None]
         own = self._qp
         self._qp = self._exact
         try:
             cmd, g, verified, converged, iters, message, _ = \
-                self._solve_rows(c, a, a_s, u0)
-            if extra and not (cmd is not None and verified):
-                self._tbox = self._limits
-                self._gate_active = False
-                alt = self._solve_rows(c, a, a_s, u0)
-                iters += alt[4]
-                if alt[0] is not None and (
-                        cmd is None or alt[2]
-                        or self._violation(alt[1]) < self._violation(g)):
-                    cmd, g, verified, converged, _, message, _ = alt
-                    message = f'{message}; without the recoverability rows'
+                self._solve_step_rows(c, a, u0, extra)
         finally:
             self._qp = own
         if cmd is None:
