@@ -29,15 +29,13 @@ functions run as plain Python (about 15x slower, same results).
 """
 
 import math
-import os
 import threading
 import types
 import warnings
 
 import numpy as np
 
-#: environment variable: '0' never compiles, '1' must compile, else auto
-JIT_ENV = 'QUAD_CBF_JIT'
+from .jit import _jit_all, _mode, JIT_ENV  # noqa: F401 - JIT_ENV re-exported
 
 
 def body_params(vehicle):
@@ -284,22 +282,7 @@ def _jit_kernels():
     Each function is compiled from a copy that sees the compiled helpers
     in place of the Python ones; this module's functions stay plain Python.
     """
-    import numba
-    namespace = dict(globals())
-    out = {}
-    for name in _COMPILED:
-        func = globals()[name]
-        copy = types.FunctionType(func.__code__, namespace, name,
-                                  func.__defaults__, func.__closure__)
-        copy.__qualname__ = func.__qualname__
-        copy.__module__ = func.__module__
-        copy.__doc__ = func.__doc__
-        try:
-            jitted = numba.njit(cache=True)(copy)
-        except RuntimeError:           # no writable cache location
-            jitted = numba.njit(copy)
-        namespace[name] = jitted
-        out[name] = jitted
+    out = _jit_all({name: globals()[name] for name in _COMPILED})
     k = types.SimpleNamespace(compiled=True, rk4_hold=out['rk4_hold'],
                               rk4_rotors=out['rk4_rotors'], arg=_as_array)
     # compile (or load) now, for the argument types of dynamics and plant
@@ -328,18 +311,18 @@ def kernels():
         return _active
     with _lock:
         if _active is None:
-            mode = os.environ.get(JIT_ENV, '').strip().lower()
-            if mode in ('0', 'off', 'false', 'no'):
+            mode = _mode()
+            if mode == 'off':
                 _active = python_kernels()
             else:
                 try:
                     _active = _jit_kernels()
                 except ImportError:
-                    if mode in ('1', 'on', 'true', 'yes'):
+                    if mode == 'on':
                         raise
                     _active = python_kernels()
                 except Exception as exc:   # numba failed to compile them
-                    if mode in ('1', 'on', 'true', 'yes'):
+                    if mode == 'on':
                         raise
                     warnings.warn(f'quad_cbf_ros: numba could not compile the '
                                   f'simulation kernels ({exc!r:.200}); running '
