@@ -7,7 +7,7 @@ test_rotor_filter.py covers the rotor input set, the default.
 
 from dataclasses import replace
 
-from hypothesis import given, HealthCheck, settings, strategies as st
+from hypothesis import given, HealthCheck, settings
 import numpy as np
 import pytest
 from quad_cbf_ros.core.barriers import BarrierModel, SafeBox
@@ -16,6 +16,7 @@ from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
 from quad_cbf_ros.core.qp import available_backends, QPSolution, QPStatus
 from quad_cbf_ros.core.vehicle import IF750A
 from scipy.optimize import linprog
+from strategies import nominal_inputs, states_in
 
 BOX = SafeBox((-1.0, -1.0, 2.0), (1.0, 1.0, 6.0))
 SOLVERS = [{'solver': 'dense'}, {'solver': 'osqp'},
@@ -234,19 +235,8 @@ def test_each_weighting_is_optimal_for_its_own_norm(kw):
 
 # -- properties over random states in the safe set -------------------------
 
-finite = {'allow_nan': False, 'allow_infinity': False}
-state_strategy = st.tuples(
-    st.tuples(*[st.floats(lo + 0.02, hi - 0.02, **finite)
-                for lo, hi in zip(BOX.min_m, BOX.max_m)]),
-    st.tuples(*[st.floats(-1.5, 1.5, **finite)] * 3),
-    st.tuples(*[st.floats(-1.0, 1.0, **finite)] * 4).filter(
-        lambda q: np.linalg.norm(q) > 0.1),
-    st.tuples(*[st.floats(-4.0, 4.0, **finite)] * 3),
-).map(lambda t: State(t[0], t[1], t[2], t[3]).to_array())
-input_strategy = st.tuples(
-    st.floats(-5.0, 45.0, **finite),
-    st.floats(-6.0, 6.0, **finite), st.floats(-6.0, 6.0, **finite),
-    st.floats(-0.05, 0.05, **finite)).map(np.array)
+state_strategy = states_in(BOX)
+input_strategy = nominal_inputs()
 
 
 @pytest.mark.parametrize('kw', SOLVERS, ids=IDS)

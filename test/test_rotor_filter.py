@@ -21,6 +21,7 @@ from quad_cbf_ros.core.qp import available_backends
 from quad_cbf_ros.core.rotor_set import RotorInputSet
 from quad_cbf_ros.core.vehicle import IF750A, quad_layout, VehicleParams
 from scipy.optimize import linprog
+from strategies import nominal_inputs, states_in
 
 BOX = SafeBox((-1.0, -1.0, 2.0), (1.0, 1.0, 6.0))
 GAINS = BarrierGains()
@@ -99,19 +100,8 @@ def test_plus_frame_rows_are_pair_sums_and_the_torque_box():
 
 # -- properties of the filter ----------------------------------------------
 
-finite = {'allow_nan': False, 'allow_infinity': False}
-state_strategy = st.tuples(
-    st.tuples(*[st.floats(lo + 0.02, hi - 0.02, **finite)
-                for lo, hi in zip(BOX.min_m, BOX.max_m)]),
-    st.tuples(*[st.floats(-1.5, 1.5, **finite)] * 3),
-    st.tuples(*[st.floats(-1.0, 1.0, **finite)] * 4).filter(
-        lambda q: np.linalg.norm(q) > 0.1),
-    st.tuples(*[st.floats(-4.0, 4.0, **finite)] * 3),
-).map(lambda t: State(t[0], t[1], t[2], t[3]).to_array())
-input_strategy = st.tuples(
-    st.floats(-5.0, 45.0, **finite),
-    st.floats(-6.0, 6.0, **finite), st.floats(-6.0, 6.0, **finite),
-    st.floats(-0.05, 0.05, **finite)).map(np.array)
+state_strategy = states_in(BOX)
+input_strategy = nominal_inputs()
 _FILTERS = {}
 
 
