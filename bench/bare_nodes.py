@@ -44,6 +44,9 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
+# DDS stays on this machine when the script is started by hand too (its
+# parents, bench/ros_latency.py and the orchestrator, already set it)
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 ROLES = ('echo', 'filter', 'nominal', 'sim')
 #: node name each role runs under (its parameter file is that node's)
