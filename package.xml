@@ -30,8 +30,8 @@
     osqp (>= 1.0), daqp, pybullet, rosbags.
     Optional, not a dependency: numba (pip install numba==0.68.1, or
     Ubuntu's python3-numba) compiles the filter's step
-    (quad_cbf_ros/core/filter_kernel.py, used by cbf_filter: 20-50x faster)
-    and the offline simulation's kernels (quad_cbf_ros/core/kernels.py,
+    (quad_cbf_ros/core/filter/kernel.py, used by cbf_filter: 20-50x faster)
+    and the offline simulation's kernels (quad_cbf_ros/core/model/kernels.py,
     about 15x faster physics) on first use; without it the same code runs
     as plain Python with the same results.
   -->

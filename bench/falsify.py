@@ -87,18 +87,17 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from quad_cbf_ros.core.actuator import make_actuator  # noqa: E402
-from quad_cbf_ros.core.barriers import (  # noqa: E402
-    BarrierGains, BarrierModel, FACES, SafeBox)
-from quad_cbf_ros.core.controllers import PDGains, PDTracker  # noqa: E402
-from quad_cbf_ros.core.dynamics import rk4_step_fast  # noqa: E402
-from quad_cbf_ros.core.feasibility import row_margin  # noqa: E402
-from quad_cbf_ros.core.filter import (  # noqa: E402
-    FilterConfig, FilterStatus, SafetyFilter)
-from quad_cbf_ros.core.rotation import (  # noqa: E402
-    normalize_quaternion, quaternion_from_rotvec)
-from quad_cbf_ros.core.vehicle import (  # noqa: E402
-    IF750A, quad_layout, VehicleParams)
+from quad_cbf_ros.core.filter.barriers import (BarrierGains, BarrierModel, FACES,  # noqa: E402
+                                               SafeBox)
+from quad_cbf_ros.core.filter.feasibility import row_margin  # noqa: E402
+from quad_cbf_ros.core.filter.safety_filter import (FilterConfig, FilterStatus,  # noqa: E402
+                                                    SafetyFilter)
+from quad_cbf_ros.core.model.actuator import make_actuator  # noqa: E402
+from quad_cbf_ros.core.model.dynamics import rk4_step_fast  # noqa: E402
+from quad_cbf_ros.core.model.rotation import (normalize_quaternion,  # noqa: E402
+                                              quaternion_from_rotvec)
+from quad_cbf_ros.core.model.vehicle import IF750A, quad_layout, VehicleParams  # noqa: E402
+from quad_cbf_ros.core.scenarios.controllers import PDGains, PDTracker  # noqa: E402
 from scipy.optimize import linprog  # noqa: E402
 
 CONTROL_RATE_HZ = 200.0
@@ -247,7 +246,7 @@ def safe_set_margin(x, model, vehicle, vehicle_model, result=None):
     Return the LP margin (m) of the rows at x for the trial's input set.
 
     'ideal': :func:`lp_margin` over the input box; 'rotors': the bound of
-    :func:`quad_cbf_ros.core.feasibility.row_margin` over the rotor set
+    :func:`quad_cbf_ros.core.filter.feasibility.row_margin` over the rotor set
     (checked only where the box LP, a superset, leaves a margin). With a
     filter ``result`` the rows are those it enforced: shifted by its
     disturbance estimate, tightened by the estimate's bound.

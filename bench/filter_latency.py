@@ -60,9 +60,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from quad_cbf_ros.core.filter import FilterStatus, SafetyFilter  # noqa: E402
-from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
-from quad_cbf_ros.core.simulation import run_offline  # noqa: E402
+from quad_cbf_ros.core.filter.safety_filter import FilterStatus, SafetyFilter  # noqa: E402
+from quad_cbf_ros.core.scenarios.scenario import load_scenario  # noqa: E402
+from quad_cbf_ros.core.scenarios.simulation import run_offline  # noqa: E402
 
 #: The scenarios: name -> the configuration its YAML gives is the one of
 #: the row 'scenario'.
@@ -541,7 +541,7 @@ def main(argv=None):
     report = {'command_line': shlex.join([sys.executable] + sys.argv),
               'machine': machine_info(), 'source': source_info()}
     try:
-        from quad_cbf_ros.core import filter_kernel
+        from quad_cbf_ros.core.filter import kernel as filter_kernel
         compiled = filter_kernel.kernels().compiled
     except ImportError:                # a checkout before the dense solver
         compiled = None

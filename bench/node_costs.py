@@ -69,8 +69,8 @@ def main(argv=None):
     from nav_msgs.msg import Odometry
     from rclpy.parameter import Parameter
     from rclpy.serialization import deserialize_message, serialize_message
-    from quad_cbf_ros.core.scenario import load_scenario
-    from quad_cbf_ros.core.simulation import run_offline
+    from quad_cbf_ros.core.scenarios.scenario import load_scenario
+    from quad_cbf_ros.core.scenarios.simulation import run_offline
     from quad_cbf_ros.nodes import cbf_filter_node, nominal_nodes
     from quad_cbf_ros.nodes.cdr import OdometryWriter, parse_odometry, WrenchWriter
     from quad_cbf_ros.nodes.common import COMMAND_QOS, state_to_odometry_fields
@@ -101,7 +101,7 @@ def main(argv=None):
         report['cbf_filter_odom_us'] = float(np.median(t_odom)) * 1e-3
         report['cbf_filter_command_us_median_mean'] = (float(np.median(t_cmd)) * 1e-3,
                                                        float(np.mean(t_cmd)) * 1e-3)
-        from quad_cbf_ros.core.filter import SafetyFilter
+        from quad_cbf_ros.core.filter.safety_filter import SafetyFilter
         sf = SafetyFilter(sc.filter_config)
         report['filter_step_us_median_mean'] = _cpu_us(sf.step, list(zip(xs, us)))
         nom = nominal_nodes.make_pd_tracker()

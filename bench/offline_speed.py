@@ -3,8 +3,8 @@ Real-time factor of the offline simulation, and where its time goes.
 
 For each scenario (default: ``spiral`` and ``spiral_paper``, 80 s each, 1 kHz
 RK4, 200 Hz nominal and filter, the log and the metrics, no figures) this
-runs :func:`quad_cbf_ros.core.simulation.run_offline` and
-:func:`quad_cbf_ros.core.metrics.compute_metrics` ``--repeat`` times and
+runs :func:`quad_cbf_ros.core.scenarios.simulation.run_offline` and
+:func:`quad_cbf_ros.core.scenarios.metrics.compute_metrics` ``--repeat`` times and
 reports the real-time factor (simulated time / wall time; best and median),
 with the scenario's filter and with a trivial pass-through filter (the
 nominal command as the answer), which is what the rest of the loop allows.
@@ -14,7 +14,7 @@ processes than wall time), the best of the rounds, per control step: the
 filter is the run's time minus the pass-through run's (``filter_replayed``:
 a fresh SafetyFilter fed the logged states and nominal commands, alone);
 the nominal controller (fed the logged states) and the physics (a fresh
-:class:`quad_cbf_ros.core.plant.Plant` from each logged state with the
+:class:`quad_cbf_ros.core.model.plant.Plant` from each logged state with the
 logged safe command; for comparison ``physics_reference_numpy``: the
 actuator's wrenches and ``dynamics.rk4_step``) are replayed on the recorded
 run; the loop and the log are the rest of the pass-through run.
@@ -46,14 +46,14 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from quad_cbf_ros.core import kernels  # noqa: E402
-from quad_cbf_ros.core.actuator import make_actuator  # noqa: E402
-from quad_cbf_ros.core.dynamics import rk4_step  # noqa: E402
-from quad_cbf_ros.core.filter import FilterStatus, SafetyFilter  # noqa: E402
-from quad_cbf_ros.core.metrics import compute_metrics  # noqa: E402
-from quad_cbf_ros.core.plant import Plant  # noqa: E402
-from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
-from quad_cbf_ros.core.simulation import run_offline  # noqa: E402
+from quad_cbf_ros.core.filter.safety_filter import FilterStatus, SafetyFilter  # noqa: E402
+from quad_cbf_ros.core.model import kernels  # noqa: E402
+from quad_cbf_ros.core.model.actuator import make_actuator  # noqa: E402
+from quad_cbf_ros.core.model.dynamics import rk4_step  # noqa: E402
+from quad_cbf_ros.core.model.plant import Plant  # noqa: E402
+from quad_cbf_ros.core.scenarios.metrics import compute_metrics  # noqa: E402
+from quad_cbf_ros.core.scenarios.scenario import load_scenario  # noqa: E402
+from quad_cbf_ros.core.scenarios.simulation import run_offline  # noqa: E402
 
 #: the filter step time the issue's 50x goal leaves room for, s
 FILTER_BUDGET_S = 60e-6

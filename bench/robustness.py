@@ -56,15 +56,15 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from quad_cbf_ros.core.actuator import RotorActuator  # noqa: E402
-from quad_cbf_ros.core.barriers import SafeBox  # noqa: E402
-from quad_cbf_ros.core.controllers import PDTracker  # noqa: E402
-from quad_cbf_ros.core.dynamics import rk4_step, State  # noqa: E402
-from quad_cbf_ros.core.filter import (  # noqa: E402
-    FilterConfig, FilterStatus, SafetyFilter)
-from quad_cbf_ros.core.rotation import (  # noqa: E402
-    quaternion_from_rotvec, quaternion_multiply)
-from quad_cbf_ros.core.vehicle import IF750A  # noqa: E402
+from quad_cbf_ros.core.filter.barriers import SafeBox  # noqa: E402
+from quad_cbf_ros.core.filter.safety_filter import (FilterConfig, FilterStatus,  # noqa: E402
+                                                    SafetyFilter)
+from quad_cbf_ros.core.model.actuator import RotorActuator  # noqa: E402
+from quad_cbf_ros.core.model.dynamics import rk4_step, State  # noqa: E402
+from quad_cbf_ros.core.model.rotation import (quaternion_from_rotvec,  # noqa: E402
+                                              quaternion_multiply)
+from quad_cbf_ros.core.model.vehicle import IF750A  # noqa: E402
+from quad_cbf_ros.core.scenarios.controllers import PDTracker  # noqa: E402
 
 CONTROL_RATE_HZ = 200.0
 SUBSTEPS = 5

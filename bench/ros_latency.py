@@ -235,8 +235,8 @@ def run_latency(rate_hz, duration_s, states, target='filter'):
 
 def make_states():
     """Return (state, nominal) pairs of a spiral run near and at the walls."""
-    from quad_cbf_ros.core.scenario import load_scenario
-    from quad_cbf_ros.core.simulation import run_offline
+    from quad_cbf_ros.core.scenarios.scenario import load_scenario
+    from quad_cbf_ros.core.scenarios.simulation import run_offline
     sc = load_scenario('spiral').with_overrides(duration_s=60.0)
     log = run_offline(sc)
     keep = slice(6000, 12000)        # 30..60 s: half pass-through, half active
@@ -313,7 +313,7 @@ def _chain_executables(scenario, kind):
 
 def run_chain(kind, duration_s=80.0):
     """Run the lockstep spiral through run_ros with the real or a bare graph."""
-    from quad_cbf_ros.core.scenario import load_scenario
+    from quad_cbf_ros.core.scenarios.scenario import load_scenario
     from quad_cbf_ros.orchestrator import DEFAULT_RECORD, run_ros
     sc = load_scenario('spiral').with_overrides(duration_s=duration_s)
     out = tempfile.mkdtemp(prefix=f'rtf_{kind}_')

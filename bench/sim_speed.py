@@ -2,8 +2,8 @@
 
 import time
 
-from quad_cbf_ros.core.dynamics import State
-from quad_cbf_ros.core.vehicle import IF750A
+from quad_cbf_ros.core.model.dynamics import State
+from quad_cbf_ros.core.model.vehicle import IF750A
 from quad_cbf_ros.sim.pybullet_sim import PyBulletQuadSim
 
 

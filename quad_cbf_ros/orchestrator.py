@@ -440,7 +440,7 @@ def _message_class(type_name):
 
 def build_log(recorder):
     """Build the RunLog from the recorded topics, one row per odom tick."""
-    from .core.runlog import RunLog
+    from .core.scenarios.runlog import RunLog
     from .nodes.common import odometry_to_state, stamp_to_ns, wrench_to_command
     odom = {stamp_to_ns(m.header.stamp): m for m in recorder.messages('odom')}
     nom = {stamp_to_ns(m.header.stamp): m

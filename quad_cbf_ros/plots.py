@@ -119,7 +119,7 @@ def _rotation_matrices(quats):
     """
     Body-to-world matrices (N, 3, 3) of (N, 4) xyzw quaternions.
 
-    Same formula as :func:`quad_cbf_ros.core.rotation.rotation_matrix`,
+    Same formula as :func:`quad_cbf_ros.core.model.rotation.rotation_matrix`,
     vectorised; the quaternions are normalised first.
     """
     q = np.asarray(quats, dtype=float)
@@ -151,7 +151,7 @@ def euler_angles(quats):
     -------
     ndarray, shape (N, 3)
         Columns roll, pitch, yaw, from the formula of
-        :func:`quad_cbf_ros.core.rotation.euler_from_quaternion` followed by
+        :func:`quad_cbf_ros.core.model.rotation.euler_from_quaternion` followed by
         ``np.unwrap`` on each column. Unwrapping removes the 2 pi jumps of
         roll and yaw at +-180 deg, so a complete roll about x climbs through
         360 deg as one continuous line. Pitch lives in [-90, 90] deg and is

@@ -83,7 +83,7 @@ def _ticks(rec):
 
 def replay_core(rec, params_path):
     """Feed the recorded ticks into the ROS-free core; return {stamp: u}."""
-    from .core.filter import SafetyFilter
+    from .core.filter.safety_filter import SafetyFilter
     from .nodes.cbf_filter_node import PARAMETERS, settings_from_parameters
     from .nodes.common import odometry_fields_to_state
     values = {k: v for k, (v, _) in PARAMETERS.items()}
@@ -116,8 +116,7 @@ def replay_node(rec, params_path, timeout_s=5.0, log_path=None):
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry
     from rosgraph_msgs.msg import Clock
-    from .nodes.common import (CLOCK_QOS, COMMAND_QOS, make_executor, ns_to_stamp,
-                               ODOM_QOS)
+    from .nodes.common import CLOCK_QOS, COMMAND_QOS, make_executor, ns_to_stamp, ODOM_QOS
     ns = f'/replay_{os.getpid()}'
     log = open(log_path or os.devnull, 'wb')
     proc = subprocess.Popen(resolve_executable('cbf_filter')

@@ -28,7 +28,7 @@ ANIMATION_FILE = 'animation.gif'
 
 def build_parser():
     """Return the argparse parser of quad_cbf_run."""
-    from .core.scenario import BUILTIN_SCENARIOS
+    from .core.scenarios.scenario import BUILTIN_SCENARIOS
     p = argparse.ArgumentParser(
         prog='quad_cbf_run',
         description='Run a quadrotor CBF scenario and write log.csv, '
@@ -103,7 +103,7 @@ class ProgressBar:
 
 def write_outputs(log, scenario, out_dir, wall_time_s, plots=True, extra=None):
     """Write log.csv, metrics.json and figures; return the metrics dict."""
-    from .core.metrics import compute_metrics
+    from .core.scenarios.metrics import compute_metrics
     os.makedirs(out_dir, exist_ok=True)
     log.write_csv(os.path.join(out_dir, 'log.csv'))
     metrics = compute_metrics(log, scenario.filter_config.box,
@@ -139,7 +139,7 @@ def summary_line(metrics):
 def main(argv=None):
     """Entry point of quad_cbf_run; returns the process exit code."""
     args = build_parser().parse_args(argv)
-    from .core.scenario import load_scenario
+    from .core.scenarios.scenario import load_scenario
     try:
         scenario = load_scenario(args.config or args.scenario or 'spiral')
         scenario = scenario.with_overrides(args.duration, args.control_rate)
@@ -151,7 +151,7 @@ def main(argv=None):
     bar = ProgressBar(f'{scenario.name} ({args.backend})', enabled=not args.quiet)
     code = 0
     if args.backend == 'offline':
-        from .core.simulation import timed_run_offline
+        from .core.scenarios.simulation import timed_run_offline
         log, wall = timed_run_offline(scenario, progress=bar)
         extra = {}
     else:

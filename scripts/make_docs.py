@@ -27,8 +27,8 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from quad_cbf_ros.core.runlog import RunLog  # noqa: E402
-from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
+from quad_cbf_ros.core.scenarios.runlog import RunLog  # noqa: E402
+from quad_cbf_ros.core.scenarios.scenario import load_scenario  # noqa: E402
 
 SCENARIOS = ('spiral_paper', 'barrel_roll_paper', 'spiral', 'barrel_roll')
 FIGURES = ('trajectory_3d.png', 'positions.png', 'inputs.png', 'euler.png',

@@ -14,8 +14,8 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-73}"
 export PATH="${QUAD_CBF_VENV:-$root/.venv}/bin:$PATH"
 # compile the filter's kernels now (numba caches them on disk: about 20 s
-# once after a change of quad_cbf_ros/core/filter_kernel.py, 0.5 s after),
+# once after a change of quad_cbf_ros/core/filter/kernel.py, 0.5 s after),
 # so that no test, nor a node a test starts, compiles them against a timeout
 "${QUAD_CBF_VENV:-$root/.venv}/bin/python" -c \
-    'from quad_cbf_ros.core.filter import SafetyFilter; SafetyFilter()'
+    'from quad_cbf_ros.core.filter.safety_filter import SafetyFilter; SafetyFilter()'
 exec "${QUAD_CBF_VENV:-$root/.venv}/bin/python" -m pytest -q "$@"

@@ -2,7 +2,7 @@
 
 from hypothesis import strategies as st
 import numpy as np
-from quad_cbf_ros.core.dynamics import State
+from quad_cbf_ros.core.model.dynamics import State
 
 FINITE = {'allow_nan': False, 'allow_infinity': False}
 

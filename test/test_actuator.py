@@ -5,10 +5,9 @@ import math
 
 import numpy as np
 import pytest
-from quad_cbf_ros.core.actuator import (make_actuator, RotorActuator,
-                                        WrenchActuator)
-from quad_cbf_ros.core.dynamics import rk4_step, State
-from quad_cbf_ros.core.vehicle import IF750A, quad_layout
+from quad_cbf_ros.core.model.actuator import make_actuator, RotorActuator, WrenchActuator
+from quad_cbf_ros.core.model.dynamics import rk4_step, State
+from quad_cbf_ros.core.model.vehicle import IF750A, quad_layout
 
 LAGGED = replace(IF750A, motor_time_constant_s=0.03)
 DT_S = 1e-3

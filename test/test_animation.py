@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from quad_cbf_ros import animation  # noqa: I100
-from quad_cbf_ros.core.barriers import SafeBox
-from quad_cbf_ros.core.rotation import quaternion_from_euler, rotation_matrix
-from quad_cbf_ros.core.runlog import RunLog
+from quad_cbf_ros.core.filter.barriers import SafeBox
+from quad_cbf_ros.core.model.rotation import quaternion_from_euler, rotation_matrix
+from quad_cbf_ros.core.scenarios.runlog import RunLog
 
 Image = pytest.importorskip('PIL.Image')
 

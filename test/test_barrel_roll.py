@@ -6,19 +6,18 @@ from math import factorial, radians
 
 import numpy as np
 import pytest
-from quad_cbf_ros.core.barriers import BarrierGains, BarrierModel, SafeBox
-from quad_cbf_ros.core.dynamics import rk4_step, State
-from quad_cbf_ros.core.extra_barriers import BodyRateBarrier, spin_up_thrust
-from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
-from quad_cbf_ros.core.metrics import compute_metrics
-from quad_cbf_ros.core.qp import available_backends
-from quad_cbf_ros.core.rotation import (quaternion_conjugate,
-                                        quaternion_multiply,
-                                        rotvec_from_quaternion)
-from quad_cbf_ros.core.rotor_set import RotorInputSet
-from quad_cbf_ros.core.scenario import load_scenario, scenario_from_dict
-from quad_cbf_ros.core.simulation import run_offline
-from quad_cbf_ros.core.vehicle import IF750A
+from quad_cbf_ros.core.filter.barriers import BarrierGains, BarrierModel, SafeBox
+from quad_cbf_ros.core.filter.extra_barriers import BodyRateBarrier, spin_up_thrust
+from quad_cbf_ros.core.filter.qp import available_backends
+from quad_cbf_ros.core.filter.rotor_set import RotorInputSet
+from quad_cbf_ros.core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
+from quad_cbf_ros.core.model.dynamics import rk4_step, State
+from quad_cbf_ros.core.model.rotation import (quaternion_conjugate, quaternion_multiply,
+                                              rotvec_from_quaternion)
+from quad_cbf_ros.core.model.vehicle import IF750A
+from quad_cbf_ros.core.scenarios.metrics import compute_metrics
+from quad_cbf_ros.core.scenarios.scenario import load_scenario, scenario_from_dict
+from quad_cbf_ros.core.scenarios.simulation import run_offline
 import yaml
 
 BOX = SafeBox((-4.0, -4.0, 2.0), (4.0, 4.0, 13.0))

@@ -5,11 +5,10 @@ from math import factorial
 import numpy as np
 import pytest
 
-from quad_cbf_ros.core.barriers import (BarrierGains, BarrierModel,
-                                        ecbf_coefficients, FACES,
-                                        flat_derivatives, SafeBox)
-from quad_cbf_ros.core.dynamics import rk4_step, State
-from quad_cbf_ros.core.vehicle import IF750A
+from quad_cbf_ros.core.filter.barriers import (BarrierGains, BarrierModel, ecbf_coefficients,
+                                               FACES, flat_derivatives, SafeBox)
+from quad_cbf_ros.core.model.dynamics import rk4_step, State
+from quad_cbf_ros.core.model.vehicle import IF750A
 
 BOX = SafeBox((-1.0, -1.0, 2.0), (1.0, 1.0, 6.0))
 GAINS = BarrierGains()

@@ -91,7 +91,7 @@ def test_installed_cbf_filter_answers_a_nominal_command(workspace):
     import rclpy
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry
-    from quad_cbf_ros.core.dynamics import State
+    from quad_cbf_ros.core.model.dynamics import State
     from quad_cbf_ros.nodes.common import ns_to_stamp, state_to_odometry
     ctx = rclpy.Context()
     rclpy.init(context=ctx)

@@ -22,8 +22,10 @@ def _imports(path):
 
 
 def test_core_source_has_no_forbidden_import():
-    files = [f for f in os.listdir(CORE) if f.endswith('.py')]
-    assert len(files) >= 8
+    files = [os.path.relpath(os.path.join(d, f), CORE)
+             for d, _, names in os.walk(CORE) for f in names
+             if f.endswith('.py')]
+    assert len(files) >= 20
     for name in files:
         bad = set(_imports(os.path.join(CORE, name))) & set(FORBIDDEN)
         assert not bad, f'{name} imports {sorted(bad)}'
@@ -33,9 +35,11 @@ def test_importing_and_running_the_core_loads_no_ros():
     code = (
         'import sys\n'
         'import quad_cbf_ros.core as c\n'
-        'from quad_cbf_ros.core import (barriers, controllers, dynamics, '
-        'filter, metrics, qp, rotation, runlog, scenario, simulation, '
-        'vehicle)\n'
+        'from quad_cbf_ros.core import filter, model, scenarios\n'
+        'from quad_cbf_ros.core.filter import barriers, qp\n'
+        'from quad_cbf_ros.core.model import dynamics, rotation, vehicle\n'
+        'from quad_cbf_ros.core.scenarios import (controllers, metrics, '
+        'runlog, scenario, simulation)\n'
         's = scenario.load_scenario("spiral").with_overrides(duration_s=0.1)\n'
         'simulation.run_offline(s)\n'
         f'bad = [m for m in {FORBIDDEN!r} if m in sys.modules]\n'

@@ -19,11 +19,12 @@ import sys
 
 import numpy as np
 import pytest
-from quad_cbf_ros.core import filter_kernel as fk
-from quad_cbf_ros.core import qp
-from quad_cbf_ros.core.barriers import SafeBox
-from quad_cbf_ros.core.dynamics import State
-from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
+from quad_cbf_ros.core.filter import dense_qp as dq
+from quad_cbf_ros.core.filter import kernel as fk
+from quad_cbf_ros.core.filter import qp
+from quad_cbf_ros.core.filter.barriers import SafeBox
+from quad_cbf_ros.core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
+from quad_cbf_ros.core.model.dynamics import State
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BOX = SafeBox((-1.0, -1.0, 2.0), (1.0, 1.0, 6.0))
@@ -86,7 +87,7 @@ def test_the_solver_is_exact_on_the_filters_qps(qps):
         status, iters, n_act = K.qp_solve(p, q, a, lo, hi, a.shape[0], 500, x,
                                           hint, n_hint, act)
         assert sol.status is qp.QPStatus.SOLVED
-        assert status == fk.SOLVED and iters < 100
+        assert status == dq.SOLVED and iters < 100
         g = a @ x
         scale = 1.0 + np.abs(a) @ np.abs(x)
         # feasible to rounding (DAQP's own answers miss by up to ~1e-6)
@@ -113,7 +114,7 @@ def test_the_hint_changes_the_path_not_the_answer(qps):
         act = np.zeros(6, dtype=np.int64)
         K.qp_solve(p, q, a, lo, hi, m, 500, x0, act, 0, act)
         codes = rng.integers(0, 2 * m, 6)     # any rows, any sides
-        assert K.qp_solve(p, q, a, lo, hi, m, 500, x1, codes, 6, act)[0] == fk.SOLVED
+        assert K.qp_solve(p, q, a, lo, hi, m, 500, x1, codes, 6, act)[0] == dq.SOLVED
         assert np.abs(x1 - x0).max() <= 1e-9 * (1.0 + np.abs(x0).max())
 
 
@@ -150,7 +151,7 @@ def test_a_hint_that_ends_infeasible_is_solved_again_without_it():
     path solves it: the fourth step is the answer of a filter without a
     hint, to rounding.
     """
-    from quad_cbf_ros.core.vehicle import IF750A
+    from quad_cbf_ros.core.model.vehicle import IF750A
     veh = replace(IF750A, rotor_positions_m=((0.6, 0.05), (-0.02, 0.45),
                                              (-0.5, -0.03), (0.04, -0.55)),
                   km_over_kf_m=2.0e-3, rotor_thrust_min_n=0.3,
@@ -178,7 +179,7 @@ def test_a_dense_failure_is_rescued_by_daqp():
     """
     if 'daqp' not in qp.available_backends():
         pytest.skip('daqp not installed')
-    from quad_cbf_ros.core.vehicle import IF750A
+    from quad_cbf_ros.core.model.vehicle import IF750A
     veh = replace(IF750A, rotor_positions_m=((0.6, 0.05), (-0.02, 0.45),
                                              (-0.5, -0.03), (0.04, -0.55)),
                   km_over_kf_m=2.0e-3, rotor_thrust_min_n=0.3,
@@ -215,22 +216,22 @@ def test_degenerate_and_infeasible_qps():
     a = [[1.0, 0.0], [1.0, 1.0], [1.0, 1.0], [2.0, 2.0], [0.0, 1.0]]
     status, x = solve([2, 2], [-6, -6], a, [1.0, -big, -big, -big, -big],
                       [1.0, 2.0, 2.0, 4.0, big])
-    assert status == fk.SOLVED and np.allclose(x, (1.0, 1.0), atol=1e-12)
+    assert status == dq.SOLVED and np.allclose(x, (1.0, 1.0), atol=1e-12)
     # three rows through one vertex in 2-D (degenerate)
     a = [[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]
     status, x = solve([2, 2], [-6, -6], a, [-big] * 3, [0.0, 0.0, 0.0])
-    assert status == fk.SOLVED and np.allclose(x, 0.0, atol=1e-12)
+    assert status == dq.SOLVED and np.allclose(x, 0.0, atol=1e-12)
     # infeasible: z >= 1 and z <= 0; an all-zero row that cannot hold
     assert solve([2.0], [0.0], [[1.0], [1.0]], [1.0, -big], [big, 0.0])[0] == \
-        fk.INFEASIBLE
+        dq.INFEASIBLE
     assert solve([2.0, 2.0], [0.0, 0.0], [[0.0, 0.0]], [1.0], [big])[0] == \
-        fk.INFEASIBLE
+        dq.INFEASIBLE
     # the iteration limit is reported as such
     a = np.eye(2)
     x = np.empty(2)
     act = np.zeros(2, dtype=np.int64)
     assert K.qp_solve(np.ones(2), -np.ones(2) * 5, a, np.full(2, -big),
-                      np.zeros(2), 2, 1, x, act, 0, act)[0] == fk.MAX_ITER
+                      np.zeros(2), 2, 1, x, act, 0, act)[0] == dq.MAX_ITER
 
 
 def test_the_dense_backend_reports_failures_as_statuses():
@@ -313,8 +314,8 @@ def test_the_compiled_step_is_the_python_step(input_model, recovery):
 @pytest.fixture(scope='module')
 def barrel_roll_steps():
     """Return the barrel roll's states, times and nominals (offline, 8 s)."""
-    from quad_cbf_ros.core.scenario import load_scenario
-    from quad_cbf_ros.core.simulation import run_offline
+    from quad_cbf_ros.core.scenarios.scenario import load_scenario
+    from quad_cbf_ros.core.scenarios.simulation import run_offline
     sc = load_scenario('barrel_roll').with_overrides(duration_s=8.0)
     log = run_offline(sc)
     return sc.filter_config, list(zip(log.state, log.u_nom, log.t.tolist()))
@@ -348,9 +349,9 @@ def test_a_replaced_backend_is_used_through_the_python_step():
 def _run_digest(jit):
     code = (
         'import hashlib, numpy as np\n'
-        'from quad_cbf_ros.core import filter_kernel\n'
-        'from quad_cbf_ros.core.scenario import load_scenario\n'
-        'from quad_cbf_ros.core.simulation import run_offline\n'
+        'from quad_cbf_ros.core.filter import kernel as filter_kernel\n'
+        'from quad_cbf_ros.core.scenarios.scenario import load_scenario\n'
+        'from quad_cbf_ros.core.scenarios.simulation import run_offline\n'
         's = load_scenario("spiral").with_overrides(duration_s=3.0)\n'
         'log = run_offline(s)\n'
         'st = {str(v) for v in log.status}\n'
@@ -376,7 +377,7 @@ def test_a_second_process_loads_the_compiled_step_from_the_cache():
     pytest.importorskip('numba')
     code = (
         'import json\n'
-        'from quad_cbf_ros.core.filter import SafetyFilter\n'
+        'from quad_cbf_ros.core.filter.safety_filter import SafetyFilter\n'
         'f = SafetyFilter()\n'
         'k = f._kernel.filter_step\n'
         'print(json.dumps([f._kernel.compiled, sum(k.stats.cache_hits.values()),'
@@ -393,7 +394,7 @@ def test_a_second_process_loads_the_compiled_step_from_the_cache():
 
 
 def test_a_paper_scenario_keeps_osqp():
-    from quad_cbf_ros.core.scenario import load_scenario
+    from quad_cbf_ros.core.scenarios.scenario import load_scenario
     for name in ('spiral_paper', 'barrel_roll_paper'):
         cfg = load_scenario(name).filter_config
         assert cfg.solver == 'osqp' and cfg.input_model == 'box'

@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from quad_cbf_ros.core import dynamics
+from quad_cbf_ros.core.model import dynamics
 
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                      'bench')

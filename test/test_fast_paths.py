@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from quad_cbf_ros.core.controllers import _cross
-from quad_cbf_ros.core.rotation import rotation_matrix
+from quad_cbf_ros.core.model.rotation import rotation_matrix
+from quad_cbf_ros.core.scenarios.controllers import _cross
 
 
 def test_cross_is_np_cross_bit_for_bit():
@@ -17,8 +17,8 @@ def test_cross_is_np_cross_bit_for_bit():
 
 def test_pybullet_step_is_the_rotate_with_numpy_step_bit_for_bit():
     p = pytest.importorskip('pybullet')
-    from quad_cbf_ros.core.dynamics import State
-    from quad_cbf_ros.core.vehicle import IF750A
+    from quad_cbf_ros.core.model.dynamics import State
+    from quad_cbf_ros.core.model.vehicle import IF750A
     from quad_cbf_ros.sim.pybullet_sim import PyBulletQuadSim
     start = State.from_euler((0.0, 0.0, 3.0), (0.2, -0.1, 0.0), (0.3, -0.2, 0.5),
                              (1.0, -2.0, 0.5))

@@ -9,24 +9,21 @@ import sys
 
 import numpy as np
 import pytest
-from quad_cbf_ros.core import kernels
-from quad_cbf_ros.core.actuator import (apply_matrix, make_actuator,
-                                        RotorActuator)
-from quad_cbf_ros.core.controllers import (HoverController, PDGains, PDTracker,
-                                           SpiralReference)
-from quad_cbf_ros.core.dynamics import rk4_hold_fast, rk4_step, rk4_step_fast
-from quad_cbf_ros.core.filter import SafetyFilter
-from quad_cbf_ros.core.metrics import body_rotation_total, count_rolls
-from quad_cbf_ros.core.plant import Plant
-from quad_cbf_ros.core.rotation import (normalize_quaternion,
-                                        quaternion_conjugate,
-                                        quaternion_from_rotvec,
-                                        quaternion_multiply, rotation_matrix,
-                                        rotvec_from_quaternion)
-from quad_cbf_ros.core.runlog import RunLog
-from quad_cbf_ros.core.scenario import load_scenario
-from quad_cbf_ros.core.simulation import run_offline
-from quad_cbf_ros.core.vehicle import IF750A, quad_layout, VehicleParams
+from quad_cbf_ros.core.filter.safety_filter import SafetyFilter
+from quad_cbf_ros.core.model import kernels
+from quad_cbf_ros.core.model.actuator import apply_matrix, make_actuator, RotorActuator
+from quad_cbf_ros.core.model.dynamics import rk4_hold_fast, rk4_step, rk4_step_fast
+from quad_cbf_ros.core.model.plant import Plant
+from quad_cbf_ros.core.model.rotation import (normalize_quaternion, quaternion_conjugate,
+                                              quaternion_from_rotvec, quaternion_multiply,
+                                              rotation_matrix, rotvec_from_quaternion)
+from quad_cbf_ros.core.model.vehicle import IF750A, quad_layout, VehicleParams
+from quad_cbf_ros.core.scenarios.controllers import (HoverController, PDGains, PDTracker,
+                                                     SpiralReference)
+from quad_cbf_ros.core.scenarios.metrics import body_rotation_total, count_rolls
+from quad_cbf_ros.core.scenarios.runlog import RunLog
+from quad_cbf_ros.core.scenarios.scenario import load_scenario
+from quad_cbf_ros.core.scenarios.simulation import run_offline
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DT_S = 1e-3
@@ -336,7 +333,8 @@ def test_importing_and_controlling_loads_no_compiler():
     """A node (controllers, filter, scenario) never imports numba."""
     out = _python(
         'import sys\n'
-        'from quad_cbf_ros.core import (controllers, dynamics, plant, '
+        'from quad_cbf_ros.core.model import dynamics, plant\n'
+        'from quad_cbf_ros.core.scenarios import (controllers, '
         'scenario, simulation)\n'
         'import numpy as np\n'
         'x = np.array([0, 0, 3, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0])\n'
@@ -349,7 +347,8 @@ def test_importing_and_controlling_loads_no_compiler():
 def test_without_numba_the_kernels_are_plain_python():
     out = _python(
         'import sys\n'
-        'from quad_cbf_ros.core import kernels, scenario, simulation\n'
+        'from quad_cbf_ros.core.model import kernels\n'
+        'from quad_cbf_ros.core.scenarios import scenario, simulation\n'
         's = scenario.load_scenario("spiral").with_overrides(duration_s=0.05)\n'
         'simulation.run_offline(s)\n'
         'print(kernels.kernels().compiled, "numba" in sys.modules)\n',

@@ -14,7 +14,7 @@ pytest.importorskip('rclpy')
 pytest.importorskip('pybullet')
 
 from quad_cbf_ros.bag import read_bag, topic_counts  # noqa: E402, I100
-from quad_cbf_ros.core.runlog import RunLog  # noqa: E402
+from quad_cbf_ros.core.scenarios.runlog import RunLog  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 pytestmark = pytest.mark.slow

@@ -10,11 +10,11 @@ from dataclasses import replace
 from hypothesis import given, HealthCheck, settings
 import numpy as np
 import pytest
-from quad_cbf_ros.core.barriers import BarrierModel, SafeBox
-from quad_cbf_ros.core.dynamics import State
-from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
-from quad_cbf_ros.core.qp import available_backends, QPSolution, QPStatus
-from quad_cbf_ros.core.vehicle import IF750A
+from quad_cbf_ros.core.filter.barriers import BarrierModel, SafeBox
+from quad_cbf_ros.core.filter.qp import available_backends, QPSolution, QPStatus
+from quad_cbf_ros.core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
+from quad_cbf_ros.core.model.dynamics import State
+from quad_cbf_ros.core.model.vehicle import IF750A
 from scipy.optimize import linprog
 from strategies import nominal_inputs, states_in
 
@@ -170,7 +170,7 @@ def test_solver_failure_gives_the_documented_fallback(status):
 
 
 def test_osqp_backend_reports_garbage_as_a_status():
-    from quad_cbf_ros.core.qp import OsqpBackend
+    from quad_cbf_ros.core.filter.qp import OsqpBackend
     b = OsqpBackend(2, np.ones((1, 2), dtype=bool))
     sol = b.solve(np.array([2.0, 2.0]), np.zeros(2), np.array([[np.nan, 1.0]]),
                   np.array([0.0]), np.array([1.0]))

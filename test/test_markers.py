@@ -10,8 +10,8 @@ rclpy = pytest.importorskip('rclpy')
 
 from geometry_msgs.msg import WrenchStamped  # noqa: E402, I100
 from nav_msgs.msg import Odometry  # noqa: E402
-from quad_cbf_ros.core.barriers import SafeBox  # noqa: E402
-from quad_cbf_ros.core.dynamics import State  # noqa: E402
+from quad_cbf_ros.core.filter.barriers import SafeBox  # noqa: E402
+from quad_cbf_ros.core.model.dynamics import State  # noqa: E402
 from quad_cbf_ros.nodes import cbf_filter_node, markers  # noqa: E402
 from quad_cbf_ros.nodes.common import ns_to_stamp, state_to_odometry  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402

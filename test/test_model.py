@@ -5,11 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from quad_cbf_ros.core import rotation as rot
-from quad_cbf_ros.core.dynamics import derivative, integrate, rk4_step, State
-from quad_cbf_ros.core.vehicle import (IF750A, rotor_speeds_squared,
-                                       VehicleParams,
-                                       wrench_from_rotor_speeds_squared)
+from quad_cbf_ros.core.model import rotation as rot
+from quad_cbf_ros.core.model.dynamics import derivative, integrate, rk4_step, State
+from quad_cbf_ros.core.model.vehicle import (IF750A, rotor_speeds_squared, VehicleParams,
+                                             wrench_from_rotor_speeds_squared)
 
 
 def test_if750a_is_table_one():

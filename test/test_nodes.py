@@ -10,13 +10,12 @@ rclpy = pytest.importorskip('rclpy')
 
 from geometry_msgs.msg import WrenchStamped  # noqa: E402, I100
 from nav_msgs.msg import Odometry  # noqa: E402
-from quad_cbf_ros.core.dynamics import State  # noqa: E402
-from quad_cbf_ros.core.filter import FilterConfig  # noqa: E402
-from quad_cbf_ros.core.rotation import quaternion_from_euler  # noqa: E402
+from quad_cbf_ros.core.filter.safety_filter import FilterConfig  # noqa: E402
+from quad_cbf_ros.core.model.dynamics import State  # noqa: E402
+from quad_cbf_ros.core.model.rotation import quaternion_from_euler  # noqa: E402
 from quad_cbf_ros.nodes import cbf_filter_node  # noqa: E402
-from quad_cbf_ros.nodes.common import (  # noqa: E402
-    InputRejected, ns_to_stamp, odometry_to_state, ParameterError,
-    state_to_odometry)
+from quad_cbf_ros.nodes.common import (InputRejected, ns_to_stamp, odometry_to_state,  # noqa: E402
+                                       ParameterError, state_to_odometry)
 from rcl_interfaces.msg import SetParametersResult  # noqa: E402, F401
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
@@ -457,7 +456,7 @@ def test_config_file_matches_the_node_defaults():
 @pytest.mark.parametrize('name', ['spiral', 'barrel_roll', 'barrel_roll_paper'])
 def test_the_ros_graph_runs_the_scenarios_own_filter(name):
     """Scenario -> node parameters -> FilterConfig is the identity."""
-    from quad_cbf_ros.core.scenario import load_scenario
+    from quad_cbf_ros.core.scenarios.scenario import load_scenario
     from quad_cbf_ros.orchestrator import node_parameters
     sc = load_scenario(name)
     values = {k: v for k, (v, _) in cbf_filter_node.PARAMETERS.items()}

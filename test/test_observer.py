@@ -7,13 +7,13 @@ import sys
 
 import numpy as np
 import pytest
-from quad_cbf_ros.core.actuator import RotorActuator
-from quad_cbf_ros.core.barriers import BarrierGains, BarrierModel, SafeBox
-from quad_cbf_ros.core.controllers import HoverController
-from quad_cbf_ros.core.dynamics import rk4_step, State
-from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
-from quad_cbf_ros.core.observer import DisturbanceObserver
-from quad_cbf_ros.core.vehicle import IF750A
+from quad_cbf_ros.core.filter.barriers import BarrierGains, BarrierModel, SafeBox
+from quad_cbf_ros.core.filter.observer import DisturbanceObserver
+from quad_cbf_ros.core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
+from quad_cbf_ros.core.model.actuator import RotorActuator
+from quad_cbf_ros.core.model.dynamics import rk4_step, State
+from quad_cbf_ros.core.model.vehicle import IF750A
+from quad_cbf_ros.core.scenarios.controllers import HoverController
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(
     os.path.abspath(__file__))), 'bench'))

@@ -11,12 +11,12 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from quad_cbf_ros import plots  # noqa: E402
-from quad_cbf_ros.core.barriers import SafeBox  # noqa: E402
-from quad_cbf_ros.core.rotation import (  # noqa: E402
-    euler_from_quaternion, quaternion_from_euler)
-from quad_cbf_ros.core.runlog import RunLog  # noqa: E402
-from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
-from quad_cbf_ros.core.simulation import run_offline  # noqa: E402
+from quad_cbf_ros.core.filter.barriers import SafeBox  # noqa: E402
+from quad_cbf_ros.core.model.rotation import (euler_from_quaternion,  # noqa: E402
+                                              quaternion_from_euler)
+from quad_cbf_ros.core.scenarios.runlog import RunLog  # noqa: E402
+from quad_cbf_ros.core.scenarios.scenario import load_scenario  # noqa: E402
+from quad_cbf_ros.core.scenarios.simulation import run_offline  # noqa: E402
 
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 

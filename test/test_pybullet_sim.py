@@ -6,10 +6,10 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from quad_cbf_ros.core.dynamics import OMEGA, POS, QUAT, rk4_step, State, VEL
-from quad_cbf_ros.core.rotation import (quaternion_conjugate, quaternion_multiply,
-                                        rotation_matrix, rotvec_from_quaternion)
-from quad_cbf_ros.core.vehicle import IF750A, quad_layout, VehicleParams
+from quad_cbf_ros.core.model.dynamics import OMEGA, POS, QUAT, rk4_step, State, VEL
+from quad_cbf_ros.core.model.rotation import (quaternion_conjugate, quaternion_multiply,
+                                              rotation_matrix, rotvec_from_quaternion)
+from quad_cbf_ros.core.model.vehicle import IF750A, quad_layout, VehicleParams
 
 pytest.importorskip('pybullet')
 

@@ -9,9 +9,8 @@ pytest.importorskip('rclpy')
 
 from quad_cbf_ros import replay  # noqa: E402, I100
 from quad_cbf_ros.bag import topic_counts  # noqa: E402
-from quad_cbf_ros.core.barriers import BarrierModel  # noqa: E402
-from quad_cbf_ros.nodes.cbf_filter_node import (  # noqa: E402
-    PARAMETERS, settings_from_parameters)
+from quad_cbf_ros.core.filter.barriers import BarrierModel  # noqa: E402
+from quad_cbf_ros.nodes.cbf_filter_node import PARAMETERS, settings_from_parameters  # noqa: E402
 from quad_cbf_ros.nodes.common import odometry_fields_to_state  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data', 'replay')

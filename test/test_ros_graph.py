@@ -11,10 +11,10 @@ import pytest
 pytest.importorskip('rclpy')
 pytest.importorskip('pybullet')
 
-from quad_cbf_ros.core.runlog import CSV_HEADER, RunLog  # noqa: E402, I100
-from quad_cbf_ros.core.scenario import load_scenario  # noqa: E402
-from quad_cbf_ros.core.simulation import run_offline  # noqa: E402
-from quad_cbf_ros.core.metrics import compute_metrics  # noqa: E402, I100
+from quad_cbf_ros.core.scenarios.metrics import compute_metrics  # noqa: E402, I100
+from quad_cbf_ros.core.scenarios.runlog import CSV_HEADER, RunLog  # noqa: E402, I100
+from quad_cbf_ros.core.scenarios.scenario import load_scenario  # noqa: E402
+from quad_cbf_ros.core.scenarios.simulation import run_offline  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 pytestmark = pytest.mark.slow

@@ -4,7 +4,7 @@ The safety filter on the rotor input set (``input_model='rotors'``, default).
 Every returned command must be one the four rotors can make (thrusts in
 range to 1e-6 N, checked on ``A^-1 u``) and lie in the input box; a step is
 relaxed only when an LP over the rotor set proves that no realizable command
-meets the rows (:func:`quad_cbf_ros.core.feasibility.row_margin`); the rest
+meets the rows (:func:`quad_cbf_ros.core.filter.feasibility.row_margin`); the rest
 as for the input box.
 """
 
@@ -13,13 +13,13 @@ from dataclasses import replace
 from hypothesis import given, HealthCheck, settings, strategies as st
 import numpy as np
 import pytest
-from quad_cbf_ros.core.barriers import BarrierGains, BarrierModel, SafeBox
-from quad_cbf_ros.core.dynamics import State
-from quad_cbf_ros.core.feasibility import row_margin
-from quad_cbf_ros.core.filter import FilterConfig, FilterStatus, SafetyFilter
-from quad_cbf_ros.core.qp import available_backends
-from quad_cbf_ros.core.rotor_set import RotorInputSet
-from quad_cbf_ros.core.vehicle import IF750A, quad_layout, VehicleParams
+from quad_cbf_ros.core.filter.barriers import BarrierGains, BarrierModel, SafeBox
+from quad_cbf_ros.core.filter.feasibility import row_margin
+from quad_cbf_ros.core.filter.qp import available_backends
+from quad_cbf_ros.core.filter.rotor_set import RotorInputSet
+from quad_cbf_ros.core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
+from quad_cbf_ros.core.model.dynamics import State
+from quad_cbf_ros.core.model.vehicle import IF750A, quad_layout, VehicleParams
 from scipy.optimize import linprog
 from strategies import nominal_inputs, states_in
 

@@ -12,12 +12,11 @@ import os
 
 import numpy as np
 import pytest
-from quad_cbf_ros.core.metrics import compute_metrics, count_rolls
-from quad_cbf_ros.core.rotation import quaternion_from_rotvec
-from quad_cbf_ros.core.runlog import RunLog
-from quad_cbf_ros.core.scenario import (load_scenario, Plant,
-                                        scenario_from_dict)
-from quad_cbf_ros.core.simulation import run_offline
+from quad_cbf_ros.core.model.rotation import quaternion_from_rotvec
+from quad_cbf_ros.core.scenarios.metrics import compute_metrics, count_rolls
+from quad_cbf_ros.core.scenarios.runlog import RunLog
+from quad_cbf_ros.core.scenarios.scenario import load_scenario, Plant, scenario_from_dict
+from quad_cbf_ros.core.scenarios.simulation import run_offline
 import yaml
 
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data')
@@ -84,7 +83,7 @@ def test_the_filter_on_the_input_box_is_as_before():
     today's filter with ``input_model: box`` (and no state times, so no
     observer), every command is the same to the last bit.
     """
-    from quad_cbf_ros.core.filter import SafetyFilter
+    from quad_cbf_ros.core.filter.safety_filter import SafetyFilter
     ref = np.load(os.path.join(DATA, 'box_mode_reference.npz'))
     for name in ('spiral_paper', 'barrel_roll_paper'):
         cfg = load_scenario(name).filter_config
@@ -180,8 +179,8 @@ def test_scenario_errors_name_the_key(tmp_path):
 def test_a_start_outside_the_safe_set_is_driven_back_inside(start, expect_relaxed):
     """Outside the box, or inside but outside C_1..C_4 (rushing at a wall)."""
     from dataclasses import replace
-    from quad_cbf_ros.core.dynamics import State
-    from quad_cbf_ros.core.scenario import NominalSpec
+    from quad_cbf_ros.core.model.dynamics import State
+    from quad_cbf_ros.core.scenarios.scenario import NominalSpec
     sc = load_scenario('spiral_paper')
     hover = (sc.vehicle.hover_thrust_n, 0.0, 0.0, 0.0)
     sc = replace(sc, initial_state=State(**start), duration_s=6.0,

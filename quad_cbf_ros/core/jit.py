@@ -1,8 +1,8 @@
 """
 Optional compilation of the filter's plain-Python kernels with numba.
 
-The kernels (:mod:`.dense_qp`, :mod:`.filter_kernel`, the observer's
-update in :mod:`.observer`) are ordinary Python functions on float64
+The kernels (:mod:`.filter.dense_qp`, :mod:`.filter.kernel`, the observer's
+update in :mod:`.filter.observer`) are ordinary Python functions on float64
 arrays and floats. :func:`compiled` returns them compiled with numba when
 numba is installed, else the same functions as they are: same source, same
 floating-point operations in the same order (no ``fastmath``), so the

@@ -35,14 +35,13 @@ import time
 import numpy as np
 
 from .cdr import parse_odometry, parse_wrench, StepStatusWriter, WrenchWriters
-from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str,
-                     COMMAND_QOS, declare_all, InputRejected, ns_to_stamp,
-                     ODOM_QOS, odometry_fields_to_state, ParameterError,
-                     run_node, vehicle_from_parameters, vehicle_parameters,
+from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str, COMMAND_QOS,
+                     declare_all, InputRejected, ns_to_stamp, ODOM_QOS, odometry_fields_to_state,
+                     ParameterError, run_node, vehicle_from_parameters, vehicle_parameters,
                      wrench_fields_to_command, write_stats)
-from ..core.barriers import BarrierGains, SafeBox
-from ..core.controllers import HoverController, open_loop_hover
-from ..core.filter import FilterConfig, FilterStatus, SafetyFilter
+from ..core.filter.barriers import BarrierGains, SafeBox
+from ..core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
+from ..core.scenarios.controllers import HoverController, open_loop_hover
 
 NODE_NAME = 'cbf_filter'
 _F = FilterConfig()

@@ -38,7 +38,7 @@ import numpy as np
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
                        ReliabilityPolicy)
 
-from ..core.rotation import rotation_matrix
+from ..core.model.rotation import rotation_matrix
 
 COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
                          reliability=ReliabilityPolicy.RELIABLE,
@@ -283,7 +283,7 @@ def vehicle_parameters(fields=VEHICLE_ROTORS):
     one source of defaults); lists flattened for ROS (rotor positions as
     8 numbers, directions as integers).
     """
-    from ..core.vehicle import VehicleParams
+    from ..core.model.vehicle import VehicleParams
     veh = VehicleParams()
     out = {}
     for f in fields:
@@ -300,7 +300,7 @@ def vehicle_parameters(fields=VEHICLE_ROTORS):
 
 def vehicle_from_parameters(v):
     """Build VehicleParams from the vehicle.* and limits.* parameters present in v."""
-    from ..core.vehicle import VehicleParams
+    from ..core.model.vehicle import VehicleParams
     kw = {}
     try:
         for field, name in VEHICLE_PARAMETER_NAMES.items():

@@ -13,13 +13,11 @@ messages, without building rclpy message objects on every tick.
 """
 
 from .cdr import parse_odometry, WrenchWriter
-from .common import (as_float, as_floats, as_list, as_str, COMMAND_QOS,
-                     declare_all, InputRejected, ODOM_QOS,
-                     odometry_fields_to_state, ParameterError, run_node,
-                     VEHICLE_BODY, vehicle_from_parameters, vehicle_parameters,
-                     write_stats)
-from ..core.controllers import (BARREL_ROLL_COMMAND, ConstantCommand, PDGains,
-                                PDTracker, SpiralReference)
+from .common import (as_float, as_floats, as_list, as_str, COMMAND_QOS, declare_all, InputRejected,
+                     ODOM_QOS, odometry_fields_to_state, ParameterError, run_node, VEHICLE_BODY,
+                     vehicle_from_parameters, vehicle_parameters, write_stats)
+from ..core.scenarios.controllers import (BARREL_ROLL_COMMAND, ConstantCommand, PDGains, PDTracker,
+                                          SpiralReference)
 
 _R = SpiralReference()
 _G = PDGains()

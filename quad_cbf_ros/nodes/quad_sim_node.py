@@ -35,13 +35,12 @@ message objects on every tick.
 import time
 
 from .cdr import ClockWriter, OdometryWriter, parse_wrench
-from .common import (as_bool, as_float, as_floats, as_int, as_str, CLOCK_QOS,
-                     COMMAND_QOS, declare_all, InputRejected, ODOM_QOS,
-                     ParameterError, run_node, state_to_odometry_fields,
-                     vehicle_from_parameters, vehicle_parameters, VEHICLE_ROTORS,
-                     wrench_fields_to_command, write_stats)
-from ..core.actuator import ACTUATORS
-from ..core.dynamics import State
+from .common import (as_bool, as_float, as_floats, as_int, as_str, CLOCK_QOS, COMMAND_QOS,
+                     declare_all, InputRejected, ODOM_QOS, ParameterError, run_node,
+                     state_to_odometry_fields, vehicle_from_parameters, vehicle_parameters,
+                     VEHICLE_ROTORS, wrench_fields_to_command, write_stats)
+from ..core.model.actuator import ACTUATORS
+from ..core.model.dynamics import State
 
 NODE_NAME = 'quad_sim'
 

@@ -5,12 +5,12 @@ This is the only module of the package that imports :mod:`pybullet`.
 
 The vehicle is a single free-floating link (a ``btMultiBody`` with no
 joints) whose inertial frame is the body frame of
-:mod:`quad_cbf_ros.core.dynamics`. PyBullet integrates semi-implicit Euler,
+:mod:`quad_cbf_ros.core.model.dynamics`. PyBullet integrates semi-implicit Euler,
 so expect ``O(dt)`` differences from the RK4 model of the core. What it
 takes to make PyBullet simulate exactly eq. (1):
 
 * Actuation (``actuator='rotors'``, the default): the command goes through
-  the rotors of :class:`quad_cbf_ros.core.actuator.RotorActuator` (allocation
+  the rotors of :class:`quad_cbf_ros.core.model.actuator.RotorActuator` (allocation
   inverse, first-order lag, thrust range), and on every physics step
   (PyBullet clears external forces after each ``stepSimulation``) each
   rotor's thrust is applied along body z *at its arm position* and the
@@ -45,9 +45,9 @@ import numpy as np
 import pybullet as p
 
 from .urdf import is_physical_inertia, write_quadrotor_urdf
-from ..core.actuator import make_actuator
-from ..core.dynamics import OMEGA, POS, QUAT, State, STATE_SIZE, VEL
-from ..core.rotation import rotation_matrix
+from ..core.model.actuator import make_actuator
+from ..core.model.dynamics import OMEGA, POS, QUAT, State, STATE_SIZE, VEL
+from ..core.model.rotation import rotation_matrix
 
 # Limit on every velocity coordinate (m/s, rad/s) instead of Bullet's 100.
 MAX_VELOCITY = 1e9
@@ -73,7 +73,7 @@ class PyBulletQuadSim:
     vehicle : VehicleParams
         Mass, inertia and gravity of the simulated body.
     initial_state : State or array_like of shape (13,)
-        Start state in the layout of :mod:`quad_cbf_ros.core.dynamics`.
+        Start state in the layout of :mod:`quad_cbf_ros.core.model.dynamics`.
     physics_rate_hz : float
         Physics steps per second; the step is ``1 / physics_rate_hz`` s.
     actuator : str

@@ -14,13 +14,13 @@ outcome is a :class:`QPSolution` whose ``status`` says what happened.
   default is 1e-3) with solution polishing and at most 500 iterations. Its
   answers are not trusted as such: the filter aims 1 mm inside every row,
   verifies each answer on the true rows, and hands the QP to DAQP when OSQP
-  stops short (see :mod:`quad_cbf_ros.core.filter`).
+  stops short (see :mod:`quad_cbf_ros.core.filter.safety_filter`).
 * :class:`DaqpBackend`: DAQP, a dual active-set method that returns exact
   (machine-precision) solutions of small dense QPs; optional, used when the
   ``daqp`` module is installed and the filter is configured with
   ``solver='daqp'``.
 * :class:`DenseBackend`: this package's dual active-set solver
-  (:func:`.filter_kernel.qp_solve`, Goldfarb-Idnani for a diagonal
+  (:func:`.dense_qp.qp_solve`, Goldfarb-Idnani for a diagonal
   Hessian), exact like DAQP, warm-started from the last active set,
   compiled with numba when available; ``solver='dense'``.
 """
@@ -197,7 +197,7 @@ class DaqpBackend:
 
 
 class DenseBackend:
-    """The package's dense dual active-set solver (see :mod:`.filter_kernel`)."""
+    """The package's dense dual active-set solver (see :mod:`.dense_qp`)."""
 
     name = 'dense'
 
@@ -209,8 +209,8 @@ class DenseBackend:
 
     def __init__(self, n, mask, max_iter=500):
         """Keep the sizes; the solver needs no set-up."""
-        from . import filter_kernel
-        self._solve = filter_kernel.kernels().qp_solve
+        from . import kernel
+        self._solve = kernel.kernels().qp_solve
         self.n = n
         self.m = np.asarray(mask).shape[0]
         self._max_iter = int(max_iter)

@@ -37,12 +37,12 @@ import os
 
 import numpy as np
 
-from .actuator import ACTUATORS
-from .barriers import BarrierGains, SafeBox
 from .controllers import ConstantCommand, PDGains, PDTracker, SpiralReference
-from .dynamics import State
-from .filter import FilterConfig
-from .vehicle import _scalar, _vec, VehicleParams
+from ..filter.barriers import BarrierGains, SafeBox
+from ..filter.safety_filter import FilterConfig
+from ..model.actuator import ACTUATORS
+from ..model.dynamics import State
+from ..model.vehicle import _scalar, _vec, VehicleParams
 
 PACKAGE = 'quad_cbf_ros'
 BUILTIN_SCENARIOS = ('spiral', 'barrel_roll', 'spiral_paper',
@@ -61,7 +61,7 @@ def config_dir():
     if env:
         return env
     here = os.path.dirname(os.path.abspath(__file__))
-    src = os.path.normpath(os.path.join(here, '..', '..', 'config'))
+    src = os.path.normpath(os.path.join(here, '..', '..', '..', 'config'))
     if os.path.isfile(os.path.join(src, os.pardir, 'package.xml')):
         return src
     try:

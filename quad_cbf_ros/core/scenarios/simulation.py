@@ -17,11 +17,11 @@ import time
 
 import numpy as np
 
-from .actuator import make_actuator
-from .dynamics import rk4_step
-from .filter import SafetyFilter
-from .plant import Plant
 from .runlog import RunLog
+from ..filter.safety_filter import SafetyFilter
+from ..model.actuator import make_actuator
+from ..model.dynamics import rk4_step
+from ..model.plant import Plant
 
 
 def run_offline(scenario, progress=None, safety_filter=None):

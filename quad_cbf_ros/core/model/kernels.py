@@ -35,7 +35,7 @@ import warnings
 
 import numpy as np
 
-from .jit import _jit_all, _mode, JIT_ENV  # noqa: F401 - JIT_ENV re-exported
+from ..jit import _jit_all, _mode, JIT_ENV  # noqa: F401 - JIT_ENV re-exported
 
 
 def body_params(vehicle):

@@ -35,7 +35,7 @@ import math
 
 import numpy as np
 
-from .vehicle import _vec
+from ..model.vehicle import _vec
 
 #: Face order used by every (6, ...) array in the package.
 FACES = ('x_min', 'x_max', 'y_min', 'y_max', 'z_min', 'z_max')
@@ -146,7 +146,7 @@ def flat_derivatives(x, u, vehicle):
     Parameters
     ----------
     x : array (13,)
-        Flat state, see :mod:`quad_cbf_ros.core.dynamics`.
+        Flat state, see :mod:`quad_cbf_ros.core.model.dynamics`.
     u : array (4,)
         [f_T (N), tau (N m, body)].
     vehicle : VehicleParams
@@ -158,7 +158,7 @@ def flat_derivatives(x, u, vehicle):
         r'', r''', r'''' in m/s^2, m/s^3, m/s^4.
 
     """
-    from .rotation import rotation_matrix
+    from ..model.rotation import rotation_matrix
     R = rotation_matrix(x[6:10])
     w_b = np.asarray(x[10:13], dtype=float)
     j = np.asarray(vehicle.inertia_kgm2)

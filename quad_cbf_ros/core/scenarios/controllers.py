@@ -17,9 +17,9 @@ import math
 
 import numpy as np
 
-from .kernels import clip_box
-from .rotation import rotation_matrix
-from .vehicle import _scalar, _vec, IF750A
+from ..model.kernels import clip_box
+from ..model.rotation import rotation_matrix
+from ..model.vehicle import _scalar, _vec, IF750A
 
 BARREL_ROLL_COMMAND = (19.67, 0.0, -5.13, 0.0)
 
@@ -319,7 +319,7 @@ def open_loop_hover(vehicle, quaternion_xyzw, max_tilt_rad=math.radians(60.0)):
     60 deg, i.e. at most twice the hover thrust), ``m G`` beyond (more would
     push a strongly tilted vehicle sideways). Clipped to the input box.
     """
-    from .rotation import tilt_angle
+    from ..model.rotation import tilt_angle
     tilt = tilt_angle(quaternion_xyzw)
     f = vehicle.hover_thrust_n
     if tilt <= max_tilt_rad:

@@ -62,7 +62,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import filter_kernel as fk
+from . import kernel as fk
 
 #: time constant of the innovations' running variance, s
 NOISE_WINDOW_S = 1.0
@@ -100,7 +100,7 @@ class DisturbanceObserver:
     Build it from the filter's vehicle and its settings; call
     :meth:`update` with each state, its time and the command that was
     applied since the previous state. The update is
-    :func:`.filter_kernel.observer_update` on the observer's state vector
+    :func:`.kernel.observer_update` on the observer's state vector
     (compiled with numba when available, see :mod:`.jit`); the filter's
     compiled step runs the same function on the same vector.
     """

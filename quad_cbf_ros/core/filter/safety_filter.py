@@ -12,7 +12,7 @@ nominal command ``u0 = [f0, tau0]``, the filter returns::
                    u_min <= u <= u_max
 
 with ``X_a = [r, r', r'', r''', r'''']_a`` from the flat-output relations of
-eq. (5) (see :mod:`quad_cbf_ros.core.barriers`) and ``W = weights`` (the
+eq. (5) (see :mod:`quad_cbf_ros.core.filter.barriers`) and ``W = weights`` (the
 paper's unweighted norm is ``W = (1, 1, 1, 1)``). The box may be shrunk by
 ``margin_m`` on every face.
 
@@ -61,11 +61,11 @@ So there is one always-feasible QP per step, and no solver infeasibility
 detection (slow and unreliable on these nearly degenerate problems).
 
 Solvers. The QP above is solved by ``solver='dense'`` (the default), the
-package's dual active-set method (:func:`.filter_kernel.qp_solve`, exact to
+package's dual active-set method (:func:`.kernel.qp_solve`, exact to
 rounding), and then the whole step up to its decision (rows, observer,
 pass-through test, thrust interval, the QP's assembly, the rotor regions,
 recovery and verification of the command) runs as one compiled kernel,
-:func:`.filter_kernel.filter_step`: the same QP and the same steps as the
+:func:`.kernel.filter_step`: the same QP and the same steps as the
 methods below, in plain floats (``test/test_dense_qp.py`` holds the two
 against each other). ``'osqp'`` (ADMM, with the exact DAQP rescue) and
 ``'daqp'`` solve the same QP through the methods below.
@@ -95,7 +95,7 @@ Recoverability barriers (optional, off by default)
 --------------------------------------------------
 Two more barriers keep an aggressive nominal (the barrel roll) from
 driving the vehicle into states where no command meets the box rows
-(see :mod:`quad_cbf_ros.core.extra_barriers` and docs/barrel_roll.md):
+(see :mod:`quad_cbf_ros.core.filter.extra_barriers` and docs/barrel_roll.md):
 
 * ``rate_limit_rps``: ``h_i = omega_max^2 - omega_i^2`` (body x, y). Its
   condition is a bound on tau_i alone, enforced by tightening the torque
@@ -125,14 +125,14 @@ import time
 
 import numpy as np
 
-from . import filter_kernel as fk
+from . import kernel as fk
 from .barriers import BarrierGains, BarrierModel, FACES, SafeBox
-from .controllers import BackupController
 from .extra_barriers import BodyRateBarrier, FlipGate
 from .observer import DisturbanceEstimate, DisturbanceObserver
 from .qp import available_backends, INF, make_backend, QPStatus
 from .rotor_set import RotorInputSet
-from .vehicle import _scalar, _vec, VehicleParams
+from ..model.vehicle import _scalar, _vec, VehicleParams
+from ..scenarios.controllers import BackupController
 
 
 #: the filter's input sets, see FilterConfig.input_model
@@ -181,9 +181,9 @@ class FilterConfig:
         The box is shrunk by this much on every face.
     solver : str
         'dense' (default): the package's dual active-set solver
-        (:func:`.filter_kernel.qp_solve`, exact, compiled with numba when
+        (:func:`.kernel.qp_solve`, exact, compiled with numba when
         installed), and without the rate and gate rows the whole step as
-        one compiled kernel (:func:`.filter_kernel.filter_step`); 'osqp'
+        one compiled kernel (:func:`.kernel.filter_step`); 'osqp'
         (the paper reproduction's: ADMM with the DAQP rescue) or 'daqp'.
     row_tolerance : float > 0
         Largest true-row violation (row units) accepted as satisfied.
@@ -633,11 +633,11 @@ class SafetyFilter:
 
     def _setup_kernel(self):
         """
-        Set up the compiled step (:func:`.filter_kernel.filter_step`).
+        Set up the compiled step (:func:`.kernel.filter_step`).
 
         It implements :meth:`step` up to the decision (rows, observer,
         pass-through test, the attempts and their QPs, solved with
-        :func:`.filter_kernel.qp_solve`, and without the recoverability
+        :func:`.kernel.qp_solve`, and without the recoverability
         rows when they cannot be met); the rate barrier's torque box and
         the gate's row are formed here (:meth:`_set_rate_box`,
         :meth:`_set_gate_row`), and the decision, the recovery and the
@@ -770,7 +770,7 @@ class SafetyFilter:
         Parameters
         ----------
         x : array (13,)
-            Flat state (see :mod:`quad_cbf_ros.core.dynamics`), finite, unit
+            Flat state (see :mod:`quad_cbf_ros.core.model.dynamics`), finite, unit
             quaternion.
         u_nominal : array (4,)
             Nominal [f_T (N), tau_x, tau_y, tau_z (N m, body)], finite.
@@ -1066,7 +1066,7 @@ class SafetyFilter:
         term, ``J (w_n^2 theta a - 2 zeta w_n omega) + omega x J omega``,
         clipped to the torque box of the step.
         """
-        from .rotation import rotation_matrix
+        from ..model.rotation import rotation_matrix
         R = rotation_matrix(x[6:10])
         z_b = R[:, 2]
         axis = np.array((z_b[1], -z_b[0], 0.0))          # z_B x z_I (world)

@@ -1,0 +1,1 @@
+"""The vehicle model: parameters, rotations, eq. (1), actuators, fast kernels."""

@@ -1,0 +1,1 @@
+"""The scenarios: nominal controllers, definitions, offline runs, metrics, logs."""
