@@ -14,7 +14,8 @@ if BENCH not in sys.path:
     # a plain import, so that spawned workers find the module too
     sys.path.insert(0, BENCH)
 
-import falsify  # noqa: E402, I100
+from falsification import trial  # noqa: E402, I100
+import falsify  # noqa: E402
 
 SEED = 2024
 TRIALS = 24
@@ -28,15 +29,15 @@ def campaign():
 
 def test_trials_fly_the_cores_fast_step():
     """No copy of the physics: the core's step, bit-identical to rk4_step."""
-    assert falsify.rk4_step_fast is dynamics.rk4_step_fast
-    assert not hasattr(falsify, '_derivative')
+    assert trial.rk4_step_fast is dynamics.rk4_step_fast
+    assert not hasattr(trial, '_derivative')
     rng = np.random.default_rng(5)
     for _ in range(100):
         veh = falsify.draw_vehicle(rng)
         x = rng.normal(size=13) * rng.uniform(0.1, 10.0)
         x[6:10] /= np.linalg.norm(x[6:10])
         u = rng.normal(size=4) * 10.0
-        assert np.array_equal(falsify.rk4_step_fast(x, u, 1e-3, veh),
+        assert np.array_equal(trial.rk4_step_fast(x, u, 1e-3, veh),
                               dynamics.rk4_step(x, u, 1e-3, veh))
 
 

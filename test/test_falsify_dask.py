@@ -28,7 +28,8 @@ FALSIFY = os.path.join(BENCH, 'falsify.py')
 if BENCH not in sys.path:
     sys.path.insert(0, BENCH)
 
-import falsify  # noqa: E402, I100
+from falsification import engines  # noqa: E402, I100
+import falsify  # noqa: E402
 
 SEED = 11
 TRIALS = 8
@@ -297,19 +298,19 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path):
 
 def test_a_worker_with_other_code_or_versions_is_refused():
     job = (0, falsify.trial_seed(SEED, 0), 0.05, 'osqp', None, 'rotors', ())
-    index, rec = falsify._run_on_worker(job, falsify.fingerprint())
+    index, rec = engines._run_on_worker(job, engines.fingerprint())
     assert index == 0 and rec['seed'] == job[1] and rec['control_steps'] == 10
-    other = dict(falsify.fingerprint(), numpy='0.0.0')
+    other = dict(engines.fingerprint(), numpy='0.0.0')
     other['quad_cbf_ros.core'] = '0' * 16
-    with pytest.raises(falsify.WorkerMismatch) as err:
-        falsify._run_on_worker(job, other)
+    with pytest.raises(engines.WorkerMismatch) as err:
+        engines._run_on_worker(job, other)
     msg = str(err.value)
     assert "numpy: client '0.0.0', worker" in msg
     assert 'quad_cbf_ros.core' in msg and 'scipy' not in msg
 
 
 def test_fingerprint_covers_the_code_and_the_numerics():
-    fp = falsify.fingerprint()
+    fp = engines.fingerprint()
     assert set(fp) == {'python', 'machine', 'numpy', 'scipy', 'osqp', 'daqp',
                        'falsify.py', 'quad_cbf_ros.core'}
     assert all(fp.values()), fp

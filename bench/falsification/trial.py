@@ -1,0 +1,210 @@
+"""
+One trial: what it draws from its seed, flown by the filter and RK4.
+
+The nominal and the filter run at :data:`CONTROL_RATE_HZ`, the command is
+held over :data:`SUBSTEPS` RK4 steps and the box violation is measured
+after each of them.
+"""
+
+import math
+import time
+
+import numpy as np
+from quad_cbf_ros.core.filter.barriers import BarrierModel
+from quad_cbf_ros.core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
+from quad_cbf_ros.core.model.actuator import make_actuator
+from quad_cbf_ros.core.model.dynamics import rk4_step_fast
+
+from .draws import draw_box, draw_gains, draw_initial_state, draw_vehicle
+from .nominals import draw_nominal
+from .safe_set import safe_set_margin
+
+CONTROL_RATE_HZ = 200.0
+SUBSTEPS = 5                       # RK4 at 1 kHz
+VIOLATION_THRESHOLD_M = 1.0e-3     # a trial "violates" beyond this
+#: what a trial flies (see run_trial)
+VEHICLE_MODELS = ('rotors', 'ideal')
+#: steps without the guarantee that are checked with the LP, per trial
+MAX_LP_CHECKS = 50
+#: an LP margin above this (m) means the rows could have been met
+FEASIBLE_MARGIN_M = 1.0e-6
+
+
+def build_trial(seed, duration_s=None, kind=None, vehicle_model='rotors'):
+    """
+    Draw everything of trial ``seed``; return a dict of its ingredients.
+
+    Independent generators (spawned from the seed) draw the set-up, the
+    nominal and the initial state, so the parts do not shift each other.
+    """
+    ss = np.random.SeedSequence(int(seed))
+    r_setup, r_nominal, r_state = (np.random.default_rng(s)
+                                   for s in ss.spawn(3))
+    box = draw_box(r_setup)
+    gains = draw_gains(r_setup)
+    vehicle = draw_vehicle(r_setup)
+    drawn_duration = float(r_setup.uniform(5.0, 10.0))
+    duration = drawn_duration if duration_s is None else float(duration_s)
+    model = BarrierModel(box, gains, vehicle)
+    x0, margin, rej_01, rej_lp = draw_initial_state(r_state, box, model,
+                                                    vehicle, vehicle_model)
+    nominal, kind, info = draw_nominal(r_nominal, box, vehicle, duration,
+                                       kind)
+    return {'box': box, 'gains': gains, 'vehicle': vehicle,
+            'duration_s': duration, 'model': model, 'x0': x0,
+            'lp_margin_m': margin, 'rejected_c01': rej_01,
+            'rejected_lp': rej_lp, 'nominal': nominal, 'kind': kind,
+            'nominal_info': info}
+
+
+def _violation(r, lo, hi):
+    """Return (Euclidean distance outside the box, smallest face margin)."""
+    out = 0.0
+    margin = math.inf
+    for ri, li, hi_ in zip(r, lo, hi):
+        d = li - ri if ri < li else (ri - hi_ if ri > hi_ else 0.0)
+        out += d * d
+        margin = min(margin, ri - li, hi_ - ri)
+    return math.sqrt(out), margin
+
+
+def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
+              vehicle_model='rotors', filter_options=()):
+    """
+    Simulate trial ``seed``; return its record (a JSON-able dict).
+
+    ``vehicle_model``: 'rotors' (default) flies the drawn vehicle's four
+    rotors (through ``core.actuator``) with the filter's default
+    configuration (rotor input set, disturbance observer fed the state's
+    time); 'ideal' applies the commanded wrench and filters on the input
+    box without the observer, as the paper does.
+    ``filter_options``: (name, value) pairs of FilterConfig fields that
+    replace its defaults (e.g. ``(('recovery', 'least_violation'),)``).
+    ``kind`` forces the nominal's kind (see :func:`draw_nominal`). With
+    ``trace`` the record also holds 'trace': per physics step the time,
+    the control step's status and the barriers v_0..v_4 (m) of every face
+    with the held command.
+    """
+    wall0 = time.perf_counter()
+    tr = build_trial(seed, duration_s, kind, vehicle_model)
+    box, vehicle, model = tr['box'], tr['vehicle'], tr['model']
+    ideal = vehicle_model == 'ideal'
+    filt = SafetyFilter(FilterConfig(
+        box=box, gains=tr['gains'], vehicle=vehicle, solver=solver,
+        input_model='box' if ideal else 'rotors', **dict(filter_options)))
+    nominal = tr['nominal']
+    # Q_k of every (face, order): barriers / q_fo are in metres
+    q_fo = np.repeat(model.q, 2, axis=0)
+    lo, hi = box.min_m, box.max_m
+    dt_c = 1.0 / CONTROL_RATE_HZ
+    dt_p = dt_c / SUBSTEPS
+    actuator = make_actuator('wrench' if ideal else 'rotors', vehicle, dt_p)
+    n = int(round(tr['duration_s'] * CONTROL_RATE_HZ))
+    x = tr['x0'].copy()
+    counts = {s.value: 0 for s in FilterStatus}
+    max_viol, max_viol_t = 0.0, 0.0
+    min_margin = _violation(x[0:3].tolist(), lo, hi)[1]
+    min_barrier = math.inf
+    max_slack = 0.0
+    max_tilt = 0.0
+    guarantee_all = True
+    first_relaxed_t = None
+    first_fallback_t = None
+    first_lost_t = None
+    rescued = 0
+    max_solve = 0.0
+    lp_checks = 0
+    first_lost_margin = None
+    unneeded = []
+    trace_rows = [] if trace else None
+    for k in range(n):
+        t = k * dt_c
+        u0 = np.asarray(nominal(t, x), dtype=float)
+        res = filt.step(x, u0, t_s=None if ideal else t)
+        counts[res.status.value] += 1
+        rescued += res.rescued
+        max_solve = max(max_solve, res.solve_time_s)
+        if not res.guarantee:
+            guarantee_all = False
+        if res.status is FilterStatus.RELAXED and first_relaxed_t is None:
+            first_relaxed_t = t
+        if res.status is FilterStatus.FALLBACK and first_fallback_t is None:
+            first_fallback_t = t
+        if not res.guarantee and first_lost_t is None:
+            first_lost_t = t
+        if not res.guarantee and lp_checks < MAX_LP_CHECKS:
+            # was some admissible command able to meet every row here?
+            lp_checks += 1
+            m = safe_set_margin(x, model, vehicle, vehicle_model, res)
+            if first_lost_margin is None:
+                first_lost_margin = m
+            if m > FEASIBLE_MARGIN_M:
+                unneeded.append(round(t, 6))
+        max_slack = max(max_slack, res.slack_m)
+        min_barrier = min(min_barrier, float((res.barriers / q_fo).min()))
+        cmd = res.command
+        if trace:
+            trace_rows.append((t, t, k, res.status.value, res.slack_m,
+                               model.barrier_values(x, cmd) / q_fo, x.copy(),
+                               cmd.copy(), u0))
+        for j, wrench in enumerate(actuator.wrenches(cmd, SUBSTEPS)):
+            x = rk4_step_fast(x, wrench, dt_p, vehicle)
+            r = x[0:3].tolist()
+            viol, margin = _violation(r, lo, hi)
+            min_margin = min(min_margin, margin)
+            if viol > max_viol:
+                max_viol, max_viol_t = viol, t + (j + 1) * dt_p
+            qx, qy = float(x[6]), float(x[7])
+            max_tilt = max(max_tilt, math.acos(
+                max(-1.0, min(1.0, 1.0 - 2.0 * (qx * qx + qy * qy)))))
+            if trace:
+                trace_rows.append((t + (j + 1) * dt_p, t, k, res.status.value,
+                                   res.slack_m,
+                                   model.barrier_values(x, cmd) / q_fo,
+                                   x.copy(), cmd.copy(), u0))
+    final_viol = _violation(x[0:3].tolist(), lo, hi)[0]
+    veh = vehicle
+    record = {
+        'seed': int(seed),
+        'vehicle_model': vehicle_model,
+        'filter_options': dict(filter_options),
+        'kind': tr['kind'],
+        'nominal': tr['nominal_info'],
+        'duration_s': tr['duration_s'],
+        'solver': solver,
+        'box': {'min_m': list(box.min_m), 'max_m': list(box.max_m)},
+        'gains': {'p_xy': list(tr['gains'].p_xy), 'p_z': list(tr['gains'].p_z)},
+        'vehicle': {'mass_kg': veh.mass_kg,
+                    'inertia_kgm2': list(veh.inertia_kgm2),
+                    'u_min': list(veh.u_min), 'u_max': list(veh.u_max)},
+        'initial_state': tr['x0'].tolist(),
+        'initial_lp_margin_m': tr['lp_margin_m'],
+        'rejected_c01': tr['rejected_c01'],
+        'rejected_lp': tr['rejected_lp'],
+        'max_violation_m': max_viol,
+        'max_violation_t_s': max_viol_t,
+        'final_violation_m': final_viol,
+        'min_face_margin_m': min_margin,
+        'min_barrier_m': min_barrier,
+        'relaxed': counts['relaxed'] > 0,
+        'relaxed_steps': counts['relaxed'],
+        'first_relaxed_t_s': first_relaxed_t,
+        'max_slack_m': max_slack,
+        'fallback_steps': counts['fallback'],
+        'first_fallback_t_s': first_fallback_t,
+        'first_lost_guarantee_t_s': first_lost_t,
+        'first_lost_lp_margin_m': first_lost_margin,
+        'lost_steps_lp_checked': lp_checks,
+        'lost_but_feasible_t_s': unneeded,
+        'active_steps': counts['active'],
+        'pass_through_steps': counts['pass_through'],
+        'rescued_steps': int(rescued),
+        'guarantee_every_step': guarantee_all,
+        'max_tilt_deg': math.degrees(max_tilt),
+        'control_steps': n,
+        'max_step_time_s': max_solve,
+        'wall_s': time.perf_counter() - wall0,
+    }
+    if trace:
+        record['trace'] = trace_rows
+    return record
