@@ -4,9 +4,10 @@ The dense solver (``solver='dense'``, the default) and the compiled step.
 * :func:`qp_solve` against DAQP on thousands of the filter's own QPs
   (recorded from steps on random states: active, degenerate, relaxed, the
   rotor regions and the input box), and on hand-made degenerate ones;
-* the compiled step (:func:`filter_step`) against the Python step on the
-  same solver: the same statuses and commands, with and without the
-  observer, rotors and input box, the rate barrier and the flip gate;
+* the step (:func:`filter_step`, one implementation) on the dense solver
+  against the same step handed DAQP or OSQP for the same assembled QPs:
+  the same statuses and commands, with and without the observer, rotors
+  and input box, the rate barrier and the flip gate;
 * without numba the same source gives the same answers, bit for bit;
 * a process after the first loads the machine code from numba's cache.
 """
@@ -64,8 +65,9 @@ def recorded_qps():
     rng = np.random.default_rng(5)
     for im in ('rotors', 'box'):
         for wild in (False, True):
-            f = SafetyFilter(FilterConfig(box=BOX, solver='daqp', input_model=im))
-            f._qp = Recorder(6, f._a_qp != 0.0)
+            cfg = FilterConfig(box=BOX, solver='daqp', input_model=im)
+            mask = SafetyFilter(cfg)._a_qp != 0.0
+            f = SafetyFilter(cfg, backend=Recorder(6, mask))
             for x, u0 in random_pairs(rng, 500, wild):
                 f.step(x, u0)
     return rec
@@ -244,28 +246,24 @@ def test_the_dense_backend_reports_failures_as_statuses():
     assert sol.status is not qp.QPStatus.SOLVED
 
 
-# -- the compiled step against the Python step -------------------------------
+# -- the step on the dense solver against the step handed another solver ----
 
-def python_twin(cfg):
-    """Return the same filter, stepping in Python (its QPs on the same solver)."""
-    f = SafetyFilter(cfg)
-    f._kernel = None
-    return f
-
-
-def assert_same_steps(cfg, pairs, tol=1e-9, share=0.005):
+def assert_same_steps(cfg, pairs, other='daqp', tol=1e-9, share=0.005):
     """
-    Step a compiled and a Python filter through ``pairs``; compare them.
+    Step the default filter and the same one on solver ``other``; compare.
 
-    The two compute the same QPs with the same solver, but numpy's BLAS
-    sums a row in another order than the kernel's loops, so the data can
-    differ in the last bits, and a decision on a knife edge (a region end,
-    two candidates of equal cost) can then go the other way: at most
-    ``share`` of the steps may differ by more than ``tol``; each of those
-    is a valid answer of its own status. Returns the statuses seen.
+    Both run the one step (:func:`.kernel.filter_step`) on the same
+    assembled QPs; only the solver differs. Two exact solvers agree to
+    rounding, and a decision on a knife edge (a region end, two candidates
+    of equal cost) can then go the other way: at most ``share`` of the
+    steps may differ by more than ``tol`` (each a valid answer of its own
+    status). With OSQP (tolerance 1e-6) ``tol`` must be wider. Returns the
+    statuses seen.
     """
-    fk_, fp = SafetyFilter(cfg), python_twin(cfg)
-    assert fk_._kernel is not None and fp._kernel is None
+    if other == 'daqp' and 'daqp' not in qp.available_backends():
+        pytest.skip('daqp not installed')
+    fk_, fp = SafetyFilter(cfg), SafetyFilter(replace(cfg, solver=other))
+    assert fk_._qp is None and fp._qp is not None
     seen = set()
     differ = 0
     for i, (x, u0, t) in enumerate(pairs):
@@ -287,14 +285,13 @@ def assert_same_steps(cfg, pairs, tol=1e-9, share=0.005):
         assert np.allclose(rk.disturbance_bound_n, rp.disturbance_bound_n, atol=1e-8)
         assert np.allclose(rk.barriers, rp.barriers, atol=1e-7)
         assert rk.active_faces == rp.active_faces
-        assert rk.solver_message.split(';')[0] == rp.solver_message.split(';')[0]
     assert differ <= share * len(pairs), differ
     return seen
 
 
 @pytest.mark.parametrize('input_model', ['rotors', 'box'])
 @pytest.mark.parametrize('recovery', ['backup', 'least_violation'])
-def test_the_compiled_step_is_the_python_step(input_model, recovery):
+def test_the_dense_step_is_the_daqp_step(input_model, recovery):
     cfg = FilterConfig(box=BOX, input_model=input_model, recovery=recovery)
     assert cfg.solver == 'dense'
     rng = np.random.default_rng(7)
@@ -322,7 +319,7 @@ def barrel_roll_steps():
 
 
 @pytest.mark.parametrize('rows', ['rate and gate', 'rate', 'gate', 'box input'])
-def test_the_compiled_step_with_the_recoverability_rows(barrel_roll_steps, rows):
+def test_the_dense_step_with_the_recoverability_rows(barrel_roll_steps, rows):
     cfg, pairs = barrel_roll_steps
     cfg = {'rate and gate': cfg,
            'rate': replace(cfg, flip_guard_tilt_deg=None),
@@ -332,18 +329,38 @@ def test_the_compiled_step_with_the_recoverability_rows(barrel_roll_steps, rows)
     assert FilterStatus.ACTIVE in seen
 
 
-def test_a_replaced_backend_is_used_through_the_python_step():
-    f = SafetyFilter(FilterConfig(box=BOX, rate_limit_rps=14.0))
-    assert f._kernel is not None and isinstance(f._qp, qp.DenseBackend)
+def test_a_handed_backend_solves_every_qp_of_the_step():
+    cfg = FilterConfig(box=BOX, rate_limit_rps=14.0)
+    f = SafetyFilter(cfg)
+    assert f._qp is None              # the compiled dense solver
     x = State(position_m=(0.0, 0.0, 5.95), velocity_mps=(0.0, 0.0, 0.3)).to_array()
     u0 = np.array([25.0, 0.0, 0.0, 0.0])
     res = f.step(x, u0)
-    assert res.status is FilterStatus.ACTIVE and res.guarantee
-    f._qp = qp.DaqpBackend(6, f._a_qp != 0.0) if 'daqp' in qp.available_backends() \
-        else qp.DenseBackend(6, f._a_qp != 0.0)
-    again = f.step(x, u0)
+    assert res.status is FilterStatus.ACTIVE and res.guarantee and res.qp_iterations > 0
+    calls = []
+
+    class Counting(qp.DenseBackend):
+        def solve(self, *args):
+            sol = super().solve(*args)
+            calls.append(sol.iterations)
+            return sol
+
+    handed = SafetyFilter(cfg, backend=Counting(6, f._a_qp != 0.0))
+    again = handed.step(x, u0)
     assert again.status is FilterStatus.ACTIVE
-    assert np.allclose(again.command, res.command, atol=1e-6)
+    assert np.allclose(again.command, res.command, atol=1e-9)
+    # every QP of the step went to the backend, none to the compiled solver
+    assert len(calls) >= 1 and sum(calls) == again.qp_iterations
+
+
+def test_osqp_solves_the_same_assembled_qp(barrel_roll_steps):
+    """OSQP, the design's named solver, on the default step's QPs."""
+    cfg, pairs = barrel_roll_steps
+    # without the state times (no observer): OSQP's answers, within its
+    # tolerance, would otherwise feed back through the observer's estimate
+    pairs = [(x, u0, None) for x, u0, _ in pairs]
+    seen = assert_same_steps(cfg, pairs, other='osqp', tol=1e-3, share=0.02)
+    assert FilterStatus.ACTIVE in seen
 
 
 def _run_digest(jit):
@@ -420,12 +437,14 @@ def test_a_numba_that_fails_to_compile_falls_back_to_plain_python(monkeypatch):
     assert jit.compiled('test-off', {'violation': fk.violation}).compiled is False
 
 
-def test_the_step_leaves_the_torque_box_as_the_python_step_does(barrel_roll_steps):
+def test_the_step_leaves_the_torque_box_whatever_the_solver(barrel_roll_steps):
     """After a step the filter's torque box is the rate barrier's, or the input box."""
+    if 'daqp' not in qp.available_backends():
+        pytest.skip('daqp not installed')
     cfg, pairs = barrel_roll_steps
     for rows in ({'flip_guard_tilt_deg': None}, {}):
         c = replace(cfg, **rows)
-        fk_, fp = SafetyFilter(c), python_twin(c)
+        fk_, fp = SafetyFilter(c), SafetyFilter(replace(c, solver='daqp'))
         for x, u0, t in pairs[::4]:
             rk, rp = fk_.step(x, u0, t), fp.step(x, u0, t)
             if rk.status is rp.status and np.allclose(rk.command, rp.command, atol=1e-9):

@@ -155,8 +155,8 @@ class _Broken:
 @pytest.mark.parametrize('status', [QPStatus.ERROR, QPStatus.MAX_ITER,
                                     QPStatus.INFEASIBLE])
 def test_solver_failure_gives_the_documented_fallback(status):
-    f = make_filter(exact_rescue=False)
-    f._qp = _Broken(status)
+    f = SafetyFilter(FilterConfig(box=BOX, input_model='box', exact_rescue=False),
+                     backend=_Broken(status))
     x = State(position_m=(0.0, 0.0, 5.9), velocity_mps=(0.0, 0.0, 0.5)
               ).to_array()
     u0 = np.array([30.0, 1.0, 0.0, 0.0])

@@ -75,24 +75,34 @@ def test_spiral_thrust_is_regulated_near_the_ceiling(spiral_paper):
 
 def test_the_filter_on_the_input_box_is_as_before():
     """
-    Check that the paper-faithful filter answers bit for bit as it did.
+    Check that the paper-faithful filter answers as it did.
 
     test/data/box_mode_reference.npz holds, for both paper scenarios, every
     state, nominal and safe command of their offline runs with the filter
     from before the rotors came (commit 7775785). Replayed in order through
     today's filter with ``input_model: box`` (and no state times, so no
-    observer), every command is the same to the last bit.
+    observer): every step meets the rows (pass-through or active), every
+    pass-through is the nominal to the last bit, and every command is the
+    reference's within OSQP's tolerance. (Bit for bit until the filter's
+    step became one implementation: the reference's QPs were assembled
+    with numpy, whose sums round differently, and OSQP's iterates follow
+    the last bits of its data.)
     """
-    from quad_cbf_ros.core.filter.safety_filter import SafetyFilter
+    from quad_cbf_ros.core.filter import FilterStatus, SafetyFilter
     ref = np.load(os.path.join(DATA, 'box_mode_reference.npz'))
     for name in ('spiral_paper', 'barrel_roll_paper'):
         cfg = load_scenario(name).filter_config
-        assert cfg.input_model == 'box'
+        assert cfg.input_model == 'box' and cfg.solver == 'osqp'
         filt = SafetyFilter(cfg)
         states, u_nom, u_safe = (ref[f'{name}_{k}'] for k in ('state', 'u_nom', 'u_safe'))
+        worst = 0.0
         for k in range(len(states)):
-            cmd = filt.step(states[k], u_nom[k]).command
-            assert np.array_equal(cmd, u_safe[k]), (name, k)
+            res = filt.step(states[k], u_nom[k])
+            assert res.guarantee, (name, k, res.status)
+            if res.status is FilterStatus.PASS_THROUGH:
+                assert np.array_equal(res.command, u_nom[k]), (name, k)
+            worst = max(worst, float(np.abs(res.command - u_safe[k]).max()))
+        assert worst <= 2e-3, (name, worst)
 
 
 def test_rotor_spiral_is_inside_and_realizable(spiral, tmp_path):

@@ -37,6 +37,26 @@ _lock = threading.RLock()
 _cache = {}
 
 
+class objmode:  # noqa: N801 - the name of numba's, which it stands for
+    """
+    Stand-in for ``numba.objmode`` in the plain-Python kernels.
+
+    A kernel calls Python objects (a QP backend) inside
+    ``with objmode(name='type'): ...``; run as plain Python the block just
+    runs, compiled :func:`_jit_all` puts numba's object mode in its place.
+    """
+
+    def __init__(self, **types):
+        """Take numba's output-variable types (unused here)."""
+
+    def __enter__(self):
+        """Enter: nothing to do in plain Python."""
+
+    def __exit__(self, *exc):
+        """Leave; exceptions propagate."""
+        return False
+
+
 def _mode():
     mode = os.environ.get(JIT_ENV, '').strip().lower()
     if mode in ('0', 'off', 'false', 'no'):
@@ -74,6 +94,9 @@ def _jit_all(functions):
         for name, func in functions.items():
             if space.get(func.__name__) is func:
                 space[func.__name__] = out[name]
+        for key, val in list(space.items()):
+            if val is objmode:                # and numba's object mode
+                space[key] = numba.objmode
     return out
 
 

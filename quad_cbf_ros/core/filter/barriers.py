@@ -35,6 +35,7 @@ import math
 
 import numpy as np
 
+from . import kernel as fk
 from ..model.vehicle import _vec
 
 #: Face order used by every (6, ...) array in the package.
@@ -224,6 +225,9 @@ class BarrierModel:
         self._jt = tuple(vehicle.inertia_kgm2)
         self._ijt = tuple(1.0 / j for j in vehicle.inertia_kgm2)
         self._m_inv = 1.0 / vehicle.mass_kg
+        #: the tables in the layout of the filter step's constants
+        #: (:func:`.kernel.model_constants`)
+        self.constants = fk.model_constants(self)
 
     def lifted_rows(self, x):
         """
@@ -242,54 +246,14 @@ class BarrierModel:
             Coefficients of (f_T, w_x, w_y); ``w = f_T * tau`` (N^2 m).
             Column 0 is the thrust coefficient, in (row units)/N.
 
-        The filter requires ``row_lower <= c + a @ z <= row_upper``.
+        The filter requires ``row_lower <= c + a @ z <= row_upper``. The
+        rows are the filter step's own (:func:`.kernel.lifted_rows`).
 
         """
-        # Plain floats: for 3-vectors they are several times faster than
-        # numpy calls (np.cross alone costs ~15 us).
-        qx, qy, qz, qw, p, q, r = x[6:13].tolist()
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - qw * qz)
-        r02 = 2.0 * (qx * qz + qw * qy)
-        r10 = 2.0 * (qx * qy + qw * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        r12 = 2.0 * (qy * qz - qw * qx)
-        r20 = 2.0 * (qx * qz - qw * qy)
-        r21 = 2.0 * (qy * qz + qw * qx)
-        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        jx, jy, jz = self._jt
-        ix, iy, iz = self._ijt
-        m_inv = self._m_inv
-        # omega_I = R omega_B
-        wi0 = r00 * p + r01 * q + r02 * r
-        wi1 = r10 * p + r11 * q + r12 * r
-        wi2 = r20 * p + r21 * q + r22 * r
-        # cr = omega_I x z_B
-        c0 = wi1 * r22 - wi2 * r12
-        c1 = wi2 * r02 - wi0 * r22
-        c2 = wi0 * r12 - wi1 * r02
-        # d_B = J^-1 (omega_B x J omega_B), drift = R d_B
-        d0 = (q * jz * r - r * jy * q) * ix
-        d1 = (r * jx * p - p * jz * r) * iy
-        d2 = (p * jy * q - q * jx * p) * iz
-        e0 = r00 * d0 + r01 * d1 + r02 * d2
-        e1 = r10 * d0 + r11 * d1 + r12 * d2
-        e2 = r20 * d0 + r21 * d1 + r22 * d2
-        # a4 = (omega_I x cr - drift x z_B) / m
-        a40 = (wi1 * c2 - wi2 * c1 - (e1 * r22 - e2 * r12)) * m_inv
-        a41 = (wi2 * c0 - wi0 * c2 - (e2 * r02 - e0 * r22)) * m_inv
-        a42 = (wi0 * c1 - wi1 * c0 - (e0 * r12 - e1 * r02)) * m_inv
-        vec = np.array((r02 * m_inv, r12 * m_inv, r22 * m_inv,
-                        c0 * m_inv, c1 * m_inv, c2 * m_inv, a40, a41, a42))
-        c = self._k_rv @ x[0:6] + self._k_g
+        c = np.empty(9)
         a = np.empty((9, 3))
-        a[:, 0] = self._k_f @ vec
-        # snap from w: (R J^-1 w) x z_B / m = (-R[:,1] wx/Jx + R[:,0] wy/Jy)/m
-        sx = ix * m_inv
-        sy = iy * m_inv
-        a[:, 1:3] = self._k_snap @ np.array(((-r01 * sx, r00 * sy),
-                                             (-r11 * sx, r10 * sy),
-                                             (-r21 * sx, r20 * sy)))
+        fk.kernels().lifted_rows(np.ascontiguousarray(x, dtype=float),
+                                 self.constants, c, a)
         return c, a
 
     def row_values(self, x, u):

@@ -21,7 +21,8 @@ import math
 
 import numpy as np
 
-from .dense_qp import INVALID, qp_solve, SOLVED
+from .dense_qp import INFEASIBLE, INVALID, MAX_ITER, qp_solve, SOLVED
+from ..jit import objmode
 
 # -- the disturbance observer's update (see .observer) ------------------------
 #: observer state vector (``ost``): offsets
@@ -246,9 +247,10 @@ O_ROTOR = 81       # rotor violation of the command, N
 O_TIGHT = 82       # largest tightening, m
 O_BEYOND = 83      # 1.0: the estimate is beyond the thrust
 O_EXTRA = 84       # largest violation of the rate and gate rows (>= 0)
-O_SIZE = 85
+O_RESCUED = 85     # 1.0: the rescue backend supplied the command
+O_SIZE = 86
 #: the step's input and state (``sin``): the torque box of the step and the
-#: recoverability rows, as SafetyFilter._set_rate_box and _set_gate_row
+#: recoverability rows, as SafetyFilter's _set_rate_box and _set_gate_row
 #: form them
 S_TLO = 0          # 4: the input box of this step (tightened by the rate
 S_THI = 4          # 4:  barrier); reset to the input box without the rows
@@ -261,10 +263,14 @@ S_GATE_ACTIVE = 19  # the rows are in force; False once solved without them
 S_GATE_BUF = 20    # the gate's buffer in this attempt (m)
 S_WITHOUT = 21     # written: 1.0 when the answer is the one without them
 S_SIZE = 22
-#: workspace (``ws``): the last active set of the QP, as a hint
+#: workspace (``ws``): the last active set of the dense QP, as a hint, and
+#: the solvers the step is handed
 W_NHINT = 0
 W_HINT = 1         # 6
-W_SIZE = 7
+W_SOLVER = 7       # 0: the dense solver; k > 0: the backend registered as k
+W_RESCUE = 8       # 0: none; k > 0: the backend that solves a failed QP again
+W_RESCUE_UNVERIFIED = 9  # 1.0: also when the answer fails the rows (OSQP)
+W_SIZE = 10
 #: solver messages
 MSG_SOLVED = 0
 MSG_INFEASIBLE = 1
@@ -434,10 +440,17 @@ def _row_violation_sum(f, a_f, lo_t, hi_t, shift):
 
 def thrust_interval(a_f, lo_t, hi_t, shift, cst):
     """
-    Return the thrust interval meeting, or least violating, the 1-D rows.
+    Return the thrust interval (N) meeting, or least violating, 1-D rows.
 
-    Rows ``lo_t - shift <= a_f f <= hi_t + shift`` (6 each): as
-    ``SafetyFilter._thrust_interval``. Returns (f_lo, f_hi, ok).
+    The rows of order 2 and 3 do not depend on torque: each is
+    ``lo_t - shift <= a_f f <= hi_t + shift`` (scaled, m; 6 of them), an
+    interval on f_T, intersected here in closed form (exact; such rows
+    with ``a ~ 1e-5`` at a level attitude would wreck an iterative
+    solver's scaling). Returns ``(f_lo, f_hi, True)``, the interval of f in
+    the thrust range where all hold; if there is none, ``(f_lo, f_hi,
+    False)`` with the interval minimising ``sum_i violation_i(f)`` (convex,
+    piecewise linear, so its minimisers form an interval between
+    breakpoints).
     """
     f_min = cst[C_TLIM]
     f_max = cst[C_TLIM + 1]
@@ -485,11 +498,23 @@ def thrust_interval(a_f, lo_t, hi_t, shift, cst):
 def fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, region_lo, region_hi,
             tangent, f_lo, f_hi, p, q, aq, lq, uq):
     """
-    Write the QP of this solve (``SafetyFilter._fill``, ``_fill_rotors``).
+    Write the QP data of this solve that depend on f_ref (N) and the guess.
 
     ``aq``, ``lq``, ``uq`` already hold the step's rows 0-6 bounds; this
-    writes the entries that depend on f_ref, the torque guess and (with
-    rotors) the thrust region and the tangent point.
+    writes the entries that depend on f_ref, the torque guess (tx, ty) and
+    (with rotors) the thrust region and the tangent point. The solver's
+    variables are ``(f_T, v_x, v_y, sigma)`` with ``v = w / f_ref`` (N m, a
+    torque): ``W (v - tau0)^2`` is the torque term of the objective exactly
+    at ``f_T = f_ref``, and the columns of A are of similar size; the true
+    torque cost changes with f_T at fixed w by
+    ``-2 W (tau - tau0) tau / f_ref`` per N, added to q[0].
+
+    The rotor rows: projected row k (:class:`.rotor_set.RotorInputSet`),
+    ``g0 f + gx tx + gy ty <= c``, times f_T, is
+    ``g0 f^2 + gx w_x + gy w_y <= c f``; ``f^2`` is bounded by its secant
+    over the region ``[region_lo, region_hi]`` (``g0 > 0``) or its tangent
+    at ``tangent`` (``g0 < 0``): sufficient and affine, exact at the
+    region's ends and at the tangent point (see :mod:`.rotor_set`).
     """
     w0 = cst[C_W]
     w1 = cst[C_W + 1]
@@ -515,7 +540,7 @@ def fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, region_lo, region_hi,
     if cst[C_ROTORS] != 0.0:
         lq[6] = region_lo
         uq[6] = region_hi
-        # RotorInputSet.lifted_rows: secant over the region (g0 > 0), tangent
+        # secant of f^2 over the region (g0 > 0), tangent (g0 < 0)
         sec_a = region_lo + region_hi
         sec_b = region_lo * region_hi
         tan_a = 2.0 * tangent
@@ -540,7 +565,21 @@ def fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, region_lo, region_hi,
 
 
 def fill_gate_row(sin, inv, f_lo, f_hi, i, aq, lq):
-    """Write the gate's torque row times f_T / f_ref (``_fill_gate_row``)."""
+    """
+    Write QP row i: the flip gate's torque row times f_T / f_ref.
+
+    ``(c0 - buf) f + c_f f^2 + c . w >= 0``; the f^2 term is bounded below
+    by its secant over the thrust interval [f_lo, f_hi] when c_f < 0 and by
+    its tangent at f_ref (clipped to the interval) when c_f > 0: a
+    sufficient affine row, exact at the ends of the interval when c_f < 0
+    and at f_T = f_ref when c_f > 0 (the refinements move f_ref to the
+    answer). The row is hard (no slack) and written only when some torque
+    meets the true row at f_lo, so the QP stays feasible (a soft lifted row
+    would scale with f_T and let the QP escape to a tiny thrust where
+    breaking it costs nothing). When none does the row is left out
+    (l = -inf): a helper that cannot hold must not pull the thrust down;
+    the step will not verify.
+    """
     c0 = sin[S_GATE] - sin[S_GATE_BUF]
     c_f = sin[S_GATE + 1]
     c_x = sin[S_GATE + 2]
@@ -564,7 +603,13 @@ def fill_gate_row(sin, inv, f_lo, f_hi, i, aq, lq):
 
 
 def gate_interval(sin, f_lo, f_hi, buf):
-    """Intersect the thrust interval with the gate's thrust-only row."""
+    """
+    Intersect the thrust interval with the gate's thrust-only row.
+
+    The row ``c0 + c_f f >= 0`` is aimed ``buf`` inside. If that leaves no
+    thrust, the gate gives way (the box rows keep their interval) and the
+    step cannot be verified.
+    """
     c0 = sin[S_GATE] - buf
     c_f = sin[S_GATE + 1]
     lo = f_lo
@@ -581,7 +626,13 @@ def gate_interval(sin, f_lo, f_hi, buf):
 
 
 def gate_torque(sin, tx, ty):
-    """Return a torque meeting the gate's torque row near (tx, ty) (``_gate_torque``)."""
+    """
+    Return a torque (tau_x, tau_y) meeting the gate's torque row, near (tx, ty).
+
+    Used at f_T = 0, where tau is not set by the lifted variables: the
+    projection onto the row's half-plane, clipped to the torque box; if the
+    clip breaks the row, the box corner that best meets it.
+    """
     c0 = sin[S_GATE]
     c_x = sin[S_GATE + 2]
     c_y = sin[S_GATE + 3]
@@ -613,7 +664,18 @@ def extra_residual(sin, u):
 
 
 def recover(z, u0, f_ref, f_lo, f_hi, cst, sin, cmd):
-    """Write the command from a solution (``SafetyFilter._recover``)."""
+    """
+    Write the command (4,) from a solution z = (f_T, v_x, v_y).
+
+    The thrust is clipped to the thrust interval (a bound on f_T alone:
+    that makes the order-2 and order-3 rows exact whatever the solver's
+    tolerance) and the input box; tau = v f_ref / f_T. At f_T = 0 no box
+    row depends on tau: with rotors the torque is zero (no thrust, no
+    torque), with the input box the nominal's (or the gate's). With rotors
+    tau_z is the nominal's clipped into the interval the rotors leave it
+    (:func:`yaw_interval`); solver tolerance can leave a rotor a hair
+    outside its range, which the rotors' own saturation takes back.
+    """
     f = min(min(max(max(z[0], f_lo), sin[S_TLO]), f_hi), sin[S_THI])
     if cst[C_ROTORS] != 0.0:
         if f > 1e-9:
@@ -659,8 +721,49 @@ def recover(z, u0, f_ref, f_lo, f_hi, cst, sin, cmd):
     cmd[3] = min(max(u0[3], sin[S_TLO + 3]), sin[S_THI + 3])
 
 
+#: the Python QP backends (:mod:`.qp`) the step is handed, by key (> 0)
+BACKENDS = {}
+#: the status text of each backend's last solve, by key
+BACKEND_MESSAGES = {}
+_CODES = {'solved': SOLVED, 'infeasible': INFEASIBLE, 'max_iter': MAX_ITER}
+
+
+def call_backend(key, p, q, aq, lq, uq, m, z):
+    """
+    Solve the assembled QP on Python backend ``key`` (object mode).
+
+    Writes the solution into z; returns (outcome code, iterations). A
+    backend that raises is an INVALID outcome, never an exception.
+    """
+    try:
+        sol = BACKENDS[key].solve(p, q, aq[:m], lq[:m], uq[:m])
+    except Exception as exc:  # noqa: BLE001 - a solver's error is a status
+        BACKEND_MESSAGES[key] = f'backend error: {exc!r:.200}'
+        return INVALID, 0
+    BACKEND_MESSAGES[key] = sol.message
+    code = _CODES.get(sol.status.value, INVALID)
+    if code == SOLVED:
+        z[:] = sol.x
+    return code, int(sol.iterations)
+
+
+def _backend_qp(key, p, q, aq, lq, uq, m, z):
+    """Solve on a Python backend; from the compiled step through object mode."""
+    with objmode(status='int64', iters='int64'):
+        status, iters = call_backend(key, p, q, aq, lq, uq, m, z)
+    return status, iters
+
+
 def _qp(cst, ws, p, q, aq, lq, uq, z):
-    """Solve the assembled QP, hinted by the last active set; (code, iters)."""
+    """
+    Solve the assembled QP on the step's solver; (code, iterations).
+
+    The dense solver is hinted by the last active set; a backend (OSQP,
+    DAQP) keeps its own warm start.
+    """
+    key = int(ws[W_SOLVER])
+    if key != 0:
+        return _backend_qp(key, p, q, aq, lq, uq, int(cst[C_M]), z)
     hint = np.empty(6, dtype=np.int64)
     n_hint = int(ws[W_NHINT])
     for i in range(n_hint):
@@ -692,7 +795,14 @@ def _cost(u, u0, cst):
 
 def _solve_box(cst, sin, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p, q, aq,
                lq, uq, cmd):
-    """``SafetyFilter._solve``: returns (has_cmd, converged, iters, msg)."""
+    """
+    Solve the QP with the input box, re-solving to make the objective exact.
+
+    Each re-solve moves f_ref to the last f_T* and adds the first-order
+    term the surrogate lacks (the true torque ``v f_ref / f_T`` depends on
+    f_T); at a fixed point the answer is a KKT point of the true
+    objective. Writes cmd; returns (has_cmd, converged, iters, msg).
+    """
     iters = 0
     tx = min(max(u0[1], sin[S_TLO + 1]), sin[S_THI + 1])
     ty = min(max(u0[2], sin[S_TLO + 2]), sin[S_THI + 2])
@@ -726,10 +836,12 @@ def _solve_box(cst, sin, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p, q, aq,
 def _rotor_try(cst, sin, ws, c, a, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi,
                has_best, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand, g):
     """
-    One solve on a thrust region (``SafetyFilter._rotor_try``).
+    Solve once on a thrust region [reg_lo, reg_hi].
 
     Writes the candidate into ``cand`` (4,) and returns (solved, ok,
-    rank_0, rank_1, iters, status).
+    rank_0, rank_1, iters, status): the rank orders commands meeting the
+    rows by the true objective (rank_0 = 0) before the others by their
+    violation (1), and no command at all last (2).
     """
     tangent = (0.5 * (reg_lo + reg_hi) if has_best
                else min(max(f_ref, reg_lo), reg_hi))
@@ -750,7 +862,23 @@ def _rotor_try(cst, sin, ws, c, a, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi,
 
 def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
                   p, q, aq, lq, uq, cmd):
-    """``SafetyFilter._solve_rotors``: returns (has_cmd, converged, iters, msg)."""
+    """
+    Solve the QP with the rotor rows, refining them around the answer.
+
+    The rotor rows are sufficient on a thrust region ``[s_lo, s_hi]``
+    (within the thrust interval), to which the QP's thrust is restricted,
+    with the tangent at the region's centre. The first region is
+    ``f_ref +- 20 %`` (at least 0.5 N). If the rows cannot be met there,
+    the thrust interval is searched in 8 regions (the feasible thrusts can
+    be a narrow sliver far from the nominal's, and one loose region misses
+    it); the best candidate is then refined: each re-solve moves the region
+    and the objective's torque guess to the last answer, and shrinks the
+    region by 4 while the answer stays inside it or a rotor is at its range
+    (which makes the rows exact there). Every candidate is checked on the
+    true rows; the best checked one is kept: meeting the rows first, then
+    the true objective, else the least violation. Writes cmd; returns
+    (has_cmd, converged, iters, msg).
+    """
     if f_hi <= 1e-9 and cst[C_F_MIN] == 0.0:
         zero = np.zeros(4)
         realizable(zero, cst, cmd)
@@ -821,7 +949,9 @@ def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
             t_max = max(t_max, acc)
             t_min = min(t_min, acc)
         at_range = t_max > f_max - 1e-3 or t_min < f_min + 1e-3
-        tol = 1e-9 * max(1.0, cmd[0])      # SafetyFilter._AT_END
+        # strictly inside the region (by more than rounding: an answer on a
+        # region's end is there to the solver's last bits only)
+        tol = 1e-9 * max(1.0, cmd[0])
         interior = ((b_lo + tol < cmd[0] < b_hi - tol)
                     or (b_lo == f_lo and b_hi == f_hi))
         if not moved and not (at_range and half > 1e-3 * f_ref):
@@ -848,10 +978,10 @@ def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
 
 def _attempt(cst, sin, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
     """
-    ``SafetyFilter._attempt`` for rows tightened by buf (m).
+    Solve for the rows tightened by ``buf`` (m); verify on the true rows.
 
     Writes the command and its rows; returns (has_cmd, verified,
-    converged, iters, msg).
+    converged, iters, msg, rescued).
     """
     m = int(cst[C_M])
     lo_s = np.empty(9)
@@ -902,51 +1032,94 @@ def _attempt(cst, sin, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
             a_snap[k, j] = a_s[i, j]
     lq[6] = f_lo
     uq[6] = f_hi
+    # f_T* usually sits at an end of the thrust interval when that is what
+    # regulates it: start the objective's f_ref there
     f_ref = max(min(max(u0[0], f_lo), f_hi), cst[C_FLOOR])
-    if cst[C_ROTORS] != 0.0:
-        has, conv, iters, msg = _solve_rotors(cst, sin, ws, c, a, a_snap, u0,
-                                              f_ref, lo, hi, f_lo, f_hi, p,
-                                              q, aq, lq, uq, cmd)
-    else:
-        has, conv, iters, msg = _solve_box(cst, sin, ws, c, a, a_snap, u0,
-                                           f_ref, f_lo, f_hi, p, q, aq, lq,
-                                           uq, cmd)
+    has, conv, iters, msg = _solve(cst, sin, ws, c, a, a_snap, u0, f_ref, lo,
+                                   hi, f_lo, f_hi, p, q, aq, lq, uq, cmd)
     verified = False
     if has:
         rows_at(c, a, cmd, g)
         verified = violation(g, lo, hi) <= cst[C_TOL]
-    return has, verified, conv, iters, msg
+    rescued = False
+    if ws[W_RESCUE] != 0.0 and not (verified and conv) and (
+            not conv or ws[W_RESCUE_UNVERIFIED] != 0.0):
+        # The solver failed (or, an iterative one, stopped short of the
+        # rows): the exact rescue solves the same QPs and decides between
+        # a verified command and a relaxation.
+        key = ws[W_SOLVER]
+        ws[W_SOLVER] = ws[W_RESCUE]
+        cmd_r = np.empty(4)
+        has_r, conv_r, it_r, msg_r = _solve(cst, sin, ws, c, a, a_snap, u0,
+                                            f_ref, lo, hi, f_lo, f_hi, p, q,
+                                            aq, lq, uq, cmd_r)
+        ws[W_SOLVER] = key
+        iters += it_r
+        if has_r:
+            rescued = True
+            has, conv, msg = True, conv_r, msg_r
+            for i in range(4):
+                cmd[i] = cmd_r[i]
+            rows_at(c, a, cmd, g)
+            verified = violation(g, lo, hi) <= cst[C_TOL]
+    return has, verified, conv, iters, msg, rescued
+
+
+def _solve(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi, p, q,
+           aq, lq, uq, cmd):
+    """Solve one attempt's QP for the input model; (has, conv, iters, msg)."""
+    if cst[C_ROTORS] != 0.0:
+        return _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi,
+                             f_lo, f_hi, p, q, aq, lq, uq, cmd)
+    return _solve_box(cst, sin, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p,
+                      q, aq, lq, uq, cmd)
 
 
 def _solve_rows(cst, sin, ws, c, a, a_s, u0, lo, hi, cmd, g):
     """
-    ``SafetyFilter._solve_rows``: with the buffer, then without it.
+    Attempt with the buffer, then (if that fails) without it.
 
     Writes the command and its rows; returns (has_cmd, verified,
-    converged, iters, msg).
+    converged, iters, msg, rescued).
     """
     buf = cst[C_BUF]
-    has, ver, conv, iters, msg = _attempt(cst, sin, ws, c, a, a_s, u0, lo,
-                                          hi, buf, cmd, g)
+    has, ver, conv, iters, msg, res = _attempt(cst, sin, ws, c, a, a_s, u0,
+                                               lo, hi, buf, cmd, g)
     if not ver and buf > 0.0:
+        # The buffered rows could not be met; the true ones may still be
+        # (the buffer only guards against sampling and solver error).
         cmd0 = np.empty(4)
         g0 = np.empty(9)
-        has0, ver0, conv0, it0, msg0 = _attempt(cst, sin, ws, c, a, a_s, u0,
-                                                lo, hi, 0.0, cmd0, g0)
-        iters += it0
-        if has0 and (not has or ver0 or violation(g0, lo, hi)
-                     < violation(g, lo, hi)):
-            has, ver, conv, msg = has0, ver0, conv0, msg0
-            for i in range(4):
-                cmd[i] = cmd0[i]
-            for i in range(9):
-                g[i] = g0[i]
-    return has, ver, conv, iters, msg
+        att = _attempt(cst, sin, ws, c, a, a_s, u0, lo, hi, 0.0, cmd0, g0)
+        iters += att[3]
+        has, ver, conv, msg, res, _ = _better(has, ver, conv, msg, res, cmd,
+                                              g, att, cmd0, g0, lo, hi)
+    return has, ver, conv, iters, msg, res
+
+
+def _better(has, ver, conv, msg, res, cmd, g, alt, cmd1, g1, lo, hi):
+    """
+    Keep the better of two solved attempts; the second is ``alt``.
+
+    ``alt`` (has, verified, converged, iters, msg, rescued) with its command
+    ``cmd1`` and rows ``g1`` replaces the first (copied into cmd, g) when
+    the first has no command, the second is verified, or it violates the
+    rows less. Returns the kept (has, verified, converged, msg, rescued)
+    and whether it is the second.
+    """
+    if alt[0] and (not has or alt[1] or violation(g1, lo, hi)
+                   < violation(g, lo, hi)):
+        for i in range(4):
+            cmd[i] = cmd1[i]
+        for i in range(9):
+            g[i] = g1[i]
+        return True, alt[1], alt[2], alt[4], alt[5], True
+    return has, ver, conv, msg, res, False
 
 
 def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
     """
-    Run the filter's step up to its decision (``SafetyFilter.step``).
+    Run the filter's step up to its decision (for ``SafetyFilter.step``).
 
     Rows, observer, pass-through test, the attempts with and without the
     buffer and, with the rate and gate rows (formed by the caller into
@@ -1015,27 +1188,23 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
         for i in range(9):
             for j in range(3):
                 a_s[i, j] = a[i, j] * cst[C_SCALE + i]
-        has, ver, conv, iters, msg = _solve_rows(cst, sin, ws, c, a, a_s, u0,
-                                                 lo, hi, cmd, g)
+        has, ver, conv, iters, msg, res = _solve_rows(cst, sin, ws, c, a, a_s,
+                                                      u0, lo, hi, cmd, g)
         if extra and not (has and ver):
-            # the recoverability rows must never cost a box row: solve
-            # without them (the step is relaxed if the box then holds)
+            # The recoverability rows are helpers of the box: they must
+            # never cost a box row. Solve again without them; if the box
+            # then holds, the step is relaxed (a helper fails) but exact.
             for i in range(4):
                 sin[S_TLO + i] = cst[C_UMIN + i]
                 sin[S_THI + i] = cst[C_UMAX + i]
             sin[S_GATE_ACTIVE] = 0.0
             cmd1 = np.empty(4)
             g1 = np.empty(9)
-            has1, ver1, conv1, it1, msg1 = _solve_rows(
-                cst, sin, ws, c, a, a_s, u0, lo, hi, cmd1, g1)
-            iters += it1
-            if has1 and (not has or ver1 or violation(g1, lo, hi)
-                         < violation(g, lo, hi)):
-                has, ver, conv, msg = has1, ver1, conv1, msg1
-                for i in range(4):
-                    cmd[i] = cmd1[i]
-                for i in range(9):
-                    g[i] = g1[i]
+            alt = _solve_rows(cst, sin, ws, c, a, a_s, u0, lo, hi, cmd1, g1)
+            iters += alt[3]
+            has, ver, conv, msg, res, took = _better(
+                has, ver, conv, msg, res, cmd, g, alt, cmd1, g1, lo, hi)
+            if took:
                 sin[S_WITHOUT] = 1.0
         if not has:
             kind = 2.0
@@ -1043,6 +1212,7 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
         out[O_CONVERGED] = 1.0 if conv else 0.0
         out[O_ITERS] = iters
         out[O_MESSAGE] = msg
+        out[O_RESCUED] = 1.0 if res else 0.0
     out[O_KIND] = kind
     if kind != 2.0:
         summarise(cmd, g, lo, hi, est, cst, out)
@@ -1076,8 +1246,9 @@ KERNELS = ('observer_reset',
            '_z_body', 'observer_update', 'lifted_rows', 'rows_at',
            'violation', 'rotor_violation', 'saturate', 'realizable',
            'yaw_interval', '_row_violation_sum', 'thrust_interval', 'fill_qp',
-           'recover', '_qp', '_cost', '_solve_box', '_rotor_try',
-           '_solve_rotors', '_attempt', '_solve_rows', 'filter_step',
+           'recover', '_qp', '_backend_qp', '_cost', '_solve_box',
+           '_rotor_try', '_solve_rotors', '_attempt', '_solve', '_better',
+           '_solve_rows', 'filter_step',
            'summarise', 'fill_gate_row', 'gate_interval', 'gate_torque',
            'extra_residual')
 
@@ -1096,6 +1267,23 @@ def kernels():
     return compiled('filter', funcs)
 
 
+def model_constants(model):
+    """
+    Pack a BarrierModel's tables, the first ``C_ROW_LO`` entries of ``cst``.
+
+    What :func:`lifted_rows` reads: K_rv, k_g, K_f, K_snap, 1/J, J, 1/m.
+    """
+    cst = np.zeros(C_ROW_LO)
+    cst[C_KRV:C_KRV + 54] = model._k_rv.reshape(54)
+    cst[C_KG:C_KG + 9] = model._k_g
+    cst[C_KF:C_KF + 81] = model._k_f.reshape(81)
+    cst[C_KSNAP:C_KSNAP + 27] = model._k_snap.reshape(27)
+    cst[C_IJ:C_IJ + 3] = model._ijt
+    cst[C_J:C_J + 3] = model._jt
+    cst[C_MINV] = model._m_inv
+    return cst
+
+
 def constants(filt):
     """
     Pack the constant vector ``cst`` of a SafetyFilter (plain Python).
@@ -1110,13 +1298,7 @@ def constants(filt):
     rot = filt._rotors
     n_rot = rot.rows if rot is not None else 0
     cst = np.zeros(C_SIZE_FIXED + 8 * m + 12 + 4 * n_rot)
-    cst[C_KRV:C_KRV + 54] = model._k_rv.reshape(54)
-    cst[C_KG:C_KG + 9] = model._k_g
-    cst[C_KF:C_KF + 81] = model._k_f.reshape(81)
-    cst[C_KSNAP:C_KSNAP + 27] = model._k_snap.reshape(27)
-    cst[C_IJ:C_IJ + 3] = model._ijt
-    cst[C_J:C_J + 3] = model._jt
-    cst[C_MINV] = model._m_inv
+    cst[:C_ROW_LO] = model.constants
     cst[C_ROW_LO:C_ROW_LO + 9] = model.row_lower
     cst[C_ROW_HI:C_ROW_HI + 9] = model.row_upper
     cst[C_SCALE:C_SCALE + 9] = filt._inv_scale

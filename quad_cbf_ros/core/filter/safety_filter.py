@@ -60,15 +60,20 @@ priority, lowest order first (they are closest to the position itself):
 So there is one always-feasible QP per step, and no solver infeasibility
 detection (slow and unreliable on these nearly degenerate problems).
 
-Solvers. The QP above is solved by ``solver='dense'`` (the default), the
-package's dual active-set method (:func:`.kernel.qp_solve`, exact to
-rounding), and then the whole step up to its decision (rows, observer,
+One implementation. The step up to its decision (rows, observer,
 pass-through test, thrust interval, the QP's assembly, the rotor regions,
-recovery and verification of the command) runs as one compiled kernel,
-:func:`.kernel.filter_step`: the same QP and the same steps as the
-methods below, in plain floats (``test/test_dense_qp.py`` holds the two
-against each other). ``'osqp'`` (ADMM, with the exact DAQP rescue) and
-``'daqp'`` solve the same QP through the methods below.
+the attempts, the command's recovery and verification) is written once, in
+plain floats, in :mod:`.kernel` (:func:`.kernel.filter_step`), compiled by
+numba when it is installed and run as the same plain Python otherwise.
+:class:`SafetyFilter` is the configuration, the decision (status, recovery,
+fallback) and the result around it. The QP solver is a part the step is
+handed: ``solver='dense'`` (the default) is the package's dual active-set
+method (:func:`.dense_qp.qp_solve`, exact to rounding, compiled with the
+step); ``'osqp'`` (ADMM, the paper reproduction's) and ``'daqp'`` solve the
+same assembled QP as :mod:`.qp` backends, which the compiled step calls
+through numba's object mode. With ``exact_rescue`` DAQP solves a QP again
+when the solver fails on it (and, for OSQP, when its answer stops short of
+the rows).
 
 The step, cheapest first:
 
@@ -120,17 +125,20 @@ its rows and the step are exactly as above.
 from dataclasses import dataclass, field, fields
 import enum
 from functools import cached_property
+import itertools
 import math
 import time
+import weakref
 
 import numpy as np
 
 from . import kernel as fk
 from .barriers import BarrierGains, BarrierModel, FACES, SafeBox
 from .extra_barriers import BodyRateBarrier, FlipGate
-from .observer import DisturbanceEstimate, DisturbanceObserver
-from .qp import available_backends, INF, make_backend, QPStatus
+from .observer import DisturbanceObserver
+from .qp import available_backends, INF, make_backend
 from .rotor_set import RotorInputSet
+from ..model.rotation import rotation_matrix
 from ..model.vehicle import _scalar, _vec, VehicleParams
 from ..scenarios.controllers import BackupController
 
@@ -145,6 +153,9 @@ RECOVERIES = ('backup', 'least_violation')
 PASS_THROUGH_ROTOR_N = 1e-9
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
+_ZERO6 = np.zeros(6)
+#: keys of the Python QP backends handed to the kernel (.kernel.BACKENDS)
+_BACKEND_KEYS = itertools.count(1)
 
 
 class FilterStatus(enum.Enum):
@@ -180,11 +191,11 @@ class FilterConfig:
     margin_m : float >= 0
         The box is shrunk by this much on every face.
     solver : str
+        The QP solver the step (:func:`.kernel.filter_step`) is handed:
         'dense' (default): the package's dual active-set solver
-        (:func:`.kernel.qp_solve`, exact, compiled with numba when
-        installed), and without the rate and gate rows the whole step as
-        one compiled kernel (:func:`.kernel.filter_step`); 'osqp'
-        (the paper reproduction's: ADMM with the DAQP rescue) or 'daqp'.
+        (:func:`.dense_qp.qp_solve`, exact, compiled with the step);
+        'osqp' (the paper reproduction's: ADMM with the DAQP rescue) or
+        'daqp'.
     row_tolerance : float > 0
         Largest true-row violation (row units) accepted as satisfied.
     thrust_floor_n : float > 0
@@ -199,9 +210,9 @@ class FilterConfig:
     exact_rescue : bool
         With ``solver='osqp'``: when OSQP returns no verified command, solve
         the same QP with DAQP (if installed) before falling back; with
-        ``solver='dense'``: when the compiled step's solver fails (reports
-        an always-feasible QP infeasible, rounding on nearly dependent
-        rows), the same with DAQP. ``FilterResult.rescued`` says so.
+        ``solver='dense'``: when the dense solver fails (reports an
+        always-feasible QP infeasible, rounding on nearly dependent rows),
+        the same with DAQP. ``FilterResult.rescued`` says so.
     rate_limit_rps : float > 0 or None
         omega_max of the body-rate barrier ``h_i = omega_max^2 - omega_i^2``
         (i = x, y); None (default) leaves it out. See :mod:`.extra_barriers`.
@@ -451,8 +462,8 @@ class FilterResult:
     solver_message : str
         Status text of the last QP solve, '' when none ran.
     rescued : bool
-        True when OSQP gave no verified answer and the exact dense solver
-        (DAQP) supplied the command instead.
+        True when the solver failed (OSQP: or gave no verified answer) and
+        the exact rescue (DAQP) supplied the command instead.
     rotor_violation_n : float
         How far (N) the command's rotor thrusts ``A^-1 u`` lie outside the
         rotors' range: at most 1e-6 with ``input_model='rotors'``; with
@@ -547,8 +558,16 @@ class SafetyFilter:
     #: the quadratic slack cost is slack_penalty * s^2 / _SLACK_QUAD_M
     _SLACK_QUAD_M = 1.0e-3
 
-    def __init__(self, config=None):
-        """Set up the QP once for ``config`` (default FilterConfig())."""
+    def __init__(self, config=None, backend=None):
+        """
+        Set up the QP and the compiled step once for ``config``.
+
+        ``config`` defaults to FilterConfig(). ``backend``: a QP backend
+        (an object with ``solve(p, q, a, l, u) -> qp.QPSolution``, see
+        :mod:`.qp`) that solves the step's QPs in place of the one
+        ``config.solver`` names (tests give a failing one; a recorder can
+        capture the QPs).
+        """
         self.config = config if config is not None else FilterConfig()
         cfg = self.config
         veh = cfg.vehicle
@@ -605,8 +624,6 @@ class SafetyFilter:
                     f'{veh.u_max[0]:g} N')
             self._torque_rows_open = self._rotors.implies_torque_box(
                 veh.u_min, veh.u_max)
-            #: the thrust region of the rotor rows' secant (see rotor_set)
-            self._region = self._thrust_limits
         #: reports rotor_violation_n in either input model
         self._rotor_check = self._rotors or RotorInputSet(veh)
         self._observer = None
@@ -624,31 +641,35 @@ class SafetyFilter:
         #: in recovery: from a relaxed step with a large slack until a step
         #: meets the rows again
         self._recovering = False
-        self._build_problem()
-        self._f_interval = self._thrust_limits
+        self._build_problem(backend)
         self._last_command = self.hover_command()
-        self._kernel = None
-        if cfg.solver == 'dense':
-            self._setup_kernel()
+        self._setup_kernel()
 
     def _setup_kernel(self):
         """
-        Set up the compiled step (:func:`.kernel.filter_step`).
+        Set up the step (:func:`.kernel.filter_step`) and its workspaces.
 
-        It implements :meth:`step` up to the decision (rows, observer,
-        pass-through test, the attempts and their QPs, solved with
-        :func:`.kernel.qp_solve`, and without the recoverability
-        rows when they cannot be met); the rate barrier's torque box and
-        the gate's row are formed here (:meth:`_set_rate_box`,
-        :meth:`_set_gate_row`), and the decision, the recovery and the
-        fallback stay here too. One step on a hover state, on scratch
-        copies of the workspaces, compiles (or loads) the machine code now
-        rather than on the first real step.
+        The kernel implements :meth:`step` up to the decision (rows,
+        observer, pass-through test, the attempts and their QPs, and
+        without the recoverability rows when they cannot be met). The QP
+        solver is handed to it: the compiled dense solver, or a Python
+        backend registered in :data:`.kernel.BACKENDS` (called through
+        numba's object mode), with DAQP as the rescue. The rate barrier's
+        torque box and the gate's row are formed here
+        (:meth:`_set_rate_box`, :meth:`_set_gate_row`); the decision, the
+        recovery and the fallback stay here too. One step on a hover state,
+        on scratch copies of the workspaces and with the dense solver,
+        compiles (or loads) the machine code now rather than on the first
+        real step.
         """
         self._kernel = fk.kernels()
-        self._kernel_qp = self._qp
         self._cst = fk.constants(self)
-        self._ws = np.zeros(fk.W_SIZE)
+        ws = np.zeros(fk.W_SIZE)
+        scratch = ws.copy()
+        ws[fk.W_SOLVER] = self._register(self._qp)
+        ws[fk.W_RESCUE] = self._register(self._rescue)
+        ws[fk.W_RESCUE_UNVERIFIED] = self.config.solver == 'osqp'
+        self._ws = ws
         sin = np.zeros(fk.S_SIZE)
         sin[fk.S_TLO:fk.S_TLO + 4] = self._limits[0]
         sin[fk.S_THI:fk.S_THI + 4] = self._limits[1]
@@ -658,18 +679,28 @@ class SafetyFilter:
         obs = self._observer
         self._obs_arrays = ((obs.params, obs.state) if obs is not None else
                             (np.zeros(fk.OP_SIZE), np.zeros(fk.OS_SIZE)))
+        self._out = np.empty(fk.O_SIZE)
         x = np.zeros(13)
         x[2] = 0.5 * (self.box.min_m[2] + self.box.max_m[2])
         x[9] = 1.0
-        out = np.empty(fk.O_SIZE)
         prm, ost = self._obs_arrays
         self._kernel.filter_step(x, self.hover_command(), 0.0,
                                  obs is not None, self._last_command.copy(),
                                  self._cst, sin.copy(), prm.copy(),
-                                 ost.copy(), self._ws.copy(), out)
+                                 ost.copy(), scratch, np.empty(fk.O_SIZE))
+
+    def _register(self, backend):
+        """Register a Python QP backend for the kernel; its key (0: none)."""
+        if backend is None:
+            return 0
+        key = next(_BACKEND_KEYS)
+        fk.BACKENDS[key] = backend
+        weakref.finalize(self, fk.BACKENDS.pop, key, None)
+        weakref.finalize(self, fk.BACKEND_MESSAGES.pop, key, None)
+        return key
 
     # -- set-up ----------------------------------------------------------
-    def _build_problem(self):
+    def _build_problem(self, backend):
         """
         Set up the QP in (f_T, v_x, v_y, sigma_1..3), s = k_s * sigma.
 
@@ -680,7 +711,7 @@ class SafetyFilter:
             6     F_lo <= f_T <= F_hi       (thrust interval / region)
             7-10  v - (tau_max / f_ref) f_T <= 0 ;  v - (tau_min / f_ref) f_T >= 0
             rotors only: the projected rotor rows G (f_T, v) <= h
-                  (:meth:`RotorInputSet.lifted_rows`, 12 for a '+' frame)
+                  (:func:`.kernel.fill_qp`, 12 for a '+' frame)
             then  sigma >= 0 (3 rows)
 
         With ``k_s = sqrt(1 mm / rho)`` the quadratic slack cost is
@@ -727,25 +758,22 @@ class SafetyFilter:
                               + [INF] * 3 + [INF] * gate)
         self._p_qp = np.full(n, 2.0)
         self._q_qp = np.array([0.0] * 3 + [rho * k_s] * 3)
-        if n_rot:
-            # views: RotorInputSet.lifted_rows writes the rows in place
-            self._rot_rows = (a_qp[i_rot:i_sl, 0:3], self._u_qp[i_rot:i_sl])
-            if self._torque_rows_open and self._rate is None:
-                # the rotor set lies inside the torque box: its rows are
-                # redundant (kept, open, so the layout does not change)
-                self._l_qp[7:11] = -INF
-                self._u_qp[7:11] = INF
+        if n_rot and self._torque_rows_open and self._rate is None:
+            # the rotor set lies inside the torque box: its rows are
+            # redundant (kept, open, so the layout does not change)
+            self._l_qp[7:11] = -INF
+            self._u_qp[7:11] = INF
         iters = self.config.max_iterations
-        self._qp = make_backend(self.config.solver, n, mask, max_iter=iters)
+        #: the QP backend the step is handed; None: the compiled dense solver
+        self._qp = backend
+        if backend is None and self.config.solver != 'dense':
+            self._qp = make_backend(self.config.solver, n, mask,
+                                    max_iter=iters)
+        #: DAQP, exact, for a QP the solver fails (OSQP: or stops short on)
         self._rescue = None
-        if (self.config.solver == 'osqp' and self.config.exact_rescue
+        if (self.config.exact_rescue and self.config.solver != 'daqp'
                 and 'daqp' in available_backends()):
             self._rescue = make_backend('daqp', n, mask, max_iter=iters)
-        # the compiled step's rescue when its dense solver fails (rare)
-        self._exact = None
-        if (self.config.solver == 'dense' and self.config.exact_rescue
-                and 'daqp' in available_backends()):
-            self._exact = make_backend('daqp', n, mask, max_iter=iters)
 
     def hover_command(self):
         """
@@ -770,8 +798,8 @@ class SafetyFilter:
         Parameters
         ----------
         x : array (13,)
-            Flat state (see :mod:`quad_cbf_ros.core.model.dynamics`), finite, unit
-            quaternion.
+            Flat state (see :mod:`quad_cbf_ros.core.model.dynamics`),
+            finite, unit quaternion.
         u_nominal : array (4,)
             Nominal [f_T (N), tau_x, tau_y, tau_z (N m, body)], finite.
         t_s : float or None
@@ -793,126 +821,6 @@ class SafetyFilter:
 
         """
         t0 = time.perf_counter()
-        if self._kernel is not None and self._qp is self._kernel_qp:
-            # (a backend put in place of the filter's own, as the tests do
-            # with a failing one, is used through the Python step)
-            return self._step_kernel(x, u_nominal, t_s, t0)
-        x = np.asarray(x, dtype=float)
-        u0 = np.asarray(u_nominal, dtype=float)
-        if x.shape != (13,) or u0.shape != (4,):
-            raise ValueError(f'filter: expected x (13,) and u (4,), got '
-                             f'{x.shape} and {u0.shape}')
-        if not math.isfinite(float(x.sum()) + float(u0.sum())):
-            raise ValueError('filter: state or nominal command is not finite')
-        c, a = self.model.lifted_rows(x)
-        est = None
-        if t_s is not None and self._observer is not None:
-            est = self._observer.update(t_s, x, self._last_command)
-            c, lo, hi = self._robust_rows(c, est)
-        else:
-            lo, hi = self.model.row_lower, self.model.row_upper
-        self._row_lo, self._row_hi = lo, hi
-        self._est = est
-        rate = self._rate
-        if rate is not None:
-            self._set_rate_box(x)
-        gate = self._gate
-        if gate is not None:
-            self._set_gate_row(x)
-        extra = rate is not None or gate is not None
-        if (u0 >= self._u_min).all() and (u0 <= self._u_max).all() and (
-                self._rotors is None
-                or self._rotors.violation(u0) <= PASS_THROUGH_ROTOR_N):
-            g = self._rows_at(c, a, u0)
-            if (g >= lo).all() and (g <= hi).all() and (
-                    not extra or self._extra_residual(u0) == 0.0):
-                self._recovering = False
-                return self._result(x, u0.copy(), FilterStatus.PASS_THROUGH,
-                                    g, t0, 0, '')
-        cmd, g, verified, converged, iters, message, rescued = \
-            self._solve_step_rows(c, a, u0, extra)
-        return self._conclude(x, c, a, u0, cmd, g, verified, converged, iters,
-                              message, rescued, extra, t0)
-
-    def _solve_step_rows(self, c, a, u0, extra):
-        """
-        Solve the step's rows, with the recoverability rows if ``extra``.
-
-        Returns what :meth:`_attempt` returns, iterations summed.
-        """
-        a_s = a * self._inv_scale[:, None]
-        cmd, g, verified, converged, iters, message, rescued = \
-            self._solve_rows(c, a, a_s, u0)
-        if extra and not (cmd is not None and verified):
-            # The recoverability rows are helpers of the box: they must never
-            # cost a box row. Solve again without them; if the box then
-            # holds, the step is relaxed (a helper fails) but the box exact.
-            self._tbox = self._limits
-            self._gate_active = False
-            alt = self._solve_rows(c, a, a_s, u0)
-            iters += alt[4]
-            if alt[0] is not None and (
-                    cmd is None or alt[2]
-                    or self._violation(alt[1]) < self._violation(g)):
-                cmd, g, verified, converged, _, message, rescued = alt
-                message = f'{message}; without the recoverability rows'
-        return cmd, g, verified, converged, iters, message, rescued
-
-    def _conclude(self, x, c, a, u0, cmd, g, verified, converged, iters,
-                  message, rescued, extra, t0):
-        """Decide the status of a solved step, recover or fall back; the result."""
-        if cmd is not None and verified and (
-                not extra or self._extra_residual(cmd)
-                <= self.config.row_tolerance):
-            status = FilterStatus.ACTIVE
-        elif cmd is not None and verified:
-            status = FilterStatus.RELAXED      # the box holds, a helper not
-        elif cmd is not None and converged:
-            status = FilterStatus.RELAXED      # the least relaxation
-            slack = float((np.maximum(self._row_lo - g, g - self._row_hi)
-                           * self._inv_scale).max())
-            backup = None if self._backup is None else self._backup_command(x)
-            if backup is not None and (
-                    self._recovering or slack > self._RECOVERY_SLACK_M):
-                # far from any command that meets the rows, the least
-                # relaxation is myopic (full thrust sideways, say): level and
-                # brake, back toward the box, until the rows can be met again
-                self._recovering = True
-                cmd = self._admissible(backup)
-                g = self._rows_at(c, a, cmd)
-                message = f'{message}; recovery: backup (level and brake)'
-            elif backup is not None and cmd[0] < self._backup.last_floor_n:
-                # The least relaxation cuts the thrust below what attitude
-                # control needs (rotors make no torque without thrust): an
-                # inverted vehicle would fall inverted. Keep that thrust and
-                # level with the backup's torques (the rows barely depend
-                # on torque at such a thrust).
-                cmd = self._admissible(np.array((
-                    self._backup.last_floor_n, *backup[1:4])))
-                g = self._rows_at(c, a, cmd)
-                message = f'{message}; recovery: thrust floor and backup torques'
-            elif cmd[0] <= 1e-9 and self._rotors is None:
-                # The least relaxation cut the thrust: then no box row
-                # depends on the torque, and the nominal's torque can hold
-                # an inverted vehicle inverted while it falls. Use that
-                # freedom to turn the thrust back up (rows unchanged).
-                cmd = cmd.copy()
-                cmd[1:3] = self._righting_torque(x)
-                message = f'{message}; righting torque at zero thrust'
-        else:
-            cmd, g = self._fallback(c, a, u0, cmd)
-            status = FilterStatus.FALLBACK
-            if self._recovering:
-                # the solver failed during a recovery: keep recovering
-                cmd = self._admissible(self._backup_command(x))
-                g = self._rows_at(c, a, cmd)
-                message = f'{message}; recovery: backup (level and brake)'
-        if status is FilterStatus.ACTIVE:
-            self._recovering = False
-        return self._result(x, cmd, status, g, t0, iters, message, rescued)
-
-    def _step_kernel(self, x, u_nominal, t_s, t0):
-        """:meth:`step` through the compiled kernel (see _setup_kernel)."""
         # copies: the kernel takes writable contiguous float64 arrays
         x = np.array(x, dtype=float)
         u0 = np.array(u_nominal, dtype=float)
@@ -946,98 +854,107 @@ class SafetyFilter:
         kind = out[fk.O_KIND]
         if kind < 0.0:
             raise ValueError('filter: state or nominal command is not finite')
-        lo = out[fk.O_LO:fk.O_LO + 9]
-        hi = out[fk.O_HI:fk.O_HI + 9]
+        self._row_lo = out[fk.O_LO:fk.O_LO + 9]
+        self._row_hi = out[fk.O_HI:fk.O_HI + 9]
+        self._est = out[fk.O_EST:fk.O_EST + 6] if use_obs else None
         g = out[fk.O_G:fk.O_G + 9]
-        self._row_lo, self._row_hi = lo, hi
         if extra and sin[fk.S_GATE_ACTIVE] == 0.0:
-            # solved without the recoverability rows: as _solve_rows leaves it
+            # solved without the recoverability rows: the step's torque box
+            # is the input box again
             self._tbox = self._limits
             self._gate_active = False
-        if kind == 0.0 or (kind == 1.0 and out[fk.O_VERIFIED] == 1.0 and (
-                not extra
-                or out[fk.O_EXTRA] <= self.config.row_tolerance)):
-            # pass_through or active: the kernel summarised the command
+        if kind == 0.0:
             self._recovering = False
-            cmd = out[fk.O_CMD:fk.O_CMD + 4]
-            self._last_command = cmd
-            max_res, slack, rotor, tight, beyond, res_x = \
-                out[fk.O_MAX_RES:fk.O_EXTRA + 1].tolist()
-            max_res = max(max_res, res_x)
-            if use_obs:
-                dist = out[fk.O_EST:fk.O_EST + 3]
-                bound = out[fk.O_EST + 3:fk.O_EST + 6]
-                beyond = beyond == 1.0
-            else:
-                dist = bound = _ZERO3
-                tight, beyond = 0.0, False
-            if kind == 0.0:
-                status, iters, message = FilterStatus.PASS_THROUGH, 0, ''
-            else:
-                status = FilterStatus.ACTIVE
-                iters = int(out[fk.O_ITERS])
-                message = fk.MESSAGES[int(out[fk.O_MESSAGE])]
-                if sin[fk.S_WITHOUT] == 1.0:
-                    message = f'{message}; without the recoverability rows'
-            return _new_result(cmd, status, True, 0.0, max_res,
-                               time.perf_counter() - t0, iters, message,
-                               False, rotor, dist, bound, tight, beyond, x, g,
-                               self, (lo, hi))
-        self._est = None
-        if use_obs:
-            self._est = DisturbanceEstimate(
-                out[fk.O_EST:fk.O_EST + 3], out[fk.O_EST + 3:fk.O_EST + 6],
-                True, '')
-        c = out[fk.O_C:fk.O_C + 9]
-        a = out[fk.O_A:fk.O_A + 27].reshape(9, 3)
+            return self._result(x, out[fk.O_CMD:fk.O_CMD + 4],
+                                FilterStatus.PASS_THROUGH, g, t0, 0, '',
+                                False, out)
         cmd = out[fk.O_CMD:fk.O_CMD + 4] if kind == 1.0 else None
-        message = fk.MESSAGES[int(out[fk.O_MESSAGE])]
-        if sin[fk.S_WITHOUT] == 1.0:
-            message = f'{message}; without the recoverability rows'
+        iters = int(out[fk.O_ITERS])
+        message = self._message(out, sin)
+        rescued = bool(out[fk.O_RESCUED] == 1.0)
         verified = out[fk.O_VERIFIED] == 1.0
         converged = out[fk.O_CONVERGED] == 1.0
-        iters = int(out[fk.O_ITERS])
-        rescued = False
-        if (cmd is None or not converged) and self._exact is not None:
-            # The dense solver failed on the step's always-feasible QP (a
-            # dependency decided by rounding on nearly dependent rotor rows,
-            # found by the realizability property test): the exact DAQP
-            # solves the same QPs through the Python step's methods, on the
-            # rows (and observer estimate) the kernel formed.
-            alt = self._exact_rescue(c, a, u0, extra)
-            if alt is not None:
-                cmd, g, verified, converged, more, msg = alt
-                iters += more
-                rescued = True
-                message = f'{message}; exact rescue: {msg}'
-        return self._conclude(x, c, a, u0, cmd, g, verified, converged,
-                              iters, message, rescued, extra, t0)
+        if cmd is not None and verified and (
+                not extra or out[fk.O_EXTRA] <= self.config.row_tolerance):
+            # active: the kernel summarised the command
+            self._recovering = False
+            return self._result(x, cmd, FilterStatus.ACTIVE, g, t0, iters,
+                                message, rescued, out)
+        c = out[fk.O_C:fk.O_C + 9]
+        a = out[fk.O_A:fk.O_A + 27].reshape(9, 3)
+        if cmd is not None and verified:
+            status = FilterStatus.RELAXED      # the box holds, a helper not
+        elif cmd is not None and converged:
+            status = FilterStatus.RELAXED      # the least relaxation
+            cmd, g, message = self._recover(x, c, a, cmd, g, message)
+        else:
+            status = FilterStatus.FALLBACK
+            cmd, g = self._fallback(c, a, u0, cmd)
+            if self._recovering:
+                # the solver failed during a recovery: keep recovering
+                cmd = self._admissible(self._backup_command(x))
+                g = self._rows_at(c, a, cmd)
+                message = f'{message}; recovery: backup (level and brake)'
+        return self._result(x, cmd, status, g, t0, iters, message, rescued)
 
-    def _exact_rescue(self, c, a, u0, extra):
-        """
-        Solve the step's QPs again with DAQP; None if it finds no command.
-
-        Returns (cmd, rows at cmd, verified, converged, iterations, message).
-        """
-        own = self._qp
-        self._qp = self._exact
-        try:
-            cmd, g, verified, converged, iters, message, _ = \
-                self._solve_step_rows(c, a, u0, extra)
-        finally:
-            self._qp = own
-        if cmd is None:
-            return None
-        return cmd, g, verified, converged, iters, message
+    def _message(self, out, sin):
+        """Return the status text of the step's last QP solve (see FilterResult)."""
+        code = int(out[fk.O_MESSAGE])
+        key = int(self._ws[fk.W_RESCUE if out[fk.O_RESCUED] else fk.W_SOLVER])
+        if key and code <= fk.MSG_INVALID and key in fk.BACKEND_MESSAGES:
+            message = fk.BACKEND_MESSAGES[key]      # the backend's own text
+        else:
+            message = fk.MESSAGES[code]
+        if out[fk.O_RESCUED] == 1.0:
+            message = f'exact rescue: {message}'
+        if sin[fk.S_WITHOUT] == 1.0:
+            message = f'{message}; without the recoverability rows'
+        return message
 
     #: a least relaxation missing the rows by more than this (m) hands over
     #: to the backup controller
     _RECOVERY_SLACK_M = 0.1
 
+    def _recover(self, x, c, a, cmd, g, message):
+        """
+        Return what a relaxed step returns in place of the least relaxation.
+
+        Returns (command, rows at it, message); see ``FilterConfig.recovery``.
+        """
+        backup = None if self._backup is None else self._backup_command(x)
+        if backup is not None and (
+                self._recovering or self._slack_m(g) > self._RECOVERY_SLACK_M):
+            # far from any command that meets the rows, the least relaxation
+            # is myopic (full thrust sideways, say): level and brake, back
+            # toward the box, until the rows can be met again
+            self._recovering = True
+            cmd = self._admissible(backup)
+            return (cmd, self._rows_at(c, a, cmd),
+                    f'{message}; recovery: backup (level and brake)')
+        if backup is not None and cmd[0] < self._backup.last_floor_n:
+            # The least relaxation cuts the thrust below what attitude
+            # control needs (rotors make no torque without thrust): an
+            # inverted vehicle would fall inverted. Keep that thrust and
+            # level with the backup's torques (the rows barely depend on
+            # torque at such a thrust).
+            cmd = self._admissible(np.array((
+                self._backup.last_floor_n, *backup[1:4])))
+            return (cmd, self._rows_at(c, a, cmd),
+                    f'{message}; recovery: thrust floor and backup torques')
+        if cmd[0] <= 1e-9 and self._rotors is None:
+            # The least relaxation cut the thrust: then no box row depends
+            # on the torque, and the nominal's torque can hold an inverted
+            # vehicle inverted while it falls. Use that freedom to turn the
+            # thrust back up (rows unchanged).
+            cmd = cmd.copy()
+            cmd[1:3] = self._righting_torque(x)
+            return cmd, g, f'{message}; righting torque at zero thrust'
+        return cmd, g, message
+
     def _backup_command(self, x):
         """Return the backup controller's command (4,), given the force estimate."""
         est = self._est
-        return self._backup(0.0, x, None if est is None else est.force_n)
+        return self._backup(0.0, x, None if est is None else est[0:3])
 
     def _admissible(self, u):
         """
@@ -1066,7 +983,6 @@ class SafetyFilter:
         term, ``J (w_n^2 theta a - 2 zeta w_n omega) + omega x J omega``,
         clipped to the torque box of the step.
         """
-        from ..model.rotation import rotation_matrix
         R = rotation_matrix(x[6:10])
         z_b = R[:, 2]
         axis = np.array((z_b[1], -z_b[0], 0.0))          # z_B x z_I (world)
@@ -1081,480 +997,27 @@ class SafetyFilter:
         return (min(max(float(tau[0]), lo[1]), hi[1]),
                 min(max(float(tau[1]), lo[2]), hi[2]))
 
-    def _robust_rows(self, c, est):
-        """
-        Shift the rows by the force estimate, tighten them by its bound.
+    def _rows_at(self, c, a, u):
+        """Return the true rows (9,) at the command u (:func:`.kernel.rows_at`)."""
+        g = np.empty(9)
+        self._kernel.rows_at(c, a, np.asarray(u, dtype=float), g)
+        return g
 
-        Returns ``(c, lo, hi)`` (9,) each: ``c + G d_hat`` and the bounds
-        moved inwards by ``|G| e_bar`` per row, ``G = Gamma_k2 / m`` of the
-        row's axis.
-        """
-        axis = np.repeat(np.arange(3), 3)
-        gain = self.model.force_gain
-        c = c + gain * est.force_n[axis]
-        tight = np.abs(gain) * est.bound_n[axis]
-        lo = self.model.row_lower + tight
-        hi = self.model.row_upper - tight
-        # a bound wider than the row's range pins the row at its middle
-        mid = 0.5 * (self.model.row_lower + self.model.row_upper)
-        lo = np.minimum(lo, mid)
-        hi = np.maximum(hi, mid)
-        return c, lo, hi
-
-    def _solve_rows(self, c, a, a_s, u0):
-        """
-        Attempt with the buffer, then (if that fails) without it.
-
-        Returns what :meth:`_attempt` returns, iterations summed.
-        """
-        buf = self.config.buffer_m
-        att = self._attempt(c, a, a_s, u0, buf)
-        cmd, g, verified, converged, iters, message, rescued = att
-        if not verified and buf > 0.0:
-            # The buffered rows could not be met; the true ones may still be
-            # (the buffer only guards against sampling and solver error).
-            att0 = self._attempt(c, a, a_s, u0, 0.0)
-            iters += att0[4]
-            if att0[0] is not None and (
-                    cmd is None or att0[2]
-                    or self._violation(att0[1]) < self._violation(g)):
-                cmd, g, verified, converged, _, message, rescued = att0
-        return cmd, g, verified, converged, iters, message, rescued
-
-    def _attempt(self, c, a, a_s, u0, buf):
-        """
-        Solve for rows tightened by ``buf`` (m); verify on the true rows.
-
-        Returns (cmd or None, rows at cmd, verified, converged, iterations,
-        message, rescued).
-        """
-        scale = self._inv_scale
-        lo_s = (self._row_lo - c) * scale + buf
-        hi_s = (self._row_hi - c) * scale - buf
-        thr = self._THRUST_ROWS
-        a_f, lo_t, hi_t = a_s[thr, 0], lo_s[thr], hi_s[thr]
-        f_lo, f_hi, ok = self._thrust_interval(a_f, lo_t, hi_t)
-        if not ok and buf > 0.0:
-            # A row with a near-zero thrust coefficient (x and y at a level
-            # attitude: thrust barely moves x) cannot be pushed buf inside
-            # by thrust; the true rows may still all hold. Take their exact
-            # interval before settling for the least violation.
-            f_lo0, f_hi0, ok0 = self._thrust_interval(a_f, lo_t - buf, hi_t + buf)
-            if ok0:
-                f_lo, f_hi = f_lo0, f_hi0
-        if f_hi - f_lo < 1e-4 * self._limits[1][0]:
-            # a (nearly) pinned thrust: make it an equality, which OSQP
-            # treats as such (a sliver of an inequality stalls its ADMM)
-            f_lo = f_hi = 0.5 * (f_lo + f_hi)
-        self._gate_buf = buf
-        if self._gate_active and not self._gate_tau:
-            f_lo, f_hi = self._gate_interval(f_lo, f_hi, buf)
-        snap = self._SNAP_ROWS
-        self._u_qp[0:3] = hi_s[snap]
-        self._l_qp[3:6] = lo_s[snap]
-        self._l_qp[6] = f_lo
-        self._u_qp[6] = f_hi
-        self._f_interval = (f_lo, f_hi)
-        a_snap = a_s[snap]
-        # f_T* usually sits at an end of the thrust interval when that is
-        # what regulates it: start the objective's f_ref there.
-        f_ref = max(min(max(float(u0[0]), f_lo), f_hi),
-                    self.config.thrust_floor_n)
-        tol = self.config.row_tolerance
-        solve = self._solve
-        if self._rotors is not None:
-            solve = self._solve_rotors
-            self._step_rows = (c, a)
-        cmd, converged, iters, message = solve(self._qp, a_snap, u0, f_ref)
-        g = None
-        verified = False
-        if cmd is not None:
-            g = self._rows_at(c, a, cmd)
-            verified = self._violation(g) <= tol
-        rescued = False
-        if not (verified and converged) and self._rescue is not None:
-            # OSQP stopped short, or its answer fails the check: the exact
-            # solver decides between a verified command and a relaxation.
-            # (Without a rescue a verified iterate is still a safe answer.)
-            cmd_r, conv_r, it_r, msg_r = solve(self._rescue, a_snap, u0,
-                                               f_ref)
-            iters += it_r
-            message = f'{message}; exact rescue: {msg_r}'
-            if cmd_r is not None:
-                rescued = True
-                cmd, converged = cmd_r, conv_r
-                g = self._rows_at(c, a, cmd)
-                verified = self._violation(g) <= tol
-        return cmd, g, verified, converged, iters, message, rescued
-
-    def _solve(self, backend, a_snap, u0, f_ref):
-        """
-        Solve the QP on ``backend``, re-solving to make the objective exact.
-
-        Each re-solve moves f_ref to the last f_T* and adds the first-order
-        term the surrogate lacks (the true torque ``v f_ref / f_T`` depends
-        on f_T); at a fixed point the answer is a KKT point of the true
-        objective. Returns (command or None, converged, iterations,
-        message); an unconverged iterate is returned for the caller to
-        verify.
-        """
-        iters = 0
-        cmd = None
-        lo, hi = self._tbox
-        tau = (min(max(float(u0[1]), lo[1]), hi[1]),
-               min(max(float(u0[2]), lo[2]), hi[2]))
-        for _ in range(1 + self.config.objective_refinements):
-            self._fill(a_snap, u0, f_ref, tau)
-            sol = backend.solve(self._p_qp, self._q_qp, self._a_qp,
-                                self._l_qp, self._u_qp)
-            iters += sol.iterations
-            if sol.x is None:
-                return None, False, iters, sol.message
-            prev = cmd
-            cmd = self._recover(sol.x, u0, f_ref)
-            if sol.status is not QPStatus.SOLVED:
-                return cmd, False, iters, sol.message
-            if prev is not None and abs(cmd[0] - prev[0]) <= 1e-4 * f_ref \
-                    and np.abs(cmd[1:3] - prev[1:3]).max() <= 1e-4:
-                break
-            new_ref = max(float(cmd[0]), self.config.thrust_floor_n)
-            if prev is None and abs(new_ref - f_ref) <= 1e-4 * f_ref:
-                break
-            f_ref = new_ref
-            tau = (float(cmd[1]), float(cmd[2]))
-        return cmd, True, iters, sol.message
-
-    #: half-width of the rotor rows' first thrust region, fraction of f_ref
-    _REGION_FRACTION = 0.2
-    #: ... and at least this, N
-    _REGION_MIN_N = 0.5
-    #: a rotor within this of its range (N) makes the region shrink
-    _ROTOR_ACTIVE_N = 1e-3
-    #: thrust segments searched when the rows cannot be met near the start
-    _SEGMENTS = 8
-    #: an answer this close (relative) to its region's end lies on it
-    _AT_END = 1e-9
-
-    def _solve_rotors(self, backend, a_snap, u0, f_ref):
-        """
-        Solve the QP with the rotor rows, refining them around the answer.
-
-        The rotor rows (:meth:`RotorInputSet.lifted_rows`) are sufficient
-        on a thrust region ``[s_lo, s_hi]`` (within the thrust interval), to
-        which the QP's thrust is restricted, with the tangent at the
-        region's centre. The first region is ``f_ref +- 20 %``. If the rows
-        cannot be met there, the thrust interval is searched in
-        ``_SEGMENTS`` regions (the feasible thrusts can be a narrow sliver
-        far from the nominal's, and a single loose region misses it); the
-        best candidate is then refined: each re-solve moves the region and
-        the objective's torque guess to the last answer, and shrinks the
-        region by 4 while the answer stays inside it or a rotor is at its
-        range (which makes the rows exact there). Every candidate is checked
-        on the true rows; the best checked one is returned: meeting the rows
-        first, then the true objective, else the least violation. Returns
-        what :meth:`_solve` returns.
-        """
-        f_lo, f_hi = self._f_interval
-        if f_hi <= 1e-9 and self._rotors.f_min == 0.0:
-            # thrust pinned at zero: the rotors are off and there is no
-            # torque; nothing to solve (and a degenerate QP for the solvers)
-            return (self._realizable(np.zeros(4)), True, 0,
-                    'thrust pinned at zero: rotors off')
-        floor = self.config.thrust_floor_n
-        lo, hi = self._tbox
-        tau0 = tuple(min(max(float(u0[i]), lo[i]), hi[i]) for i in (1, 2))
-        half = max(self._REGION_MIN_N, self._REGION_FRACTION * f_ref)
-        # f_ref is at least thrust_floor_n; the region is centred on the
-        # thrust the solve starts from, inside the interval
-        centre = min(max(f_ref, f_lo), f_hi)
-        region = (max(f_lo, centre - half), min(f_hi, centre + half))
-        best = self._rotor_try(backend, a_snap, u0, f_ref, tau0, region, None)
-        iters = best[4]
-        if not best[2] and region != (f_lo, f_hi):
-            edges = np.linspace(f_lo, f_hi, self._SEGMENTS + 1).tolist()
-            for s_lo, s_hi in zip(edges[:-1], edges[1:]):
-                mid = 0.5 * (s_lo + s_hi)
-                cand = self._rotor_try(backend, a_snap, u0, max(mid, floor),
-                                       tau0, (s_lo, s_hi), best)
-                iters += cand[4]
-                best = cand
-            half = 0.5 * (f_hi - f_lo) / self._SEGMENTS
-        # refine around the best candidate
-        for _ in range(1 + self.config.objective_refinements):
-            cmd, conv = best[1], best[3]
-            if cmd is None or not conv:
-                break
-            new_ref = max(float(cmd[0]), floor)
-            # as with the input box: a thrust that stays where the surrogate
-            # objective is exact ends the refinement (the torque guess only
-            # adds the first-order term of the objective)
-            moved = abs(new_ref - f_ref) > 1e-4 * f_ref
-            thrusts = self._rotors.thrusts(cmd)
-            at_range = (thrusts.max() > self._rotors.f_max - self._ROTOR_ACTIVE_N
-                        or thrusts.min() < self._rotors.f_min + self._ROTOR_ACTIVE_N)
-            reg = best[7]
-            # strictly inside the region (by more than rounding: an answer
-            # on a region's end is there to the solver's last bits only)
-            tol = self._AT_END * max(1.0, float(cmd[0]))
-            interior = (reg[0] + tol < cmd[0] < reg[1] - tol
-                        or reg == (f_lo, f_hi))
-            if not moved and not (at_range and half > 1e-3 * f_ref):
-                break
-            if not moved or interior:
-                half *= 0.25
-            f_ref = new_ref
-            centre = min(max(float(cmd[0]), f_lo), f_hi)
-            region = (max(f_lo, centre - half), min(f_hi, centre + half))
-            nxt = self._rotor_try(backend, a_snap, u0, f_ref,
-                                  (float(cmd[1]), float(cmd[2])), region, best)
-            iters += nxt[4]
-            if nxt is best:         # no better candidate: stop here
-                break
-            best = nxt
-        if best[1] is None:
-            return None, False, iters, best[5]
-        return best[1], best[3], iters, best[5]
-
-    def _rotor_try(self, backend, a_snap, u0, f_ref, tau, region, best):
-        """
-        Solve once on a thrust region; return the better of it and ``best``.
-
-        A candidate is ``(rank, cmd, ok, converged, iterations, message,
-        torque guess, region)``; rank orders commands meeting the rows by
-        the true objective before the others by their violation. The
-        iterations of the returned tuple are this solve's.
-        """
-        c, a = self._step_rows
-        self._region = region
-        self._tangent = 0.5 * (region[0] + region[1]) if best is not None \
-            else min(max(f_ref, region[0]), region[1])
-        self._fill(a_snap, u0, f_ref, tau)
-        sol = backend.solve(self._p_qp, self._q_qp, self._a_qp, self._l_qp,
-                            self._u_qp)
-        cand = None
-        if sol.x is not None:
-            cmd = self._recover(sol.x, u0, f_ref)
-            viol = self._violation(self._rows_at(c, a, cmd))
-            ok = viol <= self.config.row_tolerance
-            rank = (0, self._cost(cmd, u0)) if ok else (1, viol)
-            cand = (rank, cmd, ok, sol.status is QPStatus.SOLVED,
-                    sol.iterations, sol.message, tau, region)
-        if best is None:
-            return cand or ((2, 0.0), None, False, False, sol.iterations,
-                            sol.message, tau, region)
-        if cand is not None and cand[0] < best[0]:
-            return cand
-        return best[:4] + (sol.iterations,) + best[5:]
-
-    def _cost(self, u, u0):
-        """Return the QP's objective at u (4,): weighted squares of f_T, tau_x, tau_y."""
-        w0, w1, w2 = self._wt[:3]
-        return (w0 * (u[0] - u0[0]) ** 2 + w1 * (u[1] - u0[1]) ** 2
-                + w2 * (u[2] - u0[2]) ** 2)
-
-    # -- helpers ---------------------------------------------------------
-    def _thrust_interval(self, a_f, lo, hi):
-        """
-        Return the thrust interval (N) meeting, or least violating, 1-D rows.
-
-        Rows ``lo_i <= a_i f <= hi_i`` (scaled, m). Returns ``(f_lo, f_hi,
-        True)``, the interval of f in [f_min, f_max] where all hold; if
-        there is none, ``(f_lo, f_hi, False)`` with the interval minimising
-        ``sum_i violation_i(f)`` (convex, piecewise linear, so its
-        minimisers form an interval between breakpoints).
-        """
-        f_lo, f_hi = self._thrust_limits
-        rows = list(zip(a_f.tolist(), lo.tolist(), hi.tolist()))
-        ok = True
-        for ai, li, hi_ in rows:          # plain floats: 6 rows, no numpy
-            if ai > 0.0:
-                f_lo = max(f_lo, li / ai)
-                f_hi = min(f_hi, hi_ / ai)
-            elif ai < 0.0:
-                f_lo = max(f_lo, hi_ / ai)
-                f_hi = min(f_hi, li / ai)
-            elif li > 0.0 or hi_ < 0.0:
-                ok = False
-        if ok and f_lo <= f_hi:
-            return f_lo, f_hi, True
-        f_min, f_max = self._thrust_limits
-        pts = {f_min, f_max}
-        for ai, li, hi_ in rows:
-            if ai != 0.0:
-                pts.update(min(max(v / ai, f_min), f_max) for v in (li, hi_))
-
-        def violation(f):
-            return sum(max(li - ai * f, ai * f - hi_, 0.0)
-                       for ai, li, hi_ in rows)
-
-        scored = sorted((violation(f), f) for f in pts)
-        best = scored[0][0]
-        at = [f for v, f in scored if v <= best + 1e-12 * max(1.0, best)]
-        return min(at), max(at), False
-
-    def _fill(self, a_snap, u0, f_ref, tau):
-        """
-        Write the QP data that depend on f_ref (N) and the torque guess.
-
-        The solver's variables are ``(f_T, v_x, v_y, sigma)`` with
-        ``v = w / f_ref`` (N m, a torque): ``W (v - tau0)^2`` is the torque
-        term of the objective exactly at ``f_T = f_ref``, and the columns of
-        A are of similar size. ``tau`` (2,) is the current torque guess: the
-        true torque cost changes with f_T at fixed w by
-        ``-2 W (tau - tau0) tau / f_ref`` per N, added to q[0].
-        """
-        w0, w1, w2 = self._wt[:3]
-        p, q, a_qp = self._p_qp, self._q_qp, self._a_qp
-        p[0] = 2.0 * w0
-        p[1] = 2.0 * w1
-        p[2] = 2.0 * w2
-        tx, ty = tau[0], tau[1]
-        q[0] = -2.0 * w0 * u0[0] - 2.0 * (w1 * (tx - u0[1]) * tx
-                                          + w2 * (ty - u0[2]) * ty) / f_ref
-        q[1] = -2.0 * w1 * u0[1]
-        q[2] = -2.0 * w2 * u0[2]
-        a_qp[0:3, 0] = a_snap[:, 0]
-        a_qp[0:3, 1:3] = a_snap[:, 1:3] * f_ref
-        a_qp[3:6, 0:3] = a_qp[0:3, 0:3]
-        lo, hi = self._tbox
-        inv = 1.0 / f_ref
-        a_qp[7, 0] = -hi[1] * inv
-        a_qp[8, 0] = -lo[1] * inv
-        a_qp[9, 0] = -hi[2] * inv
-        a_qp[10, 0] = -lo[2] * inv
-        if self._rotors is not None:
-            self._fill_rotors(f_ref)
-        if self._gate is not None:
-            if self._gate_active and self._gate_tau:
-                self._fill_gate_row(inv)
-            else:
-                self._l_qp[self._i_gate] = -INF
-
-    def _fill_rotors(self, f_ref):
-        """Write the thrust region and the rotor rows of this solve."""
-        s_lo, s_hi = self._region
-        self._l_qp[6] = s_lo
-        self._u_qp[6] = s_hi
-        # the tangent touches at the region's centre (f_ref has a floor)
-        self._rotors.lifted_rows(f_ref, self._tangent, s_lo, s_hi,
-                                 *self._rot_rows)
-
-    def _fill_gate_row(self, inv):
-        """
-        Write QP row 14: the gate's torque row times f_T / f_ref.
-
-        ``(c0 - buf) f + c_f f^2 + c . w >= 0``; the f^2 term is bounded
-        below by its secant over the thrust interval [f_lo, f_hi] when
-        c_f < 0 and by its tangent at f_ref (clipped to the interval) when
-        c_f > 0 (``f^2 >= 2 t f - t^2``): a sufficient affine row, exact at
-        the ends of the interval when c_f < 0 and at f_T = f_ref when
-        c_f > 0 (the refinements move f_ref to the answer). The row is hard
-        (no slack) and written only when some torque meets the true row at
-        f_lo, so the QP stays feasible (a soft
-        lifted row would scale with f_T and let the QP escape to a tiny
-        thrust where breaking it costs nothing). When no torque meets it the
-        row is left out (l = -inf): a helper that cannot hold must not pull
-        the thrust down; the step will not verify.
-        """
-        c0, c_f, c_x, c_y = self._gate_row
-        c0 -= self._gate_buffer
-        f_lo, f_hi = self._f_interval
-        if c_f >= 0.0:
-            # tangent of f^2 at t: the help of thrust, counted where it is
-            # exact (with rotors the torque needs thrust, so dropping it
-            # would force torque that only a thrust the box rows refuse
-            # can make)
-            t = min(max(1.0 / inv, f_lo), f_hi)
-            lin, rhs = c0 + 2.0 * c_f * t, c_f * t * t
-        else:
-            lin, rhs = c0 + c_f * (f_lo + f_hi), c_f * f_lo * f_hi
-        lo, hi = self._tbox
-        best = (max(c_x * lo[1], c_x * hi[1]) + max(c_y * lo[2], c_y * hi[2]))
-        i = self._i_gate
-        if c0 + min(c_f, 0.0) * f_lo + best < 0.0:
-            self._l_qp[i] = -INF
-            return
-        a_qp = self._a_qp
-        a_qp[i, 0] = lin * inv
-        a_qp[i, 1] = c_x
-        a_qp[i, 2] = c_y
-        self._l_qp[i] = rhs * inv
-
-    def _recover(self, z, u0, f_ref):
-        """Command (4,) in the input box from a solution (f_T, v_x, v_y)."""
-        lo, hi = self._tbox
-        # The thrust interval is a bound on f_T alone: clipping to it makes
-        # the order-2 and order-3 rows exact whatever the solver tolerance.
-        f_lo, f_hi = self._f_interval
-        f = min(max(float(z[0]), f_lo, lo[0]), f_hi, hi[0])
-        if self._rotors is not None:
-            return self._recover_rotors(f, z, u0, f_ref)
-        if f > 1e-9:
-            k = f_ref / f
-            tx, ty = float(z[1]) * k, float(z[2]) * k
-        else:                      # no box row depends on tau when f_T = 0
-            tx, ty = float(u0[1]), float(u0[2])
-            if self._gate_active and self._gate_tau:
-                tx, ty = self._gate_torque(tx, ty)
-        return np.array((f, min(max(tx, lo[1]), hi[1]),
-                         min(max(ty, lo[2]), hi[2]),
-                         min(max(float(u0[3]), lo[3]), hi[3])))
-
-    def _recover_rotors(self, f, z, u0, f_ref):
-        """
-        Command (4,) the rotors can make, from a solution (f_T, v_x, v_y).
-
-        tau = v f_ref / f_T (zero at zero thrust: with f_min = 0 the rotors
-        have no torque then); tau_z is then the nominal's clipped into the
-        interval the rotors leave it (:meth:`RotorInputSet.yaw_interval`).
-        Solver tolerance can leave a rotor a hair outside its range: the
-        rotors' own saturation (``A clip(A^-1 u)``) takes it back.
-        """
-        lo, hi = self._tbox
-        rot = self._rotors
-        if f > 1e-9:
-            k = f_ref / f
-            tx, ty = float(z[1]) * k, float(z[2]) * k
-        else:
-            tx = ty = 0.0
-        tx = min(max(tx, lo[1]), hi[1])
-        ty = min(max(ty, lo[2]), hi[2])
-        z_lo, z_hi = rot.yaw_interval(f, tx, ty)
-        z_lo, z_hi = max(z_lo, lo[3]), min(z_hi, hi[3])
-        if z_lo <= z_hi:
-            tz = min(max(float(u0[3]), z_lo), z_hi)
-        else:
-            # solver tolerance or rounding left (f_T, tau_x, tau_y) a hair
-            # outside the projection: the middle of the (crossed) interval
-            # misses the rotors' range by as little, saturated below
-            tz = min(max(0.5 * (z_lo + z_hi), lo[3]), hi[3])
-        cmd = np.array((f, tx, ty, tz))
-        if rot.violation(cmd) > 0.0:
-            cmd = np.minimum(np.maximum(rot.saturate(cmd), lo), hi)
-        return cmd
+    def _slack_m(self, g):
+        """Largest row violation of the rows g (9,) in metres (row / Q_k)."""
+        return float((np.maximum(self._row_lo - g, g - self._row_hi)
+                      * self._inv_scale).max())
 
     def _realizable(self, u):
         """Return u (4,) clipped to the inputs (with rotors: what they make)."""
-        veh = self.config.vehicle
-        u = veh.clip(u)
-        if self._rotors is not None and self._rotors.violation(u) > 0.0:
-            u = veh.clip(self._rotors.saturate(u))
-        return u
-
-    @staticmethod
-    def _rows_at(c, a, u):
-        f = float(u[0])
-        return c + a @ np.array((f, f * u[1], f * u[2]))
-
-    def _violation(self, g):
-        """Largest true-row violation (row units), <= 0 when all hold."""
-        return float(np.maximum(self._row_lo - g,
-                                g - self._row_hi).max())
+        out = np.empty(4)
+        self._kernel.realizable(np.asarray(u, dtype=float), self._cst, out)
+        return out
 
     def _fallback(self, c, a, u0, iterate=None):
         """Least-violating (in metres) of a few always-available commands."""
         cands = [self._last_command, self._realizable(u0),
-                 self.hover_command(), self._realizable([0.0, 0.0, 0.0, 0.0])]
+                 self.hover_command(), self._realizable(np.zeros(4))]
         if iterate is not None:
             cands.insert(0, iterate)
         if self._rate is not None:     # torques into this step's torque box
@@ -1565,9 +1028,7 @@ class SafetyFilter:
         best = None
         for u in cands:
             g = self._rows_at(c, a, u)
-            viol = float((np.maximum(self._row_lo - g,
-                                     g - self._row_hi)
-                          * self._inv_scale).max())
+            viol = self._slack_m(g)
             if best is None or viol < best[0]:
                 best = (viol, np.array(u, dtype=float), g)
         return best[1], best[2]
@@ -1596,104 +1057,55 @@ class SafetyFilter:
             t_hi[i] = new_hi
         self._tbox = (tuple(t_lo), tuple(t_hi))
 
-    @property
-    def _gate_buffer(self):
-        """Buffer of the gate's row in this attempt (N m; the box's, in m)."""
-        return self._gate_buf
-
     def _set_gate_row(self, x):
-        """Form the flip gate's row of this step (see ``_gate_row``)."""
+        """
+        Form the flip gate's row of this step, ``(c0, c_f, c_x, c_y)`` (N m).
+
+        A thrust-only row (c_x = c_y = 0) goes to the thrust interval, any
+        other to the QP's last row (:func:`.kernel.fill_gate_row`).
+        """
         row = self._gate.rows(x)[1]
         self._gate_row = row
         self._gate_tau = abs(row[2]) + abs(row[3]) > 1e-12
         self._gate_active = True
 
-    def _gate_interval(self, f_lo, f_hi, buf):
+    def _result(self, x, cmd, status, g, t0, iters, message, rescued,
+                out=None):
         """
-        Intersect the thrust interval with the gate's thrust-only row.
+        Build the step's FilterResult for the command (4,) and its rows g.
 
-        The row ``c0 + c_f f >= 0`` is aimed ``buf`` inside. If that leaves
-        no thrust, the gate gives way (the box rows keep their interval)
-        and the step cannot be verified.
+        ``out``: the kernel's output when it summarised this very command
+        (pass-through, active); else the command is summarised here.
         """
-        c0, c_f = self._gate_row[0:2]
-        c0 -= buf
-        lo, hi = f_lo, f_hi
-        if c_f > 0.0:
-            lo = max(lo, -c0 / c_f)
-        elif c_f < 0.0:
-            hi = min(hi, -c0 / c_f)
-        elif c0 < 0.0:
-            return f_lo, f_hi
-        return (lo, hi) if lo <= hi else (f_lo, f_hi)
-
-    def _gate_torque(self, tx, ty):
-        """
-        Torque (tau_x, tau_y) meeting the gate's torque row, near (tx, ty).
-
-        Used at f_T = 0, where tau is not set by the lifted variables: the
-        projection onto the row's half-plane, clipped to the torque box; if
-        the clip breaks the row, the box corner that best meets it.
-        """
-        c0, _, c_x, c_y = self._gate_row
-        lo, hi = self._tbox
-        short = self._gate_buffer - (c0 + c_x * tx + c_y * ty)
-        if short > 0.0:                      # step along the normal
-            k = short / (c_x * c_x + c_y * c_y)
-            tx += k * c_x
-            ty += k * c_y
-        tx = min(max(tx, lo[1]), hi[1])
-        ty = min(max(ty, lo[2]), hi[2])
-        if c0 + c_x * tx + c_y * ty < 0.0:
-            tx = hi[1] if c_x > 0.0 else lo[1]
-            ty = hi[2] if c_y > 0.0 else lo[2]
-        return tx, ty
-
-    def _extra_residual(self, u):
-        """Largest violation of the rate and gate rows at u (>= 0)."""
-        out = 0.0
-        if self._rate is not None:
-            out = self._rate_residual(u)
-        if self._gate is not None:
-            c0, c_f, c_x, c_y = self._gate_row
-            out = max(out, -(c0 + c_f * float(u[0]) + c_x * float(u[1])
-                             + c_y * float(u[2])))
-        return out
-
-    def _rate_residual(self, u):
-        """Largest violation (N m of torque) of the rate rows at u, >= 0."""
-        bx_lo, bx_hi, by_lo, by_hi = self._rate_bounds
-        tx, ty = float(u[1]), float(u[2])
-        return max(bx_lo - tx, tx - bx_hi, by_lo - ty, ty - by_hi, 0.0)
-
-    def _result(self, x, cmd, status, g, t0, iters, message, rescued=False):
-        d = np.maximum(self._row_lo - g, g - self._row_hi)
-        max_res = max(float(d.max()), 0.0)
-        if self._rate is not None or self._gate is not None:
-            max_res = max(max_res, self._extra_residual(cmd))
+        if out is None:
+            out = self._out
+            lo, hi = self._row_lo, self._row_hi
+            est = self._est if self._est is not None else _ZERO6
+            self._kernel.summarise(cmd, g, lo, hi, est, self._cst, out)
+            out[fk.O_EXTRA] = (self._kernel.extra_residual(self._sin, cmd)
+                               if self._rate is not None
+                               or self._gate is not None else 0.0)
+        max_res, slack, rotor, tight, beyond, res_x = \
+            out[fk.O_MAX_RES:fk.O_EXTRA + 1].tolist()
+        max_res = max(max_res, res_x)
         if status is FilterStatus.FALLBACK:
             # a fallback command is checked like any other
             guarantee = max_res <= self.config.row_tolerance
         else:
             guarantee = status is not FilterStatus.RELAXED
-        slack = 0.0 if guarantee else max(float((d * self._inv_scale).max()),
-                                          0.0)
-        rotor = self._rotor_check.violation(cmd)
-        self._last_command = cmd
+        slack = 0.0 if guarantee else max(slack, 0.0)
         est = self._est
         if est is None:
             dist = bound = _ZERO3
             tight, beyond = 0.0, False
         else:
-            dist, bound = est.force_n, est.bound_n
-            tight = float(((self._row_lo - self.model.row_lower)
-                           * self._inv_scale).max())
-            veh = self.config.vehicle
-            need = np.array((-dist[0], -dist[1], veh.hover_thrust_n - dist[2]))
-            beyond = float(np.linalg.norm(need)) > self._thrust_limits[1]
+            dist, bound = est[0:3], est[3:6]
+            beyond = beyond == 1.0
+        self._last_command = cmd
         return _new_result(cmd, status, guarantee, slack, max_res,
-                           time.perf_counter() - t0, iters, message, rescued,
-                           rotor, dist, bound, tight, beyond, x, g, self,
+                           time.perf_counter() - t0, iters, message,
+                           rescued, rotor, dist, bound,
+                           tight, beyond, x, g, self,
                            (self._row_lo, self._row_hi))
 
 

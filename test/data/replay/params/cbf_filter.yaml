@@ -31,7 +31,7 @@
     safe_box.max: [1.0, 1.0, 6.0]
     safe_box.min: [-1.0, -1.0, 2.0]
     slack_penalty: 100000.0
-    solver: osqp
+    solver: dense
     use_sim_time: true
     vehicle.inertia: [0.039, 0.051, 0.102]
     vehicle.km_over_kf_m: 0.0012307692307692308
