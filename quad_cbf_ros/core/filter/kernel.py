@@ -726,6 +726,9 @@ BACKENDS = {}
 #: the status text of each backend's last solve, by key
 BACKEND_MESSAGES = {}
 _CODES = {'solved': SOLVED, 'infeasible': INFEASIBLE, 'max_iter': MAX_ITER}
+#: a backend (OSQP) stopped short and returned its last iterate, in z: a
+#: command the step verifies on the rows like any other, not converged
+ITERATE = 4
 
 
 def call_backend(key, p, q, aq, lq, uq, m, z):
@@ -742,7 +745,9 @@ def call_backend(key, p, q, aq, lq, uq, m, z):
         return INVALID, 0
     BACKEND_MESSAGES[key] = sol.message
     code = _CODES.get(sol.status.value, INVALID)
-    if code == SOLVED:
+    if code == MAX_ITER and sol.x is not None:
+        code = ITERATE
+    if code == SOLVED or code == ITERATE:
         z[:] = sol.x
     return code, int(sol.iterations)
 
@@ -814,13 +819,15 @@ def _solve_box(cst, sin, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p, q, aq,
                 p, q, aq, lq, uq)
         status, it = _qp(cst, ws, p, q, aq, lq, uq, z)
         iters += it
-        if status != SOLVED:
+        if status != SOLVED and status != ITERATE:
             return False, False, iters, status
         had = has
         for i in range(4):
             prev[i] = cmd[i]
         recover(z, u0, f_ref, f_lo, f_hi, cst, sin, cmd)
         has = True
+        if status == ITERATE:           # for the caller to verify
+            return True, False, iters, MSG_MAX_ITER
         if had and abs(cmd[0] - prev[0]) <= 1e-4 * f_ref and max(
                 abs(cmd[1] - prev[1]), abs(cmd[2] - prev[2])) <= 1e-4:
             break
@@ -849,8 +856,10 @@ def _rotor_try(cst, sin, ws, c, a, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi,
             f_hi, p, q, aq, lq, uq)
     z = np.empty(6)
     status, it = _qp(cst, ws, p, q, aq, lq, uq, z)
-    if status != SOLVED:
+    if status != SOLVED and status != ITERATE:
         return False, False, 2.0, 0.0, it, status
+    if status == ITERATE:              # a candidate, not converged
+        status = MSG_MAX_ITER
     recover(z, u0, f_ref, f_lo, f_hi, cst, sin, cand)
     rows_at(c, a, cand, g)
     viol = violation(g, lo, hi)
@@ -899,7 +908,7 @@ def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
     iters = it
     b_has = solved
     b_ok = ok
-    b_conv = solved
+    b_conv = status == SOLVED
     b_r0 = r0
     b_r1 = r1
     b_msg = status
@@ -926,7 +935,7 @@ def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
                 g)
             iters += it
             if solved and (r0 < b_r0 or (r0 == b_r0 and r1 < b_r1)):
-                b_has, b_ok, b_conv, b_r0, b_r1, b_msg = (True, ok, True, r0,
+                b_has, b_ok, b_conv, b_r0, b_r1, b_msg = (True, ok, status == SOLVED, r0,
                                                           r1, status)
                 b_lo = s_lo
                 b_hi = s_hi
@@ -967,7 +976,7 @@ def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
             True, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand, g)
         iters += it
         if solved and (r0 < b_r0 or (r0 == b_r0 and r1 < b_r1)):
-            b_has, b_ok, b_conv, b_r0, b_r1, b_msg = (True, ok, True, r0, r1,
+            b_has, b_ok, b_conv, b_r0, b_r1, b_msg = (True, ok, status == SOLVED, r0, r1,
                                                       status)
             b_lo = reg_lo
             b_hi = reg_hi
