@@ -288,13 +288,7 @@ _THRUST_ROWS = (0, 1, 3, 4, 6, 7)
 
 def lifted_rows(x, cst, c, a):
     """Write the rows c (9,) and a (9, 3) of BarrierModel.lifted_rows."""
-    qx = x[6]
-    qy = x[7]
-    qz = x[8]
-    qw = x[9]
-    p = x[10]
-    q = x[11]
-    r = x[12]
+    qx, qy, qz, qw, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11], x[12]
     r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
     r01 = 2.0 * (qx * qy - qw * qz)
     r02 = 2.0 * (qx * qz + qw * qy)

@@ -139,7 +139,7 @@ from .observer import DisturbanceObserver
 from .qp import available_backends, INF, make_backend
 from .rotor_set import RotorInputSet
 from ..model.rotation import rotation_matrix
-from ..model.vehicle import _scalar, _vec, VehicleParams
+from ..model.vehicle import _one_of, _scalar, _set_scalar, _vec, VehicleParams
 from ..scenarios.controllers import BackupController
 
 
@@ -159,7 +159,14 @@ _BACKEND_KEYS = itertools.count(1)
 
 
 class FilterStatus(enum.Enum):
-    """What the filter did with a nominal command."""
+    """
+    What the filter did with a nominal command (see the module docstring).
+
+    PASS_THROUGH: the nominal met every row and went out unchanged;
+    ACTIVE: the QP's answer, verified on the true rows (guarantee holds);
+    RELAXED: no command meets every row, the guarantee is off for the step;
+    FALLBACK: the solver failed, the least-violating fallback went out.
+    """
 
     PASS_THROUGH = 'pass_through'
     ACTIVE = 'active'
@@ -311,26 +318,13 @@ class FilterConfig:
             raise ValueError(f'weights: expected four values > 0, got '
                              f'{list(w)!r}')
         object.__setattr__(self, 'weights', w)
-        if self.input_model not in INPUT_MODELS:
-            raise ValueError(f'input_model: expected one of {list(INPUT_MODELS)}, '
-                             f'got {self.input_model!r}')
+        _one_of('input_model', self.input_model, INPUT_MODELS)
         for name in ('slack_penalty', 'row_tolerance', 'thrust_floor_n'):
-            val = _scalar(name, getattr(self, name))
-            if val <= 0.0:
-                raise ValueError(f'{name}: expected a value > 0, got {val!r}')
-            object.__setattr__(self, name, val)
-        buf = _scalar('buffer_m', self.buffer_m)
-        if buf < 0.0:
-            raise ValueError(f'buffer_m: expected a value >= 0, got {buf!r}')
-        object.__setattr__(self, 'buffer_m', buf)
-        margin = _scalar('margin_m', self.margin_m)
-        if margin < 0.0:
-            raise ValueError(f'margin_m: expected a value >= 0, got {margin!r}')
-        object.__setattr__(self, 'margin_m', margin)
+            _set_scalar(self, name, 0.0)
+        for name in ('buffer_m', 'margin_m'):
+            _set_scalar(self, name, 0.0, strict=False)
         self.effective_box()  # raises if the margin leaves an empty box
-        if self.solver not in SOLVERS:
-            raise ValueError(f'solver: expected one of {list(SOLVERS)}, got '
-                             f'{self.solver!r}')
+        _one_of('solver', self.solver, SOLVERS)
         for name, least in (('objective_refinements', 0),
                             ('max_iterations', 1)):
             val = getattr(self, name)
@@ -347,14 +341,9 @@ class FilterConfig:
                 raise ValueError('rate_limit_rps: expected a value > 0 '
                                  f'(rad/s) or null, got {val!r}')
             object.__setattr__(self, 'rate_limit_rps', val)
-        gain = _scalar('rate_gain', self.rate_gain)
-        if gain <= 0.0:
-            raise ValueError(f'rate_gain: expected a value > 0, got {gain!r}')
-        object.__setattr__(self, 'rate_gain', gain)
+        _set_scalar(self, 'rate_gain', 0.0)
         self._validate_flip_gate()
-        if self.recovery not in RECOVERIES:
-            raise ValueError(f'recovery: expected one of {list(RECOVERIES)}, got '
-                             f'{self.recovery!r}')
+        _one_of('recovery', self.recovery, RECOVERIES)
         if not isinstance(self.disturbance_observer, bool):
             raise ValueError('disturbance_observer: expected true or false, got '
                              f'{self.disturbance_observer!r}')
@@ -363,11 +352,7 @@ class FilterConfig:
                                ('disturbance_initial_bound_n', False),
                                ('disturbance_timeout_s', True),
                                ('disturbance_noise_sigmas', False)):
-            val = _scalar(name, getattr(self, name))
-            if val < 0.0 or (positive and val == 0.0):
-                raise ValueError(f'{name}: expected a value {">" if positive else ">="}'
-                                 f' 0, got {val!r}')
-            object.__setattr__(self, name, val)
+            _set_scalar(self, name, 0.0, strict=positive)
 
     def _validate_flip_gate(self):
         """Validate the flip_* fields; raise ValueError naming the field."""
@@ -384,10 +369,7 @@ class FilterConfig:
         object.__setattr__(self, 'flip_exit_tilt_deg', val)
         for name in ('flip_commit_rate_rps', 'flip_commit_accel_rps2',
                      'flip_brake_decel_rps2'):
-            val = _scalar(name, getattr(self, name))
-            if val <= 0.0:
-                raise ValueError(f'{name}: expected a value > 0, got {val!r}')
-            object.__setattr__(self, name, val)
+            _set_scalar(self, name, 0.0)
         if isinstance(self.flip_gains, str):     # _vec would read characters
             raise ValueError('flip_gains: expected a list of 2 numbers, got '
                              f'{self.flip_gains!r}')

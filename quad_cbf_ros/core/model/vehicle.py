@@ -115,6 +115,28 @@ def _scalar(name, value):
     return out
 
 
+def _set_scalar(obj, name, least=None, strict=True):
+    """
+    Validate field ``name`` of a frozen dataclass as a finite number; store it.
+
+    With ``least`` the value must be above it (``strict``) or at least it;
+    raises ValueError naming the field, what was expected and what came.
+    """
+    val = _scalar(name, getattr(obj, name))
+    if least is not None and (val < least or (strict and val == least)):
+        raise ValueError(f'{name}: expected a value {">" if strict else ">="} '
+                         f'{least:g}, got {val!r}')
+    object.__setattr__(obj, name, val)
+    return val
+
+
+def _one_of(name, value, options):
+    """Raise ValueError naming ``name`` unless value is one of ``options``."""
+    if value not in options:
+        raise ValueError(f'{name}: expected one of {list(options)}, got '
+                         f'{value!r}')
+
+
 def _positions(value):
     """Validate rotor positions: 4 (x, y) pairs, or 8 numbers x1 y1 .. x4 y4."""
     name = 'rotor_positions_m'

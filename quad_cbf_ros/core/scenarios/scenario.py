@@ -42,7 +42,7 @@ from ..filter.barriers import BarrierGains, SafeBox
 from ..filter.safety_filter import FilterConfig
 from ..model.actuator import ACTUATORS
 from ..model.dynamics import State
-from ..model.vehicle import _scalar, _vec, VehicleParams
+from ..model.vehicle import _one_of, _scalar, _set_scalar, _vec, VehicleParams
 
 PACKAGE = 'quad_cbf_ros'
 BUILTIN_SCENARIOS = ('spiral', 'barrel_roll', 'spiral_paper',
@@ -188,14 +188,9 @@ class Scenario:
 
     def __post_init__(self):
         """Validate the timing fields and the actuator."""
-        if self.actuator not in ACTUATORS:
-            raise ValueError(f'actuator: expected one of {list(ACTUATORS)}, '
-                             f'got {self.actuator!r}')
+        _one_of('actuator', self.actuator, ACTUATORS)
         for name in ('duration_s', 'control_rate_hz', 'physics_rate_hz'):
-            val = _scalar(name, getattr(self, name))
-            if val <= 0.0:
-                raise ValueError(f'{name}: expected a value > 0, got {val!r}')
-            object.__setattr__(self, name, val)
+            _set_scalar(self, name, 0.0)
         ratio = self.physics_rate_hz / self.control_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(
