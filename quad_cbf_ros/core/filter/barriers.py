@@ -35,7 +35,6 @@ import math
 
 import numpy as np
 
-from . import kernel as fk
 from ..model.vehicle import _vec
 
 #: Face order used by every (6, ...) array in the package.
@@ -226,8 +225,8 @@ class BarrierModel:
         self._ijt = tuple(1.0 / j for j in vehicle.inertia_kgm2)
         self._m_inv = 1.0 / vehicle.mass_kg
         #: the tables in the layout of the filter step's constants
-        #: (:func:`.kernel.model_constants`)
-        self.constants = fk.model_constants(self)
+        #: (:func:`model_constants`)
+        self.constants = model_constants(self)
 
     def lifted_rows(self, x):
         """
@@ -247,13 +246,14 @@ class BarrierModel:
             Column 0 is the thrust coefficient, in (row units)/N.
 
         The filter requires ``row_lower <= c + a @ z <= row_upper``. The
-        rows are the filter step's own (:func:`.kernel.lifted_rows`).
+        rows are the filter step's own (:func:`lifted_rows`).
 
         """
         c = np.empty(9)
         a = np.empty((9, 3))
-        fk.kernels().lifted_rows(np.ascontiguousarray(x, dtype=float),
-                                 self.constants, c, a)
+        from .kernel import kernels
+        kernels().lifted_rows(np.ascontiguousarray(x, dtype=float),
+                              self.constants, c, a)
         return c, a
 
     def row_values(self, x, u):
@@ -313,3 +313,96 @@ def barrier_values(x, u, vehicle, box, gains):
     """
     return BarrierModel(box, gains, vehicle).barrier_values(
         np.asarray(x, dtype=float), np.asarray(u, dtype=float))
+
+
+# -- the rows in plain floats (compiled with the filter's step) --------------
+#: the model's part of the step's constant vector ``cst``: offsets
+C_KRV = 0          # 9 x 6: const = K_rv [r, v] + k_g
+C_KG = 54          # 9
+C_KF = 63          # 9 x 9: thrust coefficients from [z_B / m, b3, a4]
+C_KSNAP = 144      # 9 x 3
+C_IJ = 171         # 3: 1 / J
+C_J = 174          # 3: J
+C_MINV = 177
+MODEL_SIZE = 178
+
+
+def model_constants(model):
+    """
+    Pack a BarrierModel's tables: the first ``MODEL_SIZE`` entries of ``cst``.
+
+    What :func:`lifted_rows` reads: K_rv, k_g, K_f, K_snap, 1/J, J, 1/m.
+    """
+    cst = np.zeros(MODEL_SIZE)
+    cst[C_KRV:C_KRV + 54] = model._k_rv.reshape(54)
+    cst[C_KG:C_KG + 9] = model._k_g
+    cst[C_KF:C_KF + 81] = model._k_f.reshape(81)
+    cst[C_KSNAP:C_KSNAP + 27] = model._k_snap.reshape(27)
+    cst[C_IJ:C_IJ + 3] = model._ijt
+    cst[C_J:C_J + 3] = model._jt
+    cst[C_MINV] = model._m_inv
+    return cst
+
+
+def lifted_rows(x, cst, c, a):
+    """Write the rows c (9,) and a (9, 3) of BarrierModel.lifted_rows."""
+    qx, qy, qz, qw, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11], x[12]
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    ix = cst[C_IJ]
+    iy = cst[C_IJ + 1]
+    iz = cst[C_IJ + 2]
+    jx = cst[C_J]
+    jy = cst[C_J + 1]
+    jz = cst[C_J + 2]
+    m_inv = cst[C_MINV]
+    wi0 = r00 * p + r01 * q + r02 * r
+    wi1 = r10 * p + r11 * q + r12 * r
+    wi2 = r20 * p + r21 * q + r22 * r
+    c0 = wi1 * r22 - wi2 * r12
+    c1 = wi2 * r02 - wi0 * r22
+    c2 = wi0 * r12 - wi1 * r02
+    d0 = (q * jz * r - r * jy * q) * ix
+    d1 = (r * jx * p - p * jz * r) * iy
+    d2 = (p * jy * q - q * jx * p) * iz
+    e0 = r00 * d0 + r01 * d1 + r02 * d2
+    e1 = r10 * d0 + r11 * d1 + r12 * d2
+    e2 = r20 * d0 + r21 * d1 + r22 * d2
+    vec = (r02 * m_inv, r12 * m_inv, r22 * m_inv,
+           c0 * m_inv, c1 * m_inv, c2 * m_inv,
+           (wi1 * c2 - wi2 * c1 - (e1 * r22 - e2 * r12)) * m_inv,
+           (wi2 * c0 - wi0 * c2 - (e2 * r02 - e0 * r22)) * m_inv,
+           (wi0 * c1 - wi1 * c0 - (e0 * r12 - e1 * r02)) * m_inv)
+    sx = ix * m_inv
+    sy = iy * m_inv
+    s00 = -r01 * sx
+    s01 = r00 * sy
+    s10 = -r11 * sx
+    s11 = r10 * sy
+    s20 = -r21 * sx
+    s21 = r20 * sy
+    for i in range(9):
+        acc = 0.0
+        for j in range(6):
+            acc += cst[C_KRV + 6 * i + j] * x[j]
+        c[i] = acc + cst[C_KG + i]
+        acc = 0.0
+        for j in range(9):
+            acc += cst[C_KF + 9 * i + j] * vec[j]
+        a[i, 0] = acc
+        k0 = cst[C_KSNAP + 3 * i]
+        k1 = cst[C_KSNAP + 3 * i + 1]
+        k2 = cst[C_KSNAP + 3 * i + 2]
+        a[i, 1] = k0 * s00 + k1 * s10 + k2 * s20
+        a[i, 2] = k0 * s01 + k1 * s11 + k2 * s21
+
+
+#: the rows' kernels, compiled with the filter's step
+KERNELS = ('lifted_rows',)

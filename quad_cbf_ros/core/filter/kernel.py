@@ -21,184 +21,14 @@ import math
 
 import numpy as np
 
+from .barriers import lifted_rows, MODEL_SIZE
 from .dense_qp import INFEASIBLE, INVALID, MAX_ITER, qp_solve, SOLVED
+from .observer import observer_update
 from ..jit import objmode
-
-# -- the disturbance observer's update (see .observer) ------------------------
-#: observer state vector (``ost``): offsets
-OS_HAS_T = 0
-OS_T = 1
-OS_X = 2           # 13: the previous state
-OS_D = 15          # 3: the estimate
-OS_VAR = 18        # 3: running variance of the innovations
-OS_T_RESET = 21
-OS_HAS_ROTOR = 22
-OS_ROTOR = 23      # 4: the observer's copy of the rotor thrusts
-OS_ALPHA = 27      # the last gain (kept over restarts, as before)
-OS_SIZE = 28
-#: observer parameters (``oprm``): offsets
-OP_MASS = 0
-OP_G = 1
-OP_TC = 2
-OP_L = 3
-OP_RATE = 4
-OP_E0 = 5
-OP_TIMEOUT = 6
-OP_SIGMAS = 7
-OP_F_LO = 8
-OP_F_HI = 9
-OP_AINV = 10       # 16: A^-1, row-major
-OP_WINDOW = 26     # NOISE_WINDOW_S
-OP_SIZE = 27
-#: outcome codes of observer_update
-OBS_UPDATED = 0
-OBS_START = 1
-OBS_BACKWARDS = 2
-OBS_GAP = 3
-OBS_NON_FINITE = 4
-
-
-def observer_reset(ost):
-    """Forget everything (the next update restarts); keep the last gain."""
-    for i in range(OS_ALPHA):
-        ost[i] = 0.0
-
-
-def _observer_restart(ost, oprm, t_s, x, est):
-    observer_reset(ost)
-    ost[OS_HAS_T] = 1.0
-    ost[OS_T] = t_s
-    for i in range(13):
-        ost[OS_X + i] = x[i]
-    ost[OS_T_RESET] = t_s
-    for i in range(3):
-        est[i] = 0.0
-        est[3 + i] = oprm[OP_E0]
-
-
-def _observer_estimate(ost, oprm, t_s, est):
-    lam = oprm[OP_L]
-    bound = (oprm[OP_E0] * math.exp(-lam * (t_s - ost[OS_T_RESET]))
-             + oprm[OP_RATE] / lam)
-    alpha = ost[OS_ALPHA]
-    for i in range(3):
-        sigma = alpha * math.sqrt(ost[OS_VAR + i]) / math.sqrt(2.0 - alpha)
-        est[i] = ost[OS_D + i]
-        est[3 + i] = bound + oprm[OP_SIGMAS] * sigma
-
-
-def _mean_thrust(ost, oprm, u, dt):
-    """Mean collective thrust (N) the rotors make over dt with u held."""
-    tc = oprm[OP_TC]
-    if tc <= 0.0:
-        return u[0]
-    f_lo = oprm[OP_F_LO]
-    f_hi = oprm[OP_F_HI]
-    f_cmd = np.empty(4)
-    for i in range(4):
-        acc = 0.0
-        for j in range(4):
-            acc += oprm[OP_AINV + 4 * i + j] * u[j]
-        f_cmd[i] = min(max(acc, f_lo), f_hi)
-    if ost[OS_HAS_ROTOR] == 0.0:
-        ost[OS_HAS_ROTOR] = 1.0
-        total = 0.0
-        for i in range(4):
-            ost[OS_ROTOR + i] = f_cmd[i]
-            total += f_cmd[i]
-        return total
-    k = math.exp(-dt / tc)
-    total = 0.0
-    for i in range(4):
-        f0 = ost[OS_ROTOR + i]
-        total += f_cmd[i] + (f0 - f_cmd[i]) * (tc / dt) * (1.0 - k)
-        ost[OS_ROTOR + i] = f_cmd[i] + (f0 - f_cmd[i]) * k
-    return total
-
-
-def _z_body(x, off):
-    qx = x[off + 6]
-    qy = x[off + 7]
-    qz = x[off + 8]
-    qw = x[off + 9]
-    return (2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx),
-            1.0 - 2.0 * (qx * qx + qy * qy))
-
-
-def observer_update(ost, oprm, t_s, x, u, est):
-    """
-    Take the state x (13,) at t_s and the command u (4,) applied since.
-
-    Writes the estimate and its bound into ``est`` (6,); returns an
-    outcome code (OBS_UPDATED, or why the observer restarted).
-    """
-    if ost[OS_HAS_T] == 0.0:
-        _observer_restart(ost, oprm, t_s, x, est)
-        return OBS_START
-    dt = t_s - ost[OS_T]
-    if dt < 0.0:
-        _observer_restart(ost, oprm, t_s, x, est)
-        return OBS_BACKWARDS
-    if dt > oprm[OP_TIMEOUT]:
-        _observer_restart(ost, oprm, t_s, x, est)
-        return OBS_GAP
-    if dt == 0.0:
-        _observer_estimate(ost, oprm, t_s, est)
-        return OBS_UPDATED
-    m = oprm[OP_MASS]
-    a0, a1, a2 = _z_body(ost, OS_X - 0)
-    b0, b1, b2 = _z_body(x, 0)
-    z0 = a0 + b0
-    z1 = a1 + b1
-    z2 = a2 + b2
-    n = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
-    if n > 1e-9:
-        z0 = z0 / n
-        z1 = z1 / n
-        z2 = z2 / n
-    else:
-        z0, z1, z2 = b0, b1, b2
-    thrust = _mean_thrust(ost, oprm, u, dt)
-    force0 = thrust * z0
-    force1 = thrust * z1
-    force2 = thrust * z2 - m * oprm[OP_G]
-    alpha = 1.0 - math.exp(-oprm[OP_L] * dt)
-    d_new = np.empty(3)
-    innov = np.empty(3)
-    finite = True
-    for i in range(3):
-        force = force0 if i == 0 else (force1 if i == 1 else force2)
-        d_meas = m * (x[3 + i] - ost[OS_X + 3 + i]) / dt - force
-        innov[i] = d_meas - ost[OS_D + i]
-        d_new[i] = ost[OS_D + i] + alpha * innov[i]
-        if not math.isfinite(d_new[i]):
-            finite = False
-    if not finite:
-        _observer_restart(ost, oprm, t_s, x, est)
-        return OBS_NON_FINITE
-    beta = 1.0 - math.exp(-dt / oprm[OP_WINDOW])
-    for i in range(3):
-        var = ost[OS_VAR + i]
-        ost[OS_VAR + i] = var + beta * (innov[i] * innov[i] - var)
-        ost[OS_D + i] = d_new[i]
-    ost[OS_ALPHA] = alpha
-    ost[OS_T] = t_s
-    for i in range(13):
-        ost[OS_X + i] = x[i]
-    _observer_estimate(ost, oprm, t_s, est)
-    return OBS_UPDATED
-
 
 # -- the filter's step (see .filter: the QP, _attempt, _solve_rotors) --------
 #: constant vector (``cst``) of one filter: offsets
-C_KRV = 0          # 9 x 6: const = K_rv [r, v] + k_g
-C_KG = 54          # 9
-C_KF = 63          # 9 x 9: thrust coefficients from [z_B / m, b3, a4]
-C_KSNAP = 144      # 9 x 3
-C_IJ = 171         # 3: 1 / J
-C_J = 174          # 3: J
-C_MINV = 177
-C_ROW_LO = 178     # 9: the model's row bounds
+C_ROW_LO = MODEL_SIZE  # 9: the model's row bounds (after BarrierModel's)
 C_ROW_HI = 187     # 9
 C_SCALE = 196      # 9: 1 / Q_k
 C_FGAIN = 205      # 9: Gamma_k2 / m
@@ -284,66 +114,6 @@ MESSAGES = ('solved', 'primal infeasible', 'maximum iterations reached',
 
 INF = 1.0e30
 _THRUST_ROWS = (0, 1, 3, 4, 6, 7)
-
-
-def lifted_rows(x, cst, c, a):
-    """Write the rows c (9,) and a (9, 3) of BarrierModel.lifted_rows."""
-    qx, qy, qz, qw, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11], x[12]
-    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-    r01 = 2.0 * (qx * qy - qw * qz)
-    r02 = 2.0 * (qx * qz + qw * qy)
-    r10 = 2.0 * (qx * qy + qw * qz)
-    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-    r12 = 2.0 * (qy * qz - qw * qx)
-    r20 = 2.0 * (qx * qz - qw * qy)
-    r21 = 2.0 * (qy * qz + qw * qx)
-    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-    ix = cst[C_IJ]
-    iy = cst[C_IJ + 1]
-    iz = cst[C_IJ + 2]
-    jx = cst[C_J]
-    jy = cst[C_J + 1]
-    jz = cst[C_J + 2]
-    m_inv = cst[C_MINV]
-    wi0 = r00 * p + r01 * q + r02 * r
-    wi1 = r10 * p + r11 * q + r12 * r
-    wi2 = r20 * p + r21 * q + r22 * r
-    c0 = wi1 * r22 - wi2 * r12
-    c1 = wi2 * r02 - wi0 * r22
-    c2 = wi0 * r12 - wi1 * r02
-    d0 = (q * jz * r - r * jy * q) * ix
-    d1 = (r * jx * p - p * jz * r) * iy
-    d2 = (p * jy * q - q * jx * p) * iz
-    e0 = r00 * d0 + r01 * d1 + r02 * d2
-    e1 = r10 * d0 + r11 * d1 + r12 * d2
-    e2 = r20 * d0 + r21 * d1 + r22 * d2
-    vec = (r02 * m_inv, r12 * m_inv, r22 * m_inv,
-           c0 * m_inv, c1 * m_inv, c2 * m_inv,
-           (wi1 * c2 - wi2 * c1 - (e1 * r22 - e2 * r12)) * m_inv,
-           (wi2 * c0 - wi0 * c2 - (e2 * r02 - e0 * r22)) * m_inv,
-           (wi0 * c1 - wi1 * c0 - (e0 * r12 - e1 * r02)) * m_inv)
-    sx = ix * m_inv
-    sy = iy * m_inv
-    s00 = -r01 * sx
-    s01 = r00 * sy
-    s10 = -r11 * sx
-    s11 = r10 * sy
-    s20 = -r21 * sx
-    s21 = r20 * sy
-    for i in range(9):
-        acc = 0.0
-        for j in range(6):
-            acc += cst[C_KRV + 6 * i + j] * x[j]
-        c[i] = acc + cst[C_KG + i]
-        acc = 0.0
-        for j in range(9):
-            acc += cst[C_KF + 9 * i + j] * vec[j]
-        a[i, 0] = acc
-        k0 = cst[C_KSNAP + 3 * i]
-        k1 = cst[C_KSNAP + 3 * i + 1]
-        k2 = cst[C_KSNAP + 3 * i + 2]
-        a[i, 1] = k0 * s00 + k1 * s10 + k2 * s20
-        a[i, 2] = k0 * s01 + k1 * s11 + k2 * s21
 
 
 def rows_at(c, a, u, g):
@@ -1244,47 +1014,30 @@ def summarise(cmd, g, lo, hi, est, cst, out):
 
 
 #: every kernel of this module, for :func:`..jit.compiled`
-KERNELS = ('observer_reset',
-           '_observer_restart', '_observer_estimate', '_mean_thrust',
-           '_z_body', 'observer_update', 'lifted_rows', 'rows_at',
-           'violation', 'rotor_violation', 'saturate', 'realizable',
-           'yaw_interval', '_row_violation_sum', 'thrust_interval', 'fill_qp',
-           'recover', '_qp', '_backend_qp', '_cost', '_solve_box',
-           '_rotor_try', '_solve_rotors', '_attempt', '_solve', '_better',
-           '_solve_rows', 'filter_step',
-           'summarise', 'fill_gate_row', 'gate_interval', 'gate_torque',
-           'extra_residual')
+KERNELS = ('rows_at', 'violation', 'rotor_violation', 'saturate',
+           'realizable', 'yaw_interval', '_row_violation_sum',
+           'thrust_interval', 'fill_qp', 'recover', '_qp', '_backend_qp',
+           '_cost', '_solve_box', '_rotor_try', '_solve_rotors', '_attempt',
+           '_solve', '_better', '_solve_rows', 'filter_step', 'summarise',
+           'fill_gate_row', 'gate_interval', 'gate_torque', 'extra_residual')
 
 
 def kernels():
     """
     Return the kernels, compiled with numba when possible (a namespace).
 
-    The step's kernels and the dense QP solver's (:data:`.dense_qp.KERNELS`)
-    together; see :mod:`..jit`; attribute ``compiled`` tells which.
+    The step's kernels with those of the modules it calls: the rows
+    (:mod:`.barriers`), the observer (:mod:`.observer`) and the dense QP
+    solver (:mod:`.dense_qp`); see :mod:`..jit`; attribute ``compiled``
+    tells which.
     """
-    from . import dense_qp
+    from . import barriers, dense_qp, observer
     from ..jit import compiled
-    funcs = {name: getattr(dense_qp, name) for name in dense_qp.KERNELS}
+    funcs = {}
+    for module in (barriers, observer, dense_qp):
+        funcs.update((name, getattr(module, name)) for name in module.KERNELS)
     funcs.update((name, globals()[name]) for name in KERNELS)
     return compiled('filter', funcs)
-
-
-def model_constants(model):
-    """
-    Pack a BarrierModel's tables, the first ``C_ROW_LO`` entries of ``cst``.
-
-    What :func:`lifted_rows` reads: K_rv, k_g, K_f, K_snap, 1/J, J, 1/m.
-    """
-    cst = np.zeros(C_ROW_LO)
-    cst[C_KRV:C_KRV + 54] = model._k_rv.reshape(54)
-    cst[C_KG:C_KG + 9] = model._k_g
-    cst[C_KF:C_KF + 81] = model._k_f.reshape(81)
-    cst[C_KSNAP:C_KSNAP + 27] = model._k_snap.reshape(27)
-    cst[C_IJ:C_IJ + 3] = model._ijt
-    cst[C_J:C_J + 3] = model._jt
-    cst[C_MINV] = model._m_inv
-    return cst
 
 
 def constants(filt):

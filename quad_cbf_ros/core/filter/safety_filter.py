@@ -135,7 +135,7 @@ import numpy as np
 from . import kernel as fk
 from .barriers import BarrierGains, BarrierModel, FACES, SafeBox
 from .extra_barriers import BodyRateBarrier, FlipGate
-from .observer import DisturbanceObserver
+from .observer import DisturbanceObserver, OP_SIZE, OS_SIZE
 from .qp import available_backends, INF, make_backend
 from .rotor_set import RotorInputSet
 from ..model.rotation import rotation_matrix
@@ -660,7 +660,7 @@ class SafetyFilter:
         self._sin = sin
         obs = self._observer
         self._obs_arrays = ((obs.params, obs.state) if obs is not None else
-                            (np.zeros(fk.OP_SIZE), np.zeros(fk.OS_SIZE)))
+                            (np.zeros(OP_SIZE), np.zeros(OS_SIZE)))
         self._out = np.empty(fk.O_SIZE)
         x = np.zeros(13)
         x[2] = 0.5 * (self.box.min_m[2] + self.box.max_m[2])
