@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from quad_cbf_ros.core.filter.recovery import _cross
 from quad_cbf_ros.core.model.rotation import rotation_matrix
-from quad_cbf_ros.core.scenarios.controllers import _cross
 
 
 def test_cross_is_np_cross_bit_for_bit():

@@ -137,10 +137,10 @@ from .barriers import BarrierGains, BarrierModel, FACES, SafeBox
 from .extra_barriers import BodyRateBarrier, FlipGate
 from .observer import DisturbanceObserver, OP_SIZE, OS_SIZE
 from .qp import available_backends, INF, make_backend
+from .recovery import attitude_torque, BackupController
 from .rotor_set import RotorInputSet
 from ..model.rotation import rotation_matrix
 from ..model.vehicle import _one_of, _scalar, _set_scalar, _vec, VehicleParams
-from ..scenarios.controllers import BackupController
 
 
 #: the filter's input sets, see FilterConfig.input_model
@@ -154,6 +154,7 @@ PASS_THROUGH_ROTOR_N = 1e-9
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 _ZERO6 = np.zeros(6)
+_Z_WORLD = np.array((0.0, 0.0, 1.0))
 #: keys of the Python QP backends handed to the kernel (.kernel.BACKENDS)
 _BACKEND_KEYS = itertools.count(1)
 
@@ -267,7 +268,7 @@ class FilterConfig:
         'backup' (default): near the rows (least relaxation's slack up to
         0.1 m) the QP's least relaxation, but never less thrust than
         attitude control needs at the vehicle's tilt, with the levelling
-        torques of :class:`.controllers.BackupController`; beyond, and
+        torques of :class:`.recovery.BackupController`; beyond, and
         until a step meets the rows again, the backup's level-and-brake
         command itself (the force estimate compensated; on rotors made
         realizable attitude first: roll/pitch torque, then thrust, then
@@ -960,21 +961,13 @@ class SafetyFilter:
         """
         Return (tau_x, tau_y) (N m) that turn z_B back toward the world z.
 
-        An attitude PD on the tilt about the axis ``z_B x z_I`` (any body
-        horizontal axis when upside down), rate damping and the gyroscopic
-        term, ``J (w_n^2 theta a - 2 zeta w_n omega) + omega x J omega``,
-        clipped to the torque box of the step.
+        :func:`.recovery.attitude_torque` toward z_I, clipped to the
+        torque box of the step.
         """
-        R = rotation_matrix(x[6:10])
-        z_b = R[:, 2]
-        axis = np.array((z_b[1], -z_b[0], 0.0))          # z_B x z_I (world)
-        s = float(np.linalg.norm(axis))
-        tilt = math.atan2(s, float(z_b[2]))
-        axis_b = R.T @ axis / s if s > 1e-9 else np.array((1.0, 0.0, 0.0))
-        j = np.asarray(self.config.vehicle.inertia_kgm2)
-        w = np.asarray(x[10:13], dtype=float)
-        wn, zeta = self._RIGHTING_WN, self._RIGHTING_ZETA
-        tau = j * (wn * wn * tilt * axis_b - 2.0 * zeta * wn * w) + np.cross(w, j * w)
+        tau, _ = attitude_torque(
+            rotation_matrix(x[6:10]), np.asarray(x[10:13], dtype=float),
+            _Z_WORLD, np.asarray(self.config.vehicle.inertia_kgm2),
+            self._RIGHTING_WN, self._RIGHTING_ZETA)
         lo, hi = self._tbox
         return (min(max(float(tau[0]), lo[1]), hi[1]),
                 min(max(float(tau[1]), lo[2]), hi[2]))
