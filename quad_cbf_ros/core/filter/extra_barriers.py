@@ -107,6 +107,30 @@ class BodyRateBarrier:
                 out += [-math.inf, math.inf]
         return tuple(out)
 
+    def torque_box(self, x, limits):
+        """
+        Intersect the input box ``limits`` (lo, hi) with the bounds at x.
+
+        Returns ``((lo, hi), bounds)``: the input box of the step, tuples of
+        4, and :meth:`torque_bounds`. Where the bounds leave no torque in
+        the box (the rate is beyond what the torque can bring back at rate
+        alpha), the box end closest to them is used and the step cannot be
+        verified.
+        """
+        lo, hi = limits
+        bounds = self.torque_bounds(x)
+        t_lo = list(lo)
+        t_hi = list(hi)
+        for i in (1, 2):
+            b_lo, b_hi = bounds[2 * i - 2], bounds[2 * i - 1]
+            new_lo = max(lo[i], b_lo)
+            new_hi = min(hi[i], b_hi)
+            if new_lo > new_hi:
+                new_lo = new_hi = hi[i] if b_lo > hi[i] else lo[i]
+            t_lo[i] = new_lo
+            t_hi[i] = new_hi
+        return (tuple(t_lo), tuple(t_hi)), bounds
+
 
 def spin_up_thrust(vehicle, accel):
     """

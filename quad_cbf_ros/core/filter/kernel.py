@@ -80,7 +80,7 @@ O_EXTRA = 84       # largest violation of the rate and gate rows (>= 0)
 O_RESCUED = 85     # 1.0: the rescue backend supplied the command
 O_SIZE = 86
 #: the step's input and state (``sin``): the torque box of the step and the
-#: recoverability rows, as SafetyFilter's _set_rate_box and _set_gate_row
+#: recoverability rows, as BodyRateBarrier.torque_box and SafetyFilter._set_gate_row
 #: form them
 S_TLO = 0          # 4: the input box of this step (tightened by the rate
 S_THI = 4          # 4:  barrier); reset to the input box without the rows

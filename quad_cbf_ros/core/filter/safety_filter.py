@@ -561,10 +561,9 @@ class SafetyFilter:
         self._wt = tuple(cfg.weights)
         self._limits = (tuple(veh.u_min), tuple(veh.u_max))
         #: the input box of this step: ``_limits`` unless the rate barrier
-        #: tightens the torque box (see _set_rate_box)
+        #: tightens the torque box (BodyRateBarrier.torque_box)
         self._tbox = self._limits
         self._rate = None
-        self._rate_bounds = None
         if cfg.rate_limit_rps is not None:
             self._rate = BodyRateBarrier(cfg.rate_limit_rps, cfg.rate_gain,
                                          veh)
@@ -639,8 +638,9 @@ class SafetyFilter:
         backend registered in :data:`.kernel.BACKENDS` (called through
         numba's object mode), with DAQP as the rescue. The rate barrier's
         torque box and the gate's row are formed here
-        (:meth:`_set_rate_box`, :meth:`_set_gate_row`); the decision, the
-        recovery and the fallback stay here too. One step on a hover state,
+        (:meth:`.BodyRateBarrier.torque_box`, :meth:`_set_gate_row`); the
+        decision, the recovery and the fallback stay here too. One step on a
+        hover state,
         on scratch copies of the workspaces and with the dense solver,
         compiles (or loads) the machine code now rather than on the first
         real step.
@@ -820,8 +820,7 @@ class SafetyFilter:
                 raise ValueError('filter: state or nominal command is not '
                                  'finite')
             if self._rate is not None:
-                self._set_rate_box(x)
-                b = self._rate_bounds
+                self._tbox, b = self._rate.torque_box(x, self._limits)
                 sin[fk.S_RATE:fk.S_RATE + 4] = (b[0], b[1], b[2], b[3])
             lo_t, hi_t = self._tbox
             sin[fk.S_TLO:fk.S_TLO + 4] = lo_t
@@ -1007,30 +1006,6 @@ class SafetyFilter:
             if best is None or viol < best[0]:
                 best = (viol, np.array(u, dtype=float), g)
         return best[1], best[2]
-
-    def _set_rate_box(self, x):
-        """
-        Intersect the torque box with the rate barrier's bounds at x.
-
-        Sets ``_tbox`` (the input box of this step) and ``_rate_bounds``.
-        Where the bounds leave no torque in the box (the rate is beyond what
-        the torque can bring back at rate alpha), the box end closest to
-        them is used and the step cannot be verified.
-        """
-        lo, hi = self._limits
-        bounds = self._rate.torque_bounds(x)
-        self._rate_bounds = bounds
-        t_lo = list(lo)
-        t_hi = list(hi)
-        for i in (1, 2):
-            b_lo, b_hi = bounds[2 * i - 2], bounds[2 * i - 1]
-            new_lo = max(lo[i], b_lo)
-            new_hi = min(hi[i], b_hi)
-            if new_lo > new_hi:
-                new_lo = new_hi = hi[i] if b_lo > hi[i] else lo[i]
-            t_lo[i] = new_lo
-            t_hi[i] = new_hi
-        self._tbox = (tuple(t_lo), tuple(t_hi))
 
     def _set_gate_row(self, x):
         """
