@@ -9,6 +9,9 @@ The ROS backend of ``quad_cbf_run``: start the graph, run, record, stop.
    ``barrel_roll``) and ``quad_sim`` (lockstep) as separate processes,
    resolving the executables the way ``ros2 run`` does (the ament index:
    ``<prefix>/lib/quad_cbf_ros/<name>``), else from the active environment;
+   the filter publishes nothing until its writers have matched the
+   recorder (:data:`FILTER_HANDSHAKE`), so that the bag holds every message
+   it counts as published;
 3. records the topics into a rosbag2 (MCAP) bag in ``DIR/bag`` from an
    in-process node with raw (serialised) subscriptions, in simulation time
    (see :class:`_Recorder`), and keeps the raw messages to build
@@ -57,6 +60,16 @@ NODE_MODULES = {
 
 #: the run loop checks the children, the progress and for a stall this often (s)
 CHECK_PERIOD_S = 0.02
+#: how cbf_filter is started: it publishes nothing (its /diagnostics timer
+#: runs from its start) and takes no input until its own writers have matched
+#: this many subscribers of wrench_safe (the recorder's, and at a restart the
+#: simulator's) and the recorder's of cbf_status and /diagnostics. Only the
+#: publisher knows when it has matched a subscriber: the recorder seeing the
+#: filter in its graph does not mean the filter's writers have matched the
+#: recorder yet, and what a volatile writer publishes before that is lost
+#: for the recorder.
+FILTER_HANDSHAKE = {'start': ['-p', 'startup_subscribers:=1'],
+                    'restart': ['-p', 'startup_subscribers:=2']}
 
 
 class RunFailed(RuntimeError):
@@ -536,10 +549,12 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                              start_parameter_services=False)
     rec = _Recorder(node, bag, {resolved[t] for t in record})
     executor = rec                    # the node has nothing but these subscriptions
-    # the log needs these four; odom is subscribed last (see below)
-    for t in ('wrench_nominal', 'wrench_safe', 'cbf_status', '/clock'):
+    # the log needs the first four; odom is subscribed last (see below);
+    # /diagnostics always, recorded or not: the filter's start-up handshake
+    # waits for a subscriber there (see FILTER_HANDSHAKE)
+    for t in ('wrench_nominal', 'wrench_safe', 'cbf_status', '/clock', '/diagnostics'):
         rec.subscribe(t, resolved[t])
-    for t in ('/diagnostics', 'safe_box_markers', 'cbf_status_marker'):
+    for t in ('safe_box_markers', 'cbf_status_marker'):
         if t in record:
             rec.subscribe(t, resolved[t])
     children = []
@@ -559,10 +574,14 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
             ros_args += ['-r', f'__ns:=/{ns}']
         stats_dir = os.path.join(out_dir, 'stats')
         os.makedirs(stats_dir, exist_ok=True)
-        for name in params:
-            if name == 'quad_sim':
-                continue
-            argv = command(name) + ros_args + ['--params-file', paths[name]]
+        argvs = {name: command(name) + ros_args + ['--params-file', paths[name]]
+                 for name in params if name != 'quad_sim'}
+        for name, argv in argvs.items():
+            if name == 'cbf_filter':
+                # the recorder takes wrench_safe: the filter publishes nothing
+                # until its writers have matched the recorder's subscriptions
+                # (its /diagnostics timer runs from its start)
+                argv = argv + FILTER_HANDSHAKE['start']
             children.append(Child(name, argv, env, os.path.join(logs_dir, f'{name}.log'),
                                   os.path.join(stats_dir, f'{name}.json')))
         # wait until the filter and the nominal node are up and matched
@@ -613,9 +632,7 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                     # new filter answers only once both have matched it
                     # (else the bag and the log miss its first answers; at
                     # the first start the simulator starts after the filter)
-                    argv = list(c.argv)
-                    if 'startup_subscribers:=2' not in argv:    # a restart's own
-                        argv += ['-p', 'startup_subscribers:=2']
+                    argv = argvs[c.name] + FILTER_HANDSHAKE['restart']
                     children.append(Child(c.name, argv, env,
                                           c.log_path + f'.restart{restarts}',
                                           c.stats_path + f'.restart{restarts}'))

@@ -120,9 +120,11 @@ PARAMETERS = {
     'status_marker_period_s': (0.2, 'Period of cbf_status_marker, wall-clock s '
                                     '(>= 0); 0 disables it.'),
     'startup_subscribers': (0, 'At start, wait (up to 5 s wall clock) until '
-                               'wrench_safe has this many subscribers before taking '
-                               'any input (>= 0; read at start), so that the first '
-                               'answers of a restarted filter reach a recorder too.'),
+                               'wrench_safe has this many subscribers, and cbf_status '
+                               'and /diagnostics one each (a recorder), before '
+                               'publishing or taking anything (>= 0; 0: no wait; read '
+                               'at start), so that a recorder gets every message the '
+                               'filter publishes.'),
 }
 
 STALE_FALLBACKS = ('level_hover', 'zero_thrust', 'hold_last')
@@ -352,23 +354,38 @@ def make_node(**node_kwargs):
 
         def _wait_for_subscribers(self, need, timeout_s=5.0):
             """
-            Wait until wrench_safe has ``need`` subscribers (DDS matches them).
+            Wait until wrench_safe has ``need`` subscribers, the others one.
 
-            Volatile topics reach only the subscribers matched when a message
-            is published: a filter restarted in a running graph that answers
-            before a recorder has discovered it loses those answers for the
-            recorder. Subscribing only afterwards keeps the first command
-            from arriving earlier. Warns and goes on after ``timeout_s``.
+            Volatile topics reach only the subscribers a publisher has matched
+            when it publishes, and only the publisher knows when that is: a
+            subscriber that sees this node's endpoints in its graph may still
+            be unknown to this node's writers (DDS discovers both ways, each
+            at its own pace: seconds when a participant is slow to answer).
+            So with ``need`` > 0 nothing goes out, and no input comes in (the
+            subscriptions are created afterwards), until this node's own
+            writers have matched ``need`` subscribers of wrench_safe and one
+            of cbf_status and of /diagnostics (a recorder's): else the
+            /diagnostics timer, running from the start, publishes to a
+            recorder that is not matched yet, and a restarted filter answers
+            before the recorder hears it. Warns and goes on after
+            ``timeout_s``. (safe_box_markers is transient local: a late
+            subscriber gets it.)
             """
             if need <= 0:
                 return
+            wanted = ((self._pub, need), (self._status_pub, 1), (self._diag_pub, 1))
             end = time.monotonic() + timeout_s
-            while self._pub.get_subscription_count() < need:
+            while True:
+                short = [(p.topic_name, p.get_subscription_count(), n)
+                         for p, n in wanted if p.get_subscription_count() < n]
+                if not short:
+                    return
                 if time.monotonic() >= end:
                     self.get_logger().warning(
-                        f'wrench_safe has {self._pub.get_subscription_count()} '
-                        f'subscribers after {timeout_s} s, {need} expected; '
-                        'going on')
+                        f'after {timeout_s} s, '
+                        + ', '.join(f'{t} has {have} subscribers ({n} expected)'
+                                    for t, have, n in short)
+                        + '; going on (a recorder may miss the first messages)')
                     return
                 time.sleep(0.005)
 

@@ -25,7 +25,8 @@ free-running
     applying the newest ``wrench_safe``; for outside controllers.
 
 With ``duration_s`` > 0 the node stops after that much simulated time and
-exits with code 0.
+exits with code 0, once every subscriber has acknowledged its last odometry
+and ``/clock`` (at most ``ACK_TIMEOUT_S``).
 
 The per-tick topics go out and come in as CDR bytes
 (:mod:`quad_cbf_ros.nodes.cdr`): the same messages, without building rclpy
@@ -43,6 +44,10 @@ from ..core.model.actuator import ACTUATORS
 from ..core.model.dynamics import State
 
 NODE_NAME = 'quad_sim'
+#: at the end of a run, wait this long at most (wall clock, s) for every
+#: reliable subscriber to acknowledge the last ticks: DDS acknowledges on the
+#: writer's periodic heartbeat (seconds), and a lost sample needs another
+ACK_TIMEOUT_S = 10.0
 
 PARAMETERS = {
     **vehicle_parameters(VEHICLE_ROTORS),
@@ -286,10 +291,34 @@ def make_node(**node_kwargs):
                 self._k += 1
 
         def close(self):
-            """Release PyBullet and write the publish counts if asked to."""
+            """Deliver the last ticks, release PyBullet, write the publish counts."""
+            self._wait_for_acks()
             write_stats(self, {self._odom_pub.topic_name: self.counts['odom'],
                                self._clock_pub.topic_name: self.counts['clock']})
             self._sim.close()
+
+        def _wait_for_acks(self, timeout_s=ACK_TIMEOUT_S):
+            """
+            Wait until every reliable subscriber has the odometry and /clock sent.
+
+            A run ends with this node leaving right after its last tick, and
+            a subscriber that has not taken the last ticks off the wire by
+            then (a recorder on a loaded machine: its DDS threads a few
+            messages behind, or a sample to repair) loses them when the
+            writers go away, although the filter answered them. Stopped by
+            a signal, the context is gone and with it the writers: nothing
+            to wait for.
+            """
+            if not self._rclpy.ok(context=self.context):
+                return
+            from rclpy.duration import Duration
+            end = time.monotonic() + timeout_s
+            for pub in (self._odom_pub, self._clock_pub):
+                left = max(0.0, end - time.monotonic())
+                if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                    self.get_logger().warning(
+                        f'{pub.topic_name}: not every subscriber acknowledged the last '
+                        f'messages within {timeout_s} s; a recorder may miss them')
 
     return QuadSimNode()
 
