@@ -98,5 +98,5 @@ cbf_filter:
     diagnostics_period_s: 1.0
     # Period of cbf_status_marker, wall-clock s (>= 0); 0 disables it.
     status_marker_period_s: 0.2
-    # At start, wait (up to 5 s wall clock) until wrench_safe has this many subscribers before taking any input (>= 0; read at start), so that the first answers of a restarted filter reach a recorder too.
+    # At start, wait (up to 5 s wall clock) until wrench_safe has this many subscribers, and cbf_status and /diagnostics one each (a recorder), before publishing or taking anything (>= 0; 0: no wait; read at start), so that a recorder gets every message the filter publishes.
     startup_subscribers: 0
