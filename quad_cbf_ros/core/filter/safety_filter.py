@@ -851,17 +851,17 @@ class SafetyFilter:
                                 FilterStatus.PASS_THROUGH, g, t0, 0, '',
                                 False, out)
         cmd = out[fk.O_CMD:fk.O_CMD + 4] if kind == 1.0 else None
-        iters = int(out[fk.O_ITERS])
         message = self._message(out, sin)
-        rescued = bool(out[fk.O_RESCUED] == 1.0)
-        verified = out[fk.O_VERIFIED] == 1.0
-        converged = out[fk.O_CONVERGED] == 1.0
-        if cmd is not None and verified and (
+        rescued = out[fk.O_RESCUED] == 1.0
+        if cmd is not None and out[fk.O_VERIFIED] == 1.0 and (
                 not extra or out[fk.O_EXTRA] <= self.config.row_tolerance):
             # active: the kernel summarised the command
             self._recovering = False
-            return self._result(x, cmd, FilterStatus.ACTIVE, g, t0, iters,
-                                message, rescued, out)
+            return self._result(x, cmd, FilterStatus.ACTIVE, g, t0,
+                                int(out[fk.O_ITERS]), message, rescued, out)
+        iters = int(out[fk.O_ITERS])
+        verified = out[fk.O_VERIFIED] == 1.0
+        converged = out[fk.O_CONVERGED] == 1.0
         c = out[fk.O_C:fk.O_C + 9]
         a = out[fk.O_A:fk.O_A + 27].reshape(9, 3)
         if cmd is not None and verified:
@@ -881,12 +881,14 @@ class SafetyFilter:
 
     def _message(self, out, sin):
         """Return the status text of the step's last QP solve (see FilterResult)."""
-        code = int(out[fk.O_MESSAGE])
+        message = fk.MESSAGES[int(out[fk.O_MESSAGE])]
+        if self._qp is None and out[fk.O_RESCUED] == 0.0 \
+                and sin[fk.S_WITHOUT] == 0.0:
+            return message                          # the dense solver's
         key = int(self._ws[fk.W_RESCUE if out[fk.O_RESCUED] else fk.W_SOLVER])
-        if key and code <= fk.MSG_INVALID and key in fk.BACKEND_MESSAGES:
+        if key and out[fk.O_MESSAGE] <= fk.MSG_INVALID \
+                and key in fk.BACKEND_MESSAGES:
             message = fk.BACKEND_MESSAGES[key]      # the backend's own text
-        else:
-            message = fk.MESSAGES[code]
         if out[fk.O_RESCUED] == 1.0:
             message = f'exact rescue: {message}'
         if sin[fk.S_WITHOUT] == 1.0:
@@ -1054,7 +1056,7 @@ class SafetyFilter:
         self._last_command = cmd
         return _new_result(cmd, status, guarantee, slack, max_res,
                            time.perf_counter() - t0, iters, message,
-                           rescued, rotor, dist, bound,
+                           bool(rescued), rotor, dist, bound,
                            tight, beyond, x, g, self,
                            (self._row_lo, self._row_hi))
 
