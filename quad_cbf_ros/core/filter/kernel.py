@@ -1,20 +1,12 @@
 r"""
 The filter's step in plain floats: one implementation, compiled or not.
 
-What :meth:`.safety_filter.SafetyFilter.step` computes up to its decision
-(the QP is written out in :mod:`.safety_filter`): the lifted rows, the
-disturbance observer's update and the rows it shifts and tightens, the
-pass-through test, the closed-form thrust interval, the QP's assembly, the
-rotor regions and their refinement, the attempts with and without the
-buffer and without the recoverability rows, and the command recovered and
-verified on the true rows. The functions are plain Python on float64
-arrays and floats, compiled by numba when it is installed (:mod:`..jit`),
-run as they are otherwise (same operations, same results, slower).
-
-The QP solver is a part the step is handed (:func:`_qp`): the package's
-dense active-set solver (:mod:`.dense_qp`, compiled with the step) or any
-:mod:`.qp` backend, called from the compiled step through numba's object
-mode (OSQP, DAQP), with an optional rescue backend for the same QP.
+What :meth:`.safety_filter.SafetyFilter.step` computes up to its decision,
+as the module docstring of :mod:`.safety_filter` writes it out; plain
+Python on float64 arrays, compiled by numba when installed (:mod:`..jit`).
+The QP solver is a part the step is handed (:func:`_qp`): the dense solver
+(:mod:`.dense_qp`) compiled with it, or a :mod:`.qp` backend called
+through numba's object mode.
 """
 
 import math
@@ -206,15 +198,10 @@ def thrust_interval(a_f, lo_t, hi_t, shift, cst):
     """
     Return the thrust interval (N) meeting, or least violating, 1-D rows.
 
-    The rows of order 2 and 3 do not depend on torque: each is
-    ``lo_t - shift <= a_f f <= hi_t + shift`` (scaled, m; 6 of them), an
-    interval on f_T, intersected here in closed form (exact; such rows
-    with ``a ~ 1e-5`` at a level attitude would wreck an iterative
-    solver's scaling). Returns ``(f_lo, f_hi, True)``, the interval of f in
-    the thrust range where all hold; if there is none, ``(f_lo, f_hi,
-    False)`` with the interval minimising ``sum_i violation_i(f)`` (convex,
-    piecewise linear, so its minimisers form an interval between
-    breakpoints).
+    The rows of order 2 and 3, ``lo_t - shift <= a_f f <= hi_t + shift``
+    (scaled, m; 6): ``(f_lo, f_hi, True)`` where all hold, else ``(f_lo,
+    f_hi, False)``, the minimisers of the summed violation (convex and
+    piecewise linear: an interval between breakpoints).
     """
     f_min = cst[C_TLIM]
     f_max = cst[C_TLIM + 1]
@@ -266,19 +253,11 @@ def fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, region_lo, region_hi,
 
     ``aq``, ``lq``, ``uq`` already hold the step's rows 0-6 bounds; this
     writes the entries that depend on f_ref, the torque guess (tx, ty) and
-    (with rotors) the thrust region and the tangent point. The solver's
-    variables are ``(f_T, v_x, v_y, sigma)`` with ``v = w / f_ref`` (N m, a
-    torque): ``W (v - tau0)^2`` is the torque term of the objective exactly
-    at ``f_T = f_ref``, and the columns of A are of similar size; the true
-    torque cost changes with f_T at fixed w by
-    ``-2 W (tau - tau0) tau / f_ref`` per N, added to q[0].
-
-    The rotor rows: projected row k (:class:`.rotor_set.RotorInputSet`),
-    ``g0 f + gx tx + gy ty <= c``, times f_T, is
-    ``g0 f^2 + gx w_x + gy w_y <= c f``; ``f^2`` is bounded by its secant
-    over the region ``[region_lo, region_hi]`` (``g0 > 0``) or its tangent
-    at ``tangent`` (``g0 < 0``): sufficient and affine, exact at the
-    region's ends and at the tangent point (see :mod:`.rotor_set`).
+    (with rotors) the thrust region and the tangent point: the objective in
+    ``v = w / f_ref`` with the first-order term of the true torque cost in
+    q[0], and the rotor rows (projected row ``g0 f + gx tx + gy ty <= c``
+    times f_T, with ``f^2`` bounded by its secant over the region when
+    ``g0 > 0``, by its tangent when ``g0 < 0``; see :mod:`.rotor_set`).
     """
     w0 = cst[C_W]
     w1 = cst[C_W + 1]
@@ -332,17 +311,10 @@ def fill_gate_row(sin, inv, f_lo, f_hi, i, aq, lq):
     """
     Write QP row i: the flip gate's torque row times f_T / f_ref.
 
-    ``(c0 - buf) f + c_f f^2 + c . w >= 0``; the f^2 term is bounded below
-    by its secant over the thrust interval [f_lo, f_hi] when c_f < 0 and by
-    its tangent at f_ref (clipped to the interval) when c_f > 0: a
-    sufficient affine row, exact at the ends of the interval when c_f < 0
-    and at f_T = f_ref when c_f > 0 (the refinements move f_ref to the
-    answer). The row is hard (no slack) and written only when some torque
-    meets the true row at f_lo, so the QP stays feasible (a soft lifted row
-    would scale with f_T and let the QP escape to a tiny thrust where
-    breaking it costs nothing). When none does the row is left out
-    (l = -inf): a helper that cannot hold must not pull the thrust down;
-    the step will not verify.
+    ``(c0 - buf) f + c_f f^2 + c . w >= 0`` with f^2 bounded by its secant
+    over [f_lo, f_hi] (c_f < 0) or its tangent at f_ref (c_f > 0). Hard (no
+    slack: a soft lifted row would let the QP escape to a tiny thrust),
+    and left out (l = -inf) when no torque meets the true row at f_lo.
     """
     c0 = sin[S_GATE] - sin[S_GATE_BUF]
     c_f = sin[S_GATE + 1]
@@ -586,8 +558,7 @@ def _solve_box(cst, sin, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p, q, aq,
         if status != SOLVED and status != ITERATE:
             return False, False, iters, status
         had = has
-        for i in range(4):
-            prev[i] = cmd[i]
+        prev[:] = cmd
         recover(z, u0, f_ref, f_lo, f_hi, cst, sin, cmd)
         has = True
         if status == ITERATE:           # for the caller to verify
@@ -678,18 +649,13 @@ def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
     b_msg = status
     b_lo = reg_lo
     b_hi = reg_hi
-    for i in range(4):
-        cmd[i] = cand[i]
+    cmd[:] = cand
     if not b_ok and not (reg_lo == f_lo and reg_hi == f_hi):
         delta = f_hi - f_lo
         step = delta / 8.0
         for k in range(8):
-            if step == 0.0:
-                s_lo = k / 8.0 * delta + f_lo
-                s_hi = (k + 1) / 8.0 * delta + f_lo
-            else:
-                s_lo = k * step + f_lo
-                s_hi = (k + 1) * step + f_lo
+            s_lo = k * step + f_lo
+            s_hi = (k + 1) * step + f_lo
             if k == 7:
                 s_hi = f_hi
             mid = 0.5 * (s_lo + s_hi)
@@ -699,12 +665,9 @@ def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
                 g)
             iters += it
             if solved and (r0 < b_r0 or (r0 == b_r0 and r1 < b_r1)):
-                b_has, b_ok, b_conv, b_r0, b_r1, b_msg = (True, ok, status == SOLVED, r0,
-                                                          r1, status)
-                b_lo = s_lo
-                b_hi = s_hi
-                for i in range(4):
-                    cmd[i] = cand[i]
+                b_ok, b_conv, b_r0, b_r1, b_msg = ok, status == SOLVED, r0, r1, status
+                b_has, b_lo, b_hi = True, s_lo, s_hi
+                cmd[:] = cand
         half = 0.5 * (f_hi - f_lo) / 8.0
     f_max = cst[C_F_MAX]
     f_min = cst[C_F_MIN]
@@ -740,12 +703,9 @@ def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
             True, lo, hi, f_lo, f_hi, p, q, aq, lq, uq, cand, g)
         iters += it
         if solved and (r0 < b_r0 or (r0 == b_r0 and r1 < b_r1)):
-            b_has, b_ok, b_conv, b_r0, b_r1, b_msg = (True, ok, status == SOLVED, r0, r1,
-                                                      status)
-            b_lo = reg_lo
-            b_hi = reg_hi
-            for i in range(4):
-                cmd[i] = cand[i]
+            b_ok, b_conv, b_r0, b_r1, b_msg = ok, status == SOLVED, r0, r1, status
+            b_has, b_lo, b_hi = True, reg_lo, reg_hi
+            cmd[:] = cand
     return b_has, b_conv, iters, b_msg
 
 
@@ -831,8 +791,7 @@ def _attempt(cst, sin, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
         if has_r:
             rescued = True
             has, conv, msg = True, conv_r, msg_r
-            for i in range(4):
-                cmd[i] = cmd_r[i]
+            cmd[:] = cmd_r
             rows_at(c, a, cmd, g)
             verified = violation(g, lo, hi) <= cst[C_TOL]
     return has, verified, conv, iters, msg, rescued
@@ -882,10 +841,8 @@ def _better(has, ver, conv, msg, res, cmd, g, alt, cmd1, g1, lo, hi):
     """
     if alt[0] and (not has or alt[1] or violation(g1, lo, hi)
                    < violation(g, lo, hi)):
-        for i in range(4):
-            cmd[i] = cmd1[i]
-        for i in range(9):
-            g[i] = g1[i]
+        cmd[:] = cmd1
+        g[:] = g1
         return True, alt[1], alt[2], alt[4], alt[5], True
     return has, ver, conv, msg, res, False
 
@@ -900,12 +857,7 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
     ``out`` (see the O_* offsets) and the step's torque box and gate state
     into ``sin``; the caller decides the status from them.
     """
-    total = 0.0
-    for i in range(13):
-        total += x[i]
-    for i in range(4):
-        total += u0[i]
-    if not math.isfinite(total):
+    if not math.isfinite(np.sum(x) + np.sum(u0)):
         out[O_KIND] = -1.0
         return
     c = out[O_C:O_C + 9]
@@ -930,11 +882,9 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
             hi[i] = max(r_hi - tight, mid)
     else:
         out[O_OBS] = -1.0
-        for i in range(6):
-            est[i] = 0.0
-        for i in range(9):
-            lo[i] = cst[C_ROW_LO + i]
-            hi[i] = cst[C_ROW_HI + i]
+        est[:] = 0.0
+        lo[:] = cst[C_ROW_LO:C_ROW_LO + 9]
+        hi[:] = cst[C_ROW_HI:C_ROW_HI + 9]
     extra = sin[S_HAS_RATE] != 0.0 or sin[S_HAS_GATE] != 0.0
     sin[S_WITHOUT] = 0.0
     kind = 1.0
@@ -950,8 +900,7 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
                 inside = False
         if inside and (not extra or extra_residual(sin, u0) == 0.0):
             kind = 0.0
-            for i in range(4):
-                cmd[i] = u0[i]
+            cmd[:] = u0
             out[O_VERIFIED] = 1.0
             out[O_CONVERGED] = 1.0
             out[O_ITERS] = 0.0

@@ -556,8 +556,6 @@ class SafetyFilter:
         veh = cfg.vehicle
         self.box = cfg.effective_box()
         self.model = BarrierModel(self.box, cfg.gains, veh)
-        self._u_min = np.array(veh.u_min)
-        self._u_max = np.array(veh.u_max)
         self._wt = tuple(cfg.weights)
         self._limits = (tuple(veh.u_min), tuple(veh.u_max))
         #: the input box of this step: ``_limits`` unless the rate barrier
@@ -568,14 +566,11 @@ class SafetyFilter:
             self._rate = BodyRateBarrier(cfg.rate_limit_rps, cfg.rate_gain,
                                          veh)
         self._gate = None
-        #: the gate's row of this step, (c0, c_f, c_x, c_y) in N m: a
-        #: thrust-only row (c_x = c_y = 0) goes to the thrust interval, any
-        #: other to QP row 14
+        #: the gate's row of this step (see _set_gate_row)
         self._gate_row = None
         self._gate_tau = False
         #: False while the step is solved without the recoverability rows
         self._gate_active = False
-        self._gate_buf = cfg.buffer_m
         if cfg.flip_guard_tilt_deg is not None:
             self._gate = FlipGate(
                 math.radians(cfg.flip_guard_tilt_deg),
@@ -631,18 +626,10 @@ class SafetyFilter:
         """
         Set up the step (:func:`.kernel.filter_step`) and its workspaces.
 
-        The kernel implements :meth:`step` up to the decision (rows,
-        observer, pass-through test, the attempts and their QPs, and
-        without the recoverability rows when they cannot be met). The QP
-        solver is handed to it: the compiled dense solver, or a Python
-        backend registered in :data:`.kernel.BACKENDS` (called through
-        numba's object mode), with DAQP as the rescue. The rate barrier's
-        torque box and the gate's row are formed here
-        (:meth:`.BodyRateBarrier.torque_box`, :meth:`_set_gate_row`); the
-        decision, the recovery and the fallback stay here too. One step on a
-        hover state,
-        on scratch copies of the workspaces and with the dense solver,
-        compiles (or loads) the machine code now rather than on the first
+        The solver handed to it: the compiled dense one (key 0) or a Python
+        backend registered in :data:`.kernel.BACKENDS`, DAQP as the rescue.
+        One step on a hover state, on scratch copies and with the dense
+        solver, compiles (or loads) the machine code now, not on the first
         real step.
         """
         self._kernel = fk.kernels()
@@ -1001,13 +988,9 @@ class SafetyFilter:
             cands = [np.minimum(np.maximum(u, lo), hi) for u in cands]
             if self._rotors is not None:
                 cands = [self._realizable(u) for u in cands]
-        best = None
-        for u in cands:
-            g = self._rows_at(c, a, u)
-            viol = self._slack_m(g)
-            if best is None or viol < best[0]:
-                best = (viol, np.array(u, dtype=float), g)
-        return best[1], best[2]
+        rows = [self._rows_at(c, a, u) for u in cands]
+        k = min(range(len(cands)), key=lambda i: self._slack_m(rows[i]))
+        return np.array(cands[k], dtype=float), rows[k]
 
     def _set_gate_row(self, x):
         """
