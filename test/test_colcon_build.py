@@ -51,6 +51,15 @@ def workspace(tmp_path_factory):
     proc = subprocess.run([colcon(), 'build', '--event-handlers', 'console_direct+'],
                           cwd=ws, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+    # the installed package compiles its own copy of the filter's kernels
+    # (numba caches by source path): now, as scripts/test.sh does for the
+    # tree, not while a test waits 60 s for the node (about 20 s on two
+    # idle cores, 50 s on loaded ones)
+    warm = subprocess.run(
+        ['bash', '-c', 'source install/setup.bash && python -c "from quad_cbf_ros.core.filter '
+         'import SafetyFilter; SafetyFilter()"'],
+        cwd=ws, env=env, capture_output=True, text=True, timeout=600)
+    assert warm.returncode == 0, warm.stdout + warm.stderr
     return ws
 
 

@@ -390,12 +390,18 @@ def test_stamps_going_backwards_are_rejected(ctx):
 
 
 def test_free_running_simulator_applies_the_newest_command(ctx):
-    """quad_sim without lockstep: real time (x5 here), climbing on the commands."""
+    """
+    quad_sim without lockstep: paced in real time, climbing on the commands.
+
+    At real time (a tick every 5 ms of wall clock) the probe, which shares
+    the executor, answers every tick in time even on a loaded machine; at x5
+    (1 ms a tick) a busy second core left a fifth of the ticks unanswered.
+    """
     pytest.importorskip('pybullet')
     from quad_cbf_ros.nodes import quad_sim_node
     sim = quad_sim_node.make_node(context=ctx, parameter_overrides=[
         Parameter('lockstep', value=False), Parameter('duration_s', value=1.0),
-        Parameter('real_time_factor', value=5.0),
+        Parameter('real_time_factor', value=1.0),
         Parameter('initial_command', value=[HOVER, 0.0, 0.0, 0.0]),
         Parameter('initial_state.position_m', value=[0.0, 0.0, 4.0])])
     io = rclpy.create_node('sim_probe', context=ctx)
@@ -423,7 +429,7 @@ def test_free_running_simulator_applies_the_newest_command(ctx):
         sim.spin(ex)
         wall = time.monotonic() - t0
         assert sim.counts['odom'] == 200 and sim.counts['misses'] == 0
-        assert 0.15 < wall < 5.0      # paced: 1 s of simulation at x5 is 0.2 s
+        assert 0.9 < wall < 5.0       # paced: 1 s of simulation at x1
         quiet = 0
         while quiet < 20:                   # take what is still queued
             n = len(odom)
