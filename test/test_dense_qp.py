@@ -172,12 +172,14 @@ def test_a_hint_that_ends_infeasible_is_solved_again_without_it():
 
 def test_a_dense_failure_is_rescued_by_daqp():
     """
-    An inverted vehicle 0.5 m above the floor, asymmetric frame: DAQP rescues.
+    An inverted vehicle 0.5 m above the floor, asymmetric frame: no rescue needed.
 
-    The dense solver reports this step's (always feasible) QP infeasible:
-    the compiled step hands the same rows to DAQP, which finds the least
-    relaxation; the step is relaxed and rescued, not a fallback, and its
-    command realizable. (Found by the realizability property test.)
+    The dense solver once reported this step's (feasible) QP infeasible
+    and the compiled step handed the rows to DAQP (found by the
+    realizability property test). A row the active rows decide is now held
+    (dense_qp's docstring): the dense solver itself finds DAQP's least
+    relaxation; the step is relaxed, not rescued nor a fallback, with or
+    without the rescue, and its command realizable.
     """
     if 'daqp' not in qp.available_backends():
         pytest.skip('daqp not installed')
@@ -194,13 +196,13 @@ def test_a_dense_failure_is_rescued_by_daqp():
     for recovery in ('least_violation', 'backup'):
         res = SafetyFilter(FilterConfig(box=BOX, vehicle=veh, solver='dense',
                                         recovery=recovery)).step(x, u0)
-        assert res.status is FilterStatus.RELAXED and res.rescued
+        assert res.status is FilterStatus.RELAXED and not res.rescued
         assert veh.rotor_violation(res.command) <= 1e-6
         if recovery == 'least_violation':
             assert res.slack_m == pytest.approx(ref.slack_m, rel=1e-6)
     off = SafetyFilter(FilterConfig(box=BOX, vehicle=veh, solver='dense',
                                     exact_rescue=False)).step(x, u0)
-    assert off.status is FilterStatus.FALLBACK and not off.rescued
+    assert off.status is FilterStatus.RELAXED and not off.rescued
 
 
 def solve(p, q, a, lo, hi):
@@ -450,3 +452,55 @@ def test_the_step_leaves_the_torque_box_whatever_the_solver(barrel_roll_steps):
             if rk.status is rp.status and np.allclose(rk.command, rp.command, atol=1e-9):
                 assert fk_._tbox == fp._tbox
                 assert fk_._gate_active == fp._gate_active
+
+
+def test_a_row_the_active_rows_decide_is_held_not_a_certificate():
+    """
+    The QPs of the two cases above on qp_solve itself: solved on the first try.
+
+    Recorded from the steps (DAQP solving them), each QP is solved hinted
+    by the active set of the QP before, as the step hints it, and
+    unhinted. Before the fix the hinted path of the sequence's fourth step
+    and the unhinted path of the inverted vehicle's first QP ended
+    INFEASIBLE at DAQP's optimum: a rotor row tight at a degenerate vertex
+    evaluated violated by 5e-12 and, dependent on the six active rows with
+    no multiplier to drop, was taken for a certificate. Now both paths end
+    SOLVED, on DAQP's answers.
+    """
+    pytest.importorskip('daqp')
+    from quad_cbf_ros.core.model.vehicle import IF750A
+    veh = replace(IF750A, rotor_positions_m=((0.6, 0.05), (-0.02, 0.45),
+                                             (-0.5, -0.03), (0.04, -0.55)),
+                  km_over_kf_m=2.0e-3, rotor_thrust_min_n=0.3,
+                  rotor_thrust_max_n=11.0)
+    rec = []
+
+    class Recorder(qp.DaqpBackend):
+        def solve(self, p, q, a, lower, upper):
+            sol = super().solve(p, q, a, lower, upper)
+            rec.append((p.copy(), q.copy(), a.copy(), lower.copy(), upper.copy(), sol))
+            return sol
+
+    inverted = (np.array([0.0, 0.0, 2.5, 0.0, 0.0, 0.0, 0.9544764364125844,
+                          0.2982738863789326, 0.0027241581344718984, 0.0, 0.0, 0.0, 0.0]),
+                np.array([0.0, 1.0, 0.0, 0.0]))
+    for recovery, pairs in (('backup', HINT_SEQUENCE), ('least_violation', [inverted])):
+        cfg = FilterConfig(box=BOX, vehicle=veh, recovery=recovery)
+        f = SafetyFilter(cfg, backend=Recorder(6, np.ones((40, 6), dtype=bool)))
+        for x, u0 in pairs:
+            f.step(np.array(x), np.array(u0))
+    assert len(rec) > 40
+    hint = np.zeros(6, dtype=np.int64)
+    n_hint = 0
+    for p, q, a, lo, hi, sol in rec:
+        assert sol.status is qp.QPStatus.SOLVED
+        for hinted in (True, False):
+            x = np.empty(6)
+            act = np.zeros(6, dtype=np.int64)
+            status, _, n_act = K.qp_solve(p, q, a, lo, hi, a.shape[0], 500, x, hint.copy(),
+                                          n_hint if hinted else 0, act)
+            assert status == dq.SOLVED, (hinted, len(lo))
+            assert np.abs(x - sol.x).max() <= 1e-4 * (1.0 + np.abs(sol.x).max())
+            if hinted:
+                next_hint, next_n = act.copy(), n_act
+        hint, n_hint = next_hint, next_n

@@ -16,8 +16,59 @@ factorisation ``J' N = [R; 0]`` (``J = L^-T Q``, ``L = diag(sqrt(p))``)
 updated by Givens rotations. Every iterate is the optimum of the QP on the
 constraints in its active set, so the final one is the optimum of the
 whole QP, satisfying the active rows to rounding and the others to the
-tolerance below (1e-12 relative); an infeasible QP is detected (a violated
-constraint that no step can reach), never returned as solved.
+tolerance below (1e-12 relative; a held row, see below, to the iterate's
+error bound); an infeasible QP is detected (a violated constraint that no
+step can reach), never returned as solved.
+
+A row that the active rows already decide
+-----------------------------------------
+To add a violated row p (written ``n' z >= b``) the method splits its
+normal, ``d = J' n``: the first ``nact`` entries give the dual direction
+``r = R^-1 d_1`` (``n = N r`` plus a part outside the span of the active
+normals), the others the primal direction ``J_2 d_2``. When the part
+outside is nil (``|d_2|^2 <= DEPENDENT_RTOL |d|^2``; always when ``nact =
+n``) the active rows fix ``n' z = sum_j r_j n_j' z`` wherever they hold:
+no primal step can reach the row. In exact arithmetic that row is then
+either met at the iterate (violation 0: it is never added), or its
+violation is real and the method drops an active row whose multiplier
+runs out (``r_j > 0``), or, with none, proves the QP infeasible.
+
+In floating point the violation of such a row need not be real. The
+iterate meets its active rows only to its own error, and that error is not
+one rounding of the row but the path's: ``z`` is built by ``z += t dz``
+over every step, so its entries carry about ``eps * path``, ``path = max
+|z_0| + sum of t * max |dz|``, which the filter's slack-heavy QPs make 1e4
+and more (slacks of 1e4, multipliers of 1e9) while the rows themselves are
+O(1). At a degenerate vertex -- more rows through the point than free
+directions: the projected rotor rows meet by four at the rotor set's
+vertices -- a row that holds with equality then evaluates "violated" by a
+few 1e-12, beyond ``VIOLATION_RTOL`` (1e-12 of the row's own size, which
+knows nothing of the path). Before the fix the method took that noise for
+a violation: with no droppable multiplier it reported the (feasible) QP
+infeasible -- the two known cases, whose iterate was already DAQP's
+optimum to 1e-11 -- and with a multiplier whose ``r_j`` was itself noise
+(1e-13 where exactly 0) it took a dual step of ``u_j / r_j = 1e21``,
+leaving multipliers of 1e23 and a wrong active set, then an infeasible
+verdict, a wrong active set or a suboptimal answer. On 421,651 of the
+filter's own QPs (``bench/qp_solvers.py``) it failed 394 QPs that DAQP
+solves, after the step's unhinted retry. The dependency threshold is not
+what decides: with ``DEPENDENT_RTOL`` anywhere from 1e-30 to 1e-16 the old
+method fails the same QPs (1446 on the first, hinted try), the fixed one
+none.
+
+The fix: a dependent row whose violation is within the iterate's error
+bound ``HELD_RTOL * (1 + |b| + sum_k |a_k| (|z_k| + path))`` is *held*: it
+is implied by the active rows to within that error, so it is not added and
+no step is taken for it (its multiplier is 0: the KKT conditions of the
+active set are those of the whole QP). Held rows are checked again before
+SOLVED is returned; one that has moved beyond the bound is released and
+handled as any violated row. Only a violation beyond the bound drives a
+dual step or an infeasibility verdict, which are then what they are in
+exact arithmetic. ``HELD_RTOL`` = 1e-14 (45 eps): on that corpus the
+failures vanish from 1e-15 (5 remain at 1e-16, 1446 without holding), and
+a held row is met to 3.6e-11 of its size (with 1e-12: to 2.6e-8). A QP
+the old method solved takes the same path to the same bits unless one of
+its rows is held.
 
 For the filter's QP (6 variables, 14-26 rows, see :mod:`.filter`) a solve
 takes a few iterations and about a microsecond compiled. The function is
@@ -44,6 +95,12 @@ VIOLATION_RTOL = 1.0e-12
 #: outside (in the metric of the Hessian) has at most this squared size
 #: relative to the whole
 DEPENDENT_RTOL = 1.0e-24
+#: a row the active rows decide is held (not added) when it is violated
+#: by at most this times ``1 + |bound| + sum_k |a_k| (|z_k| + path)``, the
+#: iterate's error bound (see the module docstring)
+HELD_RTOL = 1.0e-14
+#: ``row_side`` of a held row
+HELD = 4
 
 
 def _drop(pos, nact, n, jmat, rmat, act, side, mult, is_eq, row_side):
@@ -87,13 +144,37 @@ def _active(nact, act, side, act_out):
     return nact
 
 
+def _held_tol(a, i, b, x, n, path):
+    """Return the error bound of row ``i`` at the iterate (module docstring)."""
+    mag = 1.0 + abs(b)
+    for k in range(n):
+        mag += abs(a[i, k]) * (abs(x[k]) + path)
+    return HELD_RTOL * mag
+
+
+def _held_violation(a, i, lo, hi, x, n, path):
+    """Return how far held row ``i`` is beyond its error bound (> 0: released)."""
+    ax = 0.0
+    for k in range(n):
+        ax += a[i, k] * x[k]
+    worst = -math.inf
+    if lo[i] > -BIG:
+        worst = max(worst, lo[i] - ax - _held_tol(a, i, lo[i], x, n, path))
+    if hi[i] < BIG:
+        worst = max(worst, ax - hi[i] - _held_tol(a, i, hi[i], x, n, path))
+    return worst
+
+
 def _add_row(ip, sgn, eq, nact, n, a, lo, hi, x, jmat, rmat, act, side,
-             mult, is_eq, row_side, d, z, r, it, max_iter):
+             mult, is_eq, row_side, d, z, r, it, max_iter, path):
     """
     Add constraint ``sgn * a[ip] z >= sgn * bound`` to the active set.
 
     Takes full steps (constraint added) or partial ones (a blocking
-    constraint dropped, then again). Returns ``(status, nact, it)``.
+    constraint dropped, then again); a row dependent on the active ones
+    with nothing to drop is held if its violation is within the iterate's
+    error, else the QP is infeasible (module docstring). ``path[0]``
+    accumulates the iterate's path length. Returns ``(status, nact, it)``.
     """
     b = lo[ip] if sgn > 0.0 else hi[ip]
     u_new = 0.0
@@ -138,6 +219,11 @@ def _add_row(ip, sgn, eq, nact, n, a, lo, hi, x, jmat, rmat, act, side,
         s_p = sgn * ax - sgn * b
         if zz <= DEPENDENT_RTOL * dd:
             t2 = math.inf
+            # n_p = N r: the active rows fix this one's value; violated
+            # within the iterate's error it holds (module docstring)
+            if -s_p <= _held_tol(a, ip, b, x, n, path[0]):
+                row_side[ip] = HELD
+                return SOLVED, nact, it
         else:
             t2 = max(-s_p, 0.0) / zz
         if t2 == math.inf:
@@ -150,8 +236,11 @@ def _add_row(ip, sgn, eq, nact, n, a, lo, hi, x, jmat, rmat, act, side,
                          is_eq, row_side)
             continue
         t = t2 if t2 <= t1 else t1
+        zmax = 0.0
         for i in range(n):
             x[i] += t * z[i]
+            zmax = max(zmax, abs(z[i]))
+        path[0] += t * zmax
         for j in range(nact):
             mult[j] -= t * r[j]
         u_new += t
@@ -242,9 +331,11 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
     d = np.zeros(n)
     z = np.zeros(n)
     r = np.zeros(n)
+    path = np.zeros(1)          # max |x_0| + sum of the steps' t max |dz|
     for i in range(n):
         jmat[i, i] = 1.0 / math.sqrt(p[i])
         x[i] = -q[i] / p[i]
+        path[0] = max(path[0], abs(x[i]))
     nact = 0
     it = 0
     # equalities first: they are never dropped
@@ -257,7 +348,7 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
             status, nact, it = _add_row(i, sgn, True, nact, n, a, lo, hi,
                                         x, jmat, rmat, act, side, mult,
                                         is_eq, row_side, d, z, r, it,
-                                        max_iter)
+                                        max_iter, path)
             if status != SOLVED:
                 return status, it, _active(nact, act, side, act_out)
     for h in range(n_hint):
@@ -279,7 +370,7 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
             status, nact, it = _add_row(i, -1.0 if up else 1.0, False, nact,
                                         n, a, lo, hi, x, jmat, rmat, act,
                                         side, mult, is_eq, row_side, d, z, r,
-                                        it, max_iter)
+                                        it, max_iter, path)
             if status != SOLVED:
                 return status, it, _active(nact, act, side, act_out)
     while True:
@@ -308,13 +399,24 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
                     ip = i
                     sgn = -1.0
         if ip < 0:
-            return SOLVED, it, _active(nact, act, side, act_out)
+            # a held row must still be within the iterate's error; one that
+            # is not is released (and then added, or a certificate)
+            released = False
+            for i in range(m):
+                if row_side[i] == HELD and _held_violation(
+                        a, i, lo, hi, x, n, path[0]) > 0.0:
+                    row_side[i] = 0
+                    released = True
+            if not released:
+                return SOLVED, it, _active(nact, act, side, act_out)
+            continue
         status, nact, it = _add_row(ip, sgn, False, nact, n, a, lo, hi, x,
                                     jmat, rmat, act, side, mult, is_eq,
-                                    row_side, d, z, r, it, max_iter)
+                                    row_side, d, z, r, it, max_iter, path)
         if status != SOLVED:
             return status, it, _active(nact, act, side, act_out)
 
 
 #: the solver's kernels, for :func:`..jit.compiled` (with the step's)
-KERNELS = ('qp_solve', '_active', '_add_row', '_drop')
+KERNELS = ('qp_solve', '_active', '_add_row', '_drop', '_held_tol',
+           '_held_violation')
