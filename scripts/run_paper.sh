@@ -11,6 +11,12 @@ cd "$root"
 "$root/scripts/setup_venv.sh" "$root/requirements.txt"
 venv="${QUAD_CBF_VENV:-$root/.venv}"
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps "$root"
+# compile the installed filter's kernels now (numba caches them by source
+# path: once per install, about 20 s on two idle cores), not while the first
+# run's graph waits for its cbf_filter; from / so that the installed copy,
+# not this tree, is the one imported
+(cd / && "$venv/bin/python" -c \
+    'from quad_cbf_ros.core.filter import SafetyFilter; SafetyFilter()')
 export PATH="$venv/bin:$PATH"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 for scenario in spiral barrel_roll spiral_paper barrel_roll_paper; do
