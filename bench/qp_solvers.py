@@ -77,6 +77,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+from falsification.draws import _qmul  # noqa: E402, I100 - the campaign's own
 from quad_cbf_ros.core.filter import qp as qpmod  # noqa: E402
 from quad_cbf_ros.core.filter.barriers import BarrierGains, SafeBox  # noqa: E402
 from quad_cbf_ros.core.filter.safety_filter import (FilterConfig,  # noqa: E402
@@ -279,15 +280,6 @@ def draw_state(rng, box):
         quat = normalize_quaternion(rng.normal(size=4))
     rates = _unit(rng) * rng.uniform(0.0, 8.0 if fast else 6.0)
     return np.concatenate((pos, vel, quat, rates))
-
-
-def _qmul(a, b):
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
 
 
 def draw_nominal(rng, veh):
