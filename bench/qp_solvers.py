@@ -39,15 +39,17 @@ Every QP is then solved, in the recorded order, by
 * ``dense``: ``qp_solve`` of this checkout, the same way (option (b)).
 
 Per solver: time per QP (compiled ones timed by ``clock_gettime`` inside a
-compiled loop), outcomes, *failures* (not solved on a feasible QP: one
-that some solver solved to a point meeting every row to 1e-9, or an LP
-finds feasible; or solved on an infeasible one), the QPs a dense solve
-would hand to the rescue, and *wrong answers* (see :func:`certify`: the
-KKT conditions at the answer, and DAQP's cheaper answers explained by
-DAQP's own row violations). Per step (one subprocess per solver, the
-solver compiled into the step in place of ``qp_solve``, numba's cache in a
-scratch directory): the step time on the rotor spiral (median, p99, as
-``bench/filter_latency.py``) and fallbacks and rescues on draws as above.
+compiled loop), outcomes, *failures* (not solved on a feasible QP -- one
+that some solver solved to a point meeting every row to 1e-9, or that
+HiGHS finds feasible -- on the first, hinted try and after the step's
+unhinted retry; or solved on an infeasible one) and *wrong answers* (see
+:func:`summarise`: a dense answer must pass its KKT certificate,
+:func:`certify`; DAQP's must meet the rows and the dense optimum's cost to
+its own accuracy, 1e-6). Per step (one subprocess per solver, the solver
+compiled into the step in place of ``qp_solve``, numba's cache in a
+scratch directory): the step time on the rotor spiral (median, p99, best
+of SPIRAL_REPEATS, as ``bench/filter_latency.py``) and fallbacks and
+rescues on draws as above.
 
 Usage::
 
@@ -945,7 +947,17 @@ def assess(c, out, log=print):
 
 
 def summarise(c, out, feasible):
-    """Return the table's rows: per solver, times, outcomes, failures, wrong answers."""
+    """
+    Return the table's rows: per solver, times, outcomes, failures, wrong answers.
+
+    A dense answer is wrong when its KKT certificate (:func:`certify`)
+    fails: stationarity beyond STATIONARITY_RTOL, a negative multiplier
+    beyond DUAL_RTOL, a row violated beyond FEASIBLE_RTOL, or DAQP's answer
+    cheaper by more than its violations allow (UNDERCUT_RTOL). A DAQP
+    answer is wrong, to DAQP's own accuracy, when it violates a row by more
+    than 1e-6 (relative) or costs more than the dense KKT point by more
+    than 1e-6 of the terms' size.
+    """
     n = len(c['m'])
     rows = {}
     for name in SOLVERS:
@@ -960,31 +972,34 @@ def summarise(c, out, feasible):
                                          | (cert[:, 1] < -DUAL_RTOL)
                                          | (cert[:, 2] > FEASIBLE_RTOL)
                                          | (np.nan_to_num(cert[:, 3]) > UNDERCUT_RTOL))
+            excess = np.zeros(n)
         else:
-            # DAQP's answer against the dense KKT point: costlier than it by
-            # more than 1e-9 relative, or violating a row beyond 1e-6
+            # DAQP's answer against the dense KKT point, to DAQP's own
+            # accuracy: a row violated beyond its primal_tol (1e-6), or a
+            # cost above the KKT point's by more than 1e-6 of the terms' size
             dense = out['dense']
             ok = solved & feasible & (dense['final'] == 0)
-            p, q = c['p'], c['q']
+            p, q, xd = c['p'], c['q'], dense['x']
             cost = np.sum(0.5 * p * o['x'] ** 2 + q * o['x'], axis=1)
-            cref = np.sum(0.5 * p * dense['x'] ** 2 + q * dense['x'], axis=1)
-            wrong = ok & (((cost - cref) / (1.0 + np.abs(cref)) > UNDERCUT_RTOL)
-                          | (cert[:, 2] > 1e-6))
+            cref = np.sum(0.5 * p * xd ** 2 + q * xd, axis=1)
+            size = 1.0 + np.sum(0.5 * p * xd ** 2 + np.abs(q * xd), axis=1)
+            excess = np.where(ok, (cost - cref) / size, 0.0)
+            wrong = ok & ((excess > 1e-6) | (cert[:, 2] > 1e-6))
         us = o['ns'] / 1e3
         rows[name] = {
             'qps': int(n),
             'median_us': float(np.median(us)), 'p99_us': float(np.percentile(us, 99)),
             'max_us': float(us.max()), 'mean_us': float(us.mean()),
             'solved': int(solved.sum()),
-            'first_try_not_solved': int((o['first'] != 0).sum()),
             'infeasible': int((fin == 1).sum()), 'max_iter': int((fin == 2).sum()),
             'invalid': int((fin == 3).sum()),
+            'first_try_failures': int((feasible & (o['first'] != 0)).sum()),
             'failures': int(fail_feasible.sum() + fail_infeasible.sum()),
             'failures_on_feasible': int(fail_feasible.sum()),
             'solved_infeasible': int(fail_infeasible.sum()),
-            'rescues': int((fin != 0).sum()) if name.startswith('dense') else None,
             'wrong': int(wrong.sum()),
             'max_primal_rel': float(np.nanmax(np.where(solved, cert[:, 2], np.nan))),
+            'max_cost_excess_rel': float(excess.max()),
         }
         if name.startswith('dense'):
             rows[name]['max_stationarity_rel'] = float(np.nanmax(
@@ -1026,6 +1041,11 @@ print('RESULT ' + json.dumps(out))
 """
 
 
+#: the spiral is stepped this many times per solver; the best median and
+#: the best p99 are reported (a shared machine only ever slows a run down)
+SPIRAL_REPEATS = 5
+
+
 def step_figures(n_draws, seed):
     """
     Time the default filter's step on the rotor spiral; count its failures on draws.
@@ -1033,9 +1053,11 @@ def step_figures(n_draws, seed):
     Runs in a subprocess whose ``qp_solve`` is the solver under test (see
     :func:`measure_steps`). The spiral (80 s, the default configuration:
     rotors, observer, ``solver='dense'``) is flown offline once; its states,
-    times and nominals are then stepped again, timed (median, p99, as
-    bench/filter_latency.py). Then ``n_draws`` draws per configuration of
-    :func:`draw_steps` are stepped: fallbacks, rescues, relaxed steps.
+    times and nominals are then stepped again by a fresh filter,
+    SPIRAL_REPEATS times, each step timed (median, p99, as
+    bench/filter_latency.py; the best of the repeats). Then ``n_draws``
+    draws per configuration of :func:`draw_steps` are stepped: fallbacks,
+    rescues, relaxed steps.
     """
     from quad_cbf_ros.core.filter.safety_filter import FilterStatus
     from quad_cbf_ros.core.scenarios.scenario import load_scenario
@@ -1049,19 +1071,25 @@ def step_figures(n_draws, seed):
     steps = list(zip(log.state, log.u_nom, log.t.tolist()))
     for x, u0, t in steps[:2000]:
         f.step(x, u0, t)
-    f = SafetyFilter(sc.filter_config)
-    ns = np.empty(len(steps))
-    active = np.zeros(len(steps), dtype=bool)
-    for i, (x, u0, t) in enumerate(steps):
-        t1 = time.perf_counter_ns()
-        res = f.step(x, u0, t)
-        ns[i] = time.perf_counter_ns() - t1
-        active[i] = res.status is not FilterStatus.PASS_THROUGH
+    medians, p99s, active_medians = [], [], []
+    for _ in range(SPIRAL_REPEATS):
+        f = SafetyFilter(sc.filter_config)
+        ns = np.empty(len(steps))
+        active = np.zeros(len(steps), dtype=bool)
+        for i, (x, u0, t) in enumerate(steps):
+            t1 = time.perf_counter_ns()
+            res = f.step(x, u0, t)
+            ns[i] = time.perf_counter_ns() - t1
+            active[i] = res.status is not FilterStatus.PASS_THROUGH
+        medians.append(np.median(ns) / 1e3)
+        p99s.append(np.percentile(ns, 99) / 1e3)
+        active_medians.append(np.median(ns[active]) / 1e3 if active.any() else np.nan)
     out = {'first_filter_s': first, 'spiral_steps': len(steps),
-           'spiral_median_us': float(np.median(ns) / 1e3),
-           'spiral_p99_us': float(np.percentile(ns, 99) / 1e3),
-           'spiral_active_median_us': float(np.median(ns[active]) / 1e3)
-           if active.any() else None}
+           'spiral_active_steps': int(active.sum()),
+           'spiral_median_us': float(min(medians)), 'spiral_p99_us': float(min(p99s)),
+           'spiral_active_median_us': float(min(active_medians)),
+           'spiral_repeats_median_us': [float(v) for v in medians],
+           'spiral_repeats_p99_us': [float(v) for v in p99s]}
     counts = {'steps': 0, 'fallback': 0, 'rescued': 0, 'relaxed': 0}
     ns = []
     for cfg, draws in draw_steps(n_draws, seed):
@@ -1451,19 +1479,21 @@ def print_table(rows, steps, n_feasible, n_qps, out=sys.stdout):
     w(f'\n{n_qps} QPs of the filter, {n_feasible} feasible, '
       f'{n_qps - n_feasible} infeasible\n\n')
     w(f'{"solver":10s} {"median":>7s} {"p99":>7s} {"mean":>7s} {"solved":>8s} '
-      f'{"1st try":>8s} {"fail":>6s} {"rescue":>7s} {"wrong":>6s} {"max viol":>9s}\n')
-    w(f'{"":10s} {"us":>7s} {"us":>7s} {"us":>7s} {"":>8s} {"unsolved":>8s}\n')
+      f'{"fail":>6s} {"fail":>6s} {"wrong":>6s} {"max viol":>9s}\n')
+    w(f'{"":10s} {"us":>7s} {"us":>7s} {"us":>7s} {"":>8s} {"1st":>6s} {"final":>6s}\n')
     for name, r in rows.items():
-        resc = '-' if r['rescues'] is None else str(r['rescues'])
         w(f'{name:10s} {r["median_us"]:7.2f} {r["p99_us"]:7.2f} {r["mean_us"]:7.2f} '
-          f'{r["solved"]:8d} {r["first_try_not_solved"]:8d} {r["failures"]:6d} '
-          f'{resc:>7s} {r["wrong"]:6d} {r["max_primal_rel"]:9.1e}\n')
-    w('\nfail: not solved on a feasible QP or solved on an infeasible one; rescue: '
-      'a dense solve\nthe step hands to DAQP (not SOLVED after its retry); wrong: '
-      'see assess()\n\n')
+          f'{r["solved"]:8d} {r["first_try_failures"]:6d} {r["failures"]:6d} '
+          f'{r["wrong"]:6d} {r["max_primal_rel"]:9.1e}\n')
+    w('\nfail 1st: not solved on a feasible QP on the first (hinted) try; fail final: '
+      'after the\nstep\'s unhinted retry (dense-old), or solved on an infeasible QP: '
+      'what the step hands to\nthe rescue; wrong: a solved answer off the optimum '
+      '(see summarise); max viol: the largest\nrow violation of a solved answer, '
+      'relative to 1 + |bound| + sum |a_k x_k|\n\n')
     w(f'{"step":10s} {"spiral":>8s} {"spiral":>8s} {"draws":>8s} {"draws":>8s} '
       f'{"steps":>7s} {"fallback":>9s} {"rescued":>8s} {"relaxed":>8s}\n')
-    w(f'{"":10s} {"med us":>8s} {"p99 us":>8s} {"med us":>8s} {"p99 us":>8s}\n')
+    w(f'{"":10s} {"med us":>8s} {"p99 us":>8s} {"med us":>8s} {"p99 us":>8s}   '
+      f'(spiral: best of {SPIRAL_REPEATS})\n')
     for name, r in steps.items():
         if 'error' in r:
             w(f'{name:10s} error: {r["error"].splitlines()[-1] if r["error"] else "?"}\n')
