@@ -1486,7 +1486,7 @@ def print_table(rows, steps, n_feasible, n_qps, out=sys.stdout):
           f'{r["solved"]:8d} {r["first_try_failures"]:6d} {r["failures"]:6d} '
           f'{r["wrong"]:6d} {r["max_primal_rel"]:9.1e}\n')
     w('\nfail 1st: not solved on a feasible QP on the first (hinted) try; fail final: '
-      'after the\nstep\'s unhinted retry (dense-old), or solved on an infeasible QP: '
+      "after the\nstep's unhinted retry (dense-old), or solved on an infeasible QP: "
       'what the step hands to\nthe rescue; wrong: a solved answer off the optimum '
       '(see summarise); max viol: the largest\nrow violation of a solved answer, '
       'relative to 1 + |bound| + sum |a_k x_k|\n\n')
