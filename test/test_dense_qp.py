@@ -504,3 +504,25 @@ def test_a_row_the_active_rows_decide_is_held_not_a_certificate():
             if hinted:
                 next_hint, next_n = act.copy(), n_act
         hint, n_hint = next_hint, next_n
+
+
+def test_every_compiled_kernel_is_stamped_with_all_its_source_files():
+    """
+    A change in any file of the step's kernels recompiles all of them.
+
+    A caller's cached machine code contains its callees (the step holds
+    the dense solver, the rows and the observer's update, from three other
+    files); stamped with its own file alone, as numba does, it would keep
+    running the old callee after that callee's file changed.
+    """
+    pytest.importorskip('numba')
+    from quad_cbf_ros.core import jit
+    if not K.compiled:
+        pytest.skip('kernels not compiled here')
+    files = {getattr(K, name).py_func.__code__.co_filename
+             for name in ('filter_step', 'qp_solve', 'lifted_rows', 'observer_update')}
+    assert len(files) == 4
+    stamp = jit._cache['filter'].filter_step._cache._cache_file._source_stamp
+    assert stamp[0] == 'quad_cbf_ros' and len(stamp[1]) == 64
+    for name in ('qp_solve', 'lifted_rows', 'observer_update', '_attempt'):
+        assert getattr(K, name)._cache._cache_file._source_stamp == stamp, name

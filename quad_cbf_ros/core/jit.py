@@ -25,6 +25,7 @@ error), anything else (default) compiles when it can and otherwise warns
 once and runs plain Python.
 """
 
+import hashlib
 import os
 import threading
 import types
@@ -77,6 +78,7 @@ def _jit_all(functions):
     import numba
     out = {}
     spaces = {}
+    stamp = source_stamp(functions)
     for name, func in functions.items():
         space = spaces.setdefault(id(func.__globals__),
                                   dict(func.__globals__))
@@ -89,6 +91,13 @@ def _jit_all(functions):
             jitted = numba.njit(cache=True)(copy)
         except RuntimeError:              # no writable cache location
             jitted = numba.njit(copy)
+        cache_file = getattr(getattr(jitted, '_cache', None), '_cache_file',
+                             None)
+        if cache_file is not None:
+            # numba stamps a cached kernel with its own file only, but a
+            # caller's machine code holds its callees: a change in any file
+            # of the set must recompile them all
+            cache_file._source_stamp = stamp
         out[name] = jitted
     for space in spaces.values():         # every copy calls compiled kernels
         for name, func in functions.items():
@@ -98,6 +107,22 @@ def _jit_all(functions):
             if val is objmode:                # and numba's object mode
                 space[key] = numba.objmode
     return out
+
+
+def source_stamp(functions):
+    """
+    Return the cache stamp of a kernel set: a digest of all its source files.
+
+    Numba keeps a cached kernel while its own file is unchanged; the
+    kernels here call each other across files (the step, the rows, the
+    observer, the QP solver) and a caller's cached machine code contains its
+    callees, so each kernel is stamped with every file of its set.
+    """
+    digest = hashlib.sha256()
+    for path in sorted({f.__code__.co_filename for f in functions.values()}):
+        with open(path, 'rb') as fh:
+            digest.update(fh.read())
+    return ('quad_cbf_ros', digest.hexdigest())
 
 
 def compiled(key, functions, warm_up=None):
