@@ -47,9 +47,9 @@ unhinted retry; or solved on an infeasible one) and *wrong answers* (see
 :func:`certify`; DAQP's must meet the rows and the dense optimum's cost to
 its own accuracy, 1e-6). Per step (one subprocess per solver, the solver
 compiled into the step in place of ``qp_solve``, numba's cache in a
-scratch directory): the step time on the rotor spiral (median, p99, best
-of SPIRAL_REPEATS, as ``bench/filter_latency.py``) and fallbacks and
-rescues on draws as above.
+scratch directory; the processes take turns): the step time on the rotor
+spiral (median, p99, best of SPIRAL_REPEATS rounds, as
+``bench/filter_latency.py``) and fallbacks and rescues on draws as above.
 
 Usage::
 
@@ -84,7 +84,7 @@ from quad_cbf_ros.core.filter import qp as qpmod  # noqa: E402
 from quad_cbf_ros.core.filter.barriers import BarrierGains, SafeBox  # noqa: E402
 from quad_cbf_ros.core.filter.safety_filter import (FilterConfig,  # noqa: E402
                                                     SafetyFilter)
-from quad_cbf_ros.core.model.dynamics import rk4_step_fast  # noqa: E402
+from quad_cbf_ros.core.model.dynamics import rk4_hold_fast  # noqa: E402
 from quad_cbf_ros.core.model.rotation import (normalize_quaternion,  # noqa: E402
                                               quaternion_from_rotvec)
 from quad_cbf_ros.core.model.vehicle import IF750A, quad_layout, VehicleParams  # noqa: E402
@@ -350,8 +350,7 @@ def record_falsify(corpus, n_setups, seed, steps=60, flown_s=1.0):
             if rng.random() < 0.05:
                 u0 = draw_nominal(rng, veh)
             cmd = f.step(x, u0, t_s=0.005 * k if obs else None).command
-            for _ in range(5):
-                x = rk4_step_fast(x, cmd, 0.001, veh)
+            x = rk4_hold_fast(x, cmd, 0.001, 5, veh)
             if not np.all(np.isfinite(x)) or np.abs(x[0:6]).max() > 1e3:
                 break
 
@@ -585,10 +584,22 @@ def dense_source(which):
 
 
 def dense_namespace(which, jit=True):
-    """Exec a dense_qp.py source; with ``jit`` its KERNELS njit-ed, calling each other."""
+    """
+    Exec a dense_qp.py source; with ``jit`` its KERNELS njit-ed, calling each other.
+
+    The old source is written to a file of its own first (the kernels'
+    compiler stamps its cache with the functions' source files).
+    """
     import numba
+    import tempfile
+    src = dense_source(which)
+    path = os.path.join(ROOT, DENSE_PATH)
+    if which == 'old':
+        path = os.path.join(tempfile.gettempdir(), f'qp_bench_dense_qp_{OLD_COMMIT}.py')
+        with open(path, 'w', encoding='utf-8') as fh:
+            fh.write(src)
     space = {'__name__': f'dense_qp_{which}'}
-    exec(compile(dense_source(which), f'dense_qp_{which}.py', 'exec'), space)  # noqa: S102
+    exec(compile(src, path, 'exec'), space)  # noqa: S102 - this project's own file
     if jit:
         for name in space['KERNELS']:
             space[name] = numba.njit(space[name])
@@ -1034,78 +1045,84 @@ elif which == 'daqp-c':
                                'qp_solve')
     dense_qp.qp_solve = solve
     kernel.qp_solve = solve
-t0 = time.perf_counter()
-out = qs.step_figures({n_draws}, {seed})
-out['compile_s'] = out.pop('first_filter_s')
-print('RESULT ' + json.dumps(out))
+bench = qs.StepBench()
+print('READY ' + json.dumps({{'compile_s': bench.compile_s}}), flush=True)
+for line in sys.stdin:
+    cmd = line.split()
+    if not cmd or cmd[0] == 'quit':
+        break
+    out = bench.spiral() if cmd[0] == 'spiral' else bench.draws(int(cmd[1]), int(cmd[2]))
+    print('RESULT ' + json.dumps(out), flush=True)
 """
 
-
-#: the spiral is stepped this many times per solver; the best median and
-#: the best p99 are reported (a shared machine only ever slows a run down)
+#: the spiral is stepped this many times per solver, the solvers taking
+#: turns; the best median and the best p99 are reported (a shared machine
+#: only ever slows a run down)
 SPIRAL_REPEATS = 5
 
 
-def step_figures(n_draws, seed):
+class StepBench:
     """
-    Time the default filter's step on the rotor spiral; count its failures on draws.
+    The default filter's step with this process's ``qp_solve`` (see measure_steps).
 
-    Runs in a subprocess whose ``qp_solve`` is the solver under test (see
-    :func:`measure_steps`). The spiral (80 s, the default configuration:
-    rotors, observer, ``solver='dense'``) is flown offline once; its states,
-    times and nominals are then stepped again by a fresh filter,
-    SPIRAL_REPEATS times, each step timed (median, p99, as
-    bench/filter_latency.py; the best of the repeats). Then ``n_draws``
-    draws per configuration of :func:`draw_steps` are stepped: fallbacks,
-    rescues, relaxed steps.
+    Set-up compiles the step (timed) and flies the rotor spiral (80 s, the
+    default configuration: rotors, observer, ``solver='dense'``) offline
+    once; :meth:`spiral` steps its states, times and nominals again with a
+    fresh filter, each step timed (as bench/filter_latency.py);
+    :meth:`draws` steps the draws of :func:`draw_steps` and counts
+    fallbacks, rescues and relaxed steps.
     """
-    from quad_cbf_ros.core.filter.safety_filter import FilterStatus
-    from quad_cbf_ros.core.scenarios.scenario import load_scenario
-    from quad_cbf_ros.core.scenarios.simulation import run_offline
-    t0 = time.perf_counter()
-    SafetyFilter(FilterConfig())
-    first = time.perf_counter() - t0
-    sc = load_scenario('spiral')
-    log = run_offline(sc)
-    f = SafetyFilter(sc.filter_config)
-    steps = list(zip(log.state, log.u_nom, log.t.tolist()))
-    for x, u0, t in steps[:2000]:
-        f.step(x, u0, t)
-    medians, p99s, active_medians = [], [], []
-    for _ in range(SPIRAL_REPEATS):
-        f = SafetyFilter(sc.filter_config)
-        ns = np.empty(len(steps))
-        active = np.zeros(len(steps), dtype=bool)
-        for i, (x, u0, t) in enumerate(steps):
+
+    def __init__(self):
+        """Compile the step, fly the spiral once, warm up."""
+        from quad_cbf_ros.core.scenarios.scenario import load_scenario
+        from quad_cbf_ros.core.scenarios.simulation import run_offline
+        t0 = time.perf_counter()
+        SafetyFilter(FilterConfig())
+        self.compile_s = time.perf_counter() - t0
+        sc = load_scenario('spiral')
+        self.cfg = sc.filter_config
+        log = run_offline(sc)
+        self.steps = list(zip(log.state, log.u_nom, log.t.tolist()))
+        f = SafetyFilter(self.cfg)
+        for x, u0, t in self.steps[:2000]:
+            f.step(x, u0, t)
+
+    def spiral(self):
+        """Step the spiral once; return its step times (us) and the active steps."""
+        from quad_cbf_ros.core.filter.safety_filter import FilterStatus
+        f = SafetyFilter(self.cfg)
+        ns = np.empty(len(self.steps))
+        active = np.zeros(len(self.steps), dtype=bool)
+        for i, (x, u0, t) in enumerate(self.steps):
             t1 = time.perf_counter_ns()
             res = f.step(x, u0, t)
             ns[i] = time.perf_counter_ns() - t1
             active[i] = res.status is not FilterStatus.PASS_THROUGH
-        medians.append(np.median(ns) / 1e3)
-        p99s.append(np.percentile(ns, 99) / 1e3)
-        active_medians.append(np.median(ns[active]) / 1e3 if active.any() else np.nan)
-    out = {'first_filter_s': first, 'spiral_steps': len(steps),
-           'spiral_active_steps': int(active.sum()),
-           'spiral_median_us': float(min(medians)), 'spiral_p99_us': float(min(p99s)),
-           'spiral_active_median_us': float(min(active_medians)),
-           'spiral_repeats_median_us': [float(v) for v in medians],
-           'spiral_repeats_p99_us': [float(v) for v in p99s]}
-    counts = {'steps': 0, 'fallback': 0, 'rescued': 0, 'relaxed': 0}
-    ns = []
-    for cfg, draws in draw_steps(n_draws, seed):
-        f = SafetyFilter(cfg)
-        for x, u0, t in draws:
-            t1 = time.perf_counter_ns()
-            res = f.step(x, u0, t)
-            ns.append(time.perf_counter_ns() - t1)
-            counts['steps'] += 1
-            counts['fallback'] += res.status is FilterStatus.FALLBACK
-            counts['relaxed'] += res.status is FilterStatus.RELAXED
-            counts['rescued'] += bool(res.rescued)
-    out.update(counts)
-    out['draws_median_us'] = float(np.median(ns) / 1e3)
-    out['draws_p99_us'] = float(np.percentile(ns, 99) / 1e3)
-    return out
+        return {'steps': len(ns), 'active': int(active.sum()),
+                'median_us': float(np.median(ns) / 1e3),
+                'p99_us': float(np.percentile(ns, 99) / 1e3),
+                'active_median_us': float(np.median(ns[active]) / 1e3)
+                if active.any() else None}
+
+    def draws(self, n_draws, seed):
+        """Step the draws; return counts and the step times (us)."""
+        from quad_cbf_ros.core.filter.safety_filter import FilterStatus
+        counts = {'steps': 0, 'fallback': 0, 'rescued': 0, 'relaxed': 0}
+        ns = []
+        for cfg, draws in draw_steps(n_draws, seed):
+            f = SafetyFilter(cfg)
+            for x, u0, t in draws:
+                t1 = time.perf_counter_ns()
+                res = f.step(x, u0, t)
+                ns.append(time.perf_counter_ns() - t1)
+                counts['steps'] += 1
+                counts['fallback'] += res.status is FilterStatus.FALLBACK
+                counts['relaxed'] += res.status is FilterStatus.RELAXED
+                counts['rescued'] += bool(res.rescued)
+        counts['median_us'] = float(np.median(ns) / 1e3)
+        counts['p99_us'] = float(np.percentile(ns, 99) / 1e3)
+        return counts
 
 
 def draw_steps(n_draws, seed):
@@ -1129,25 +1146,74 @@ def draw_steps(n_draws, seed):
                      0.005 * k if obs else None) for k in range(n_draws // 3)]
 
 
+STEP_SOLVERS = ('dense-old', 'dense', 'daqp-c')
+
+
 def measure_steps(n_draws, seed, log=print):
-    """Run :func:`step_figures` for each compiled solver in its own subprocess."""
+    """
+    Time the step with each solver compiled in; count fallbacks and rescues.
+
+    One subprocess per solver (:data:`STEP_SOLVERS`; numba's cache in a
+    scratch directory each, so no compiled copy lands in the checkout's
+    cache), all set up at once; they then take turns: SPIRAL_REPEATS
+    rounds of one spiral each (best median and best p99 kept), then the
+    draws.
+    """
     import tempfile
     out = {}
-    for which in ('dense-old', 'dense', 'daqp-c'):
-        code = STEP_CODE.format(bench=os.path.dirname(os.path.abspath(__file__)),
-                                which=which, n_draws=n_draws, seed=seed)
-        with tempfile.TemporaryDirectory() as cache:
+    with tempfile.TemporaryDirectory() as scratch:
+        procs = {}
+        for which in STEP_SOLVERS:
+            code = STEP_CODE.format(bench=os.path.dirname(os.path.abspath(__file__)),
+                                    which=which)
+            cache = os.path.join(scratch, which)
             env = dict(os.environ, NUMBA_CACHE_DIR=cache, QUAD_CBF_JIT='1',
                        PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''))
+            procs[which] = subprocess.Popen([sys.executable, '-c', code], env=env, text=True,
+                                            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+
+        def reply(which, tag):
+            for line in procs[which].stdout:
+                if line.startswith(tag + ' '):
+                    return json.loads(line[len(tag) + 1:])
+            raise RuntimeError(f'{which}: the step process ended early')
+
+        def ask(which, cmd):
+            procs[which].stdin.write(cmd + '\n')
+            procs[which].stdin.flush()
+            return reply(which, 'RESULT')
+
+        try:
             t0 = time.perf_counter()
-            proc = subprocess.run([sys.executable, '-c', code], env=env,
-                                  capture_output=True, text=True, timeout=3600)
-        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('RESULT ')]
-        if proc.returncode != 0 or not lines:
-            out[which] = {'error': (proc.stderr or proc.stdout)[-2000:]}
-        else:
-            out[which] = json.loads(lines[-1][len('RESULT '):])
-        log(f'  step figures with {which}: {time.perf_counter() - t0:.0f} s')
+            for which in STEP_SOLVERS:
+                out[which] = reply(which, 'READY')
+            log(f'  step processes ready, {time.perf_counter() - t0:.0f} s')
+            rounds = {w: [] for w in STEP_SOLVERS}
+            for _ in range(SPIRAL_REPEATS):
+                for which in STEP_SOLVERS:
+                    rounds[which].append(ask(which, 'spiral'))
+            for which in STEP_SOLVERS:
+                r = rounds[which]
+                out[which].update(
+                    spiral_steps=r[0]['steps'], spiral_active_steps=r[0]['active'],
+                    spiral_median_us=min(v['median_us'] for v in r),
+                    spiral_p99_us=min(v['p99_us'] for v in r),
+                    spiral_active_median_us=min(v['active_median_us'] for v in r),
+                    spiral_repeats_median_us=[v['median_us'] for v in r],
+                    spiral_repeats_p99_us=[v['p99_us'] for v in r])
+                d = ask(which, f'draws {n_draws} {seed}')
+                out[which].update({k: d[k] for k in ('steps', 'fallback', 'rescued',
+                                                     'relaxed')},
+                                  draws_median_us=d['median_us'], draws_p99_us=d['p99_us'])
+                log(f'  {which}: spiral and draws done')
+        except (RuntimeError, ValueError, OSError) as exc:
+            for which in STEP_SOLVERS:
+                out.setdefault(which, {})['error'] = repr(exc)
+        finally:
+            for proc in procs.values():
+                if proc.poll() is None:
+                    proc.stdin.close()
+                    proc.wait(timeout=120)
     return out
 
 
@@ -1460,8 +1526,7 @@ def check_stream(n_qps, seed, chunk=10000, recovery='least_violation'):
                 if rng.random() < 0.05:
                     u0 = draw_nominal(rng, cfg.vehicle)
                 cmd = f.step(x, u0, t_s=0.005 * k if obs else None).command
-                for _ in range(5):
-                    x = rk4_step_fast(x, cmd, 0.001, cfg.vehicle)
+                x = rk4_hold_fast(x, cmd, 0.001, 5, cfg.vehicle)
                 if not np.all(np.isfinite(x)) or np.abs(x[0:6]).max() > 1e3:
                     break
     store.flush()

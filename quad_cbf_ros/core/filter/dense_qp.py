@@ -273,6 +273,17 @@ def _add_row(ip, sgn, eq, nact, n, a, lo, hi, x, jmat, rmat, act, side,
                      row_side)
 
 
+def _row_at(a, i, x, n):
+    """Return row i at x, ``a_i . x``, and its scale ``1 + sum_k |a_ik x_k|``."""
+    ax = 0.0
+    mag = 1.0
+    for k in range(n):
+        v = a[i, k] * x[k]
+        ax += v
+        mag += abs(v)
+    return ax, mag
+
+
 def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
     """
     Solve the QP of the module docstring on the first ``m`` rows.
@@ -359,12 +370,7 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
         b = hi[i] if up else lo[i]
         if abs(b) >= BIG:
             continue
-        ax = 0.0
-        mag = 1.0
-        for k in range(n):
-            v = a[i, k] * x[k]
-            ax += v
-            mag += abs(v)
+        ax, mag = _row_at(a, i, x, n)
         s = b - ax if up else ax - b
         if s < -VIOLATION_RTOL * (mag + abs(b)):
             status, nact, it = _add_row(i, -1.0 if up else 1.0, False, nact,
@@ -380,12 +386,7 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
         for i in range(m):
             if row_side[i] != 0:
                 continue
-            ax = 0.0
-            mag = 1.0
-            for k in range(n):
-                v = a[i, k] * x[k]
-                ax += v
-                mag += abs(v)
+            ax, mag = _row_at(a, i, x, n)
             if lo[i] > -BIG:
                 s = ax - lo[i]
                 if s < -VIOLATION_RTOL * (mag + abs(lo[i])) and s < worst:
@@ -418,5 +419,5 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
 
 
 #: the solver's kernels, for :func:`..jit.compiled` (with the step's)
-KERNELS = ('qp_solve', '_active', '_add_row', '_drop', '_held_tol',
+KERNELS = ('qp_solve', '_row_at', '_active', '_add_row', '_drop', '_held_tol',
            '_held_violation')
