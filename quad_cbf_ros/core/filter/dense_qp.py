@@ -174,7 +174,8 @@ def _add_row(ip, sgn, eq, nact, n, a, lo, hi, x, jmat, rmat, act, side,
     constraint dropped, then again); a row dependent on the active ones
     with nothing to drop is held if its violation is within the iterate's
     error, else the QP is infeasible (module docstring). ``path[0]``
-    accumulates the iterate's path length. Returns ``(status, nact, it)``.
+    accumulates the iterate's path length, ``path[1]`` counts the held
+    rows. Returns ``(status, nact, it)``.
     """
     b = lo[ip] if sgn > 0.0 else hi[ip]
     u_new = 0.0
@@ -223,6 +224,7 @@ def _add_row(ip, sgn, eq, nact, n, a, lo, hi, x, jmat, rmat, act, side,
             # within the iterate's error it holds (module docstring)
             if -s_p <= _held_tol(a, ip, b, x, n, path[0]):
                 row_side[ip] = HELD
+                path[1] += 1.0
                 return SOLVED, nact, it
         else:
             t2 = max(-s_p, 0.0) / zz
@@ -342,7 +344,7 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
     d = np.zeros(n)
     z = np.zeros(n)
     r = np.zeros(n)
-    path = np.zeros(1)          # max |x_0| + sum of the steps' t max |dz|
+    path = np.zeros(2)          # max |x_0| + sum of t max |dz|; rows held
     for i in range(n):
         jmat[i, i] = 1.0 / math.sqrt(p[i])
         x[i] = -q[i] / p[i]
@@ -403,10 +405,11 @@ def qp_solve(p, q, a, lo, hi, m, max_iter, x, hint, n_hint, act_out):
             # a held row must still be within the iterate's error; one that
             # is not is released (and then added, or a certificate)
             released = False
-            for i in range(m):
+            for i in range(m if path[1] > 0.0 else 0):
                 if row_side[i] == HELD and _held_violation(
                         a, i, lo, hi, x, n, path[0]) > 0.0:
                     row_side[i] = 0
+                    path[1] -= 1.0
                     released = True
             if not released:
                 return SOLVED, it, _active(nact, act, side, act_out)
