@@ -49,12 +49,12 @@ infeasible -- the two known cases, whose iterate was already DAQP's
 optimum to 1e-11 -- and with a multiplier whose ``r_j`` was itself noise
 (1e-13 where exactly 0) it took a dual step of ``u_j / r_j = 1e21``,
 leaving multipliers of 1e23 and a wrong active set, then an infeasible
-verdict, a wrong active set or a suboptimal answer. On 421,651 of the
-filter's own QPs (``bench/qp_solvers.py``) it failed 394 QPs that DAQP
-solves, after the step's unhinted retry. The dependency threshold is not
-what decides: with ``DEPENDENT_RTOL`` anywhere from 1e-30 to 1e-16 the old
-method fails the same QPs (1446 on the first, hinted try), the fixed one
-none.
+verdict, a wrong active set or a suboptimal answer. On 422,741 of the
+filter's own QPs (``bench/qp_solvers.py``, ``docs/qp_solver.md``) it
+failed 1710 feasible QPs on the first, hinted try and 440 after the step's
+unhinted retry. The dependency threshold is not what decides: with
+``DEPENDENT_RTOL`` anywhere from 1e-30 to 1e-16 the old method fails the
+same QPs (1393 with hints chained without the retry), the fixed one none.
 
 The fix: a dependent row whose violation is within the iterate's error
 bound ``HELD_RTOL * (1 + |b| + sum_k |a_k| (|z_k| + path))`` is *held*: it
@@ -65,10 +65,10 @@ SOLVED is returned; one that has moved beyond the bound is released and
 handled as any violated row. Only a violation beyond the bound drives a
 dual step or an infeasibility verdict, which are then what they are in
 exact arithmetic. ``HELD_RTOL`` = 1e-14 (45 eps): on that corpus the
-failures vanish from 1e-15 (5 remain at 1e-16, 1446 without holding), and
-a held row is met to 3.6e-11 of its size (with 1e-12: to 2.6e-8). A QP
-the old method solved takes the same path to the same bits unless one of
-its rows is held.
+failures vanish from 1e-16 (741 remain at 1e-17; without holding, the old
+method's 1393), and a held row is met to 3.5e-11 of its size (with 1e-12:
+to 2.6e-8, 82 answers beyond 1e-9). A QP the old method solved takes the
+same path to the same bits unless one of its rows is held.
 
 For the filter's QP (6 variables, 14-26 rows, see :mod:`.filter`) a solve
 takes a few iterations and about a microsecond compiled. The function is
