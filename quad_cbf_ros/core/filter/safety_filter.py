@@ -535,9 +535,6 @@ class SafetyFilter:
     """
 
     _ROWS = 9           # barrier rows: 3 axes x orders 2, 3, 4
-    #: rows of order 2 and 3 (thrust only) and of order 4, in the 9-row order
-    _THRUST_ROWS = np.array([0, 1, 3, 4, 6, 7])
-    _SNAP_ROWS = np.array([2, 5, 8])
     #: the quadratic slack cost is slack_penalty * s^2 / _SLACK_QUAD_M
     _SLACK_QUAD_M = 1.0e-3
 
