@@ -139,6 +139,7 @@ from .observer import DisturbanceObserver, OP_SIZE, OS_SIZE
 from .qp import available_backends, INF, make_backend
 from .recovery import attitude_torque, BackupController
 from .rotor_set import RotorInputSet
+from .safe_set import FenceMode, Geofence, Obstacles, SafeSet
 from ..model.rotation import rotation_matrix
 from ..model.vehicle import _one_of, _scalar, _set_scalar, _vec, VehicleParams
 
@@ -263,6 +264,13 @@ class FilterConfig:
     disturbance_noise_sigmas : float >= 0
         The bound's noise term is this many standard deviations of the
         estimate's noise (estimated online from the innovations).
+    geofence : Geofence
+        The fence when it has a polygon (a convex prism; then ``box`` is not
+        used), and for either fence the takeoff and landing parameters
+        (:mod:`.safe_set`).
+    obstacles : Obstacles
+        Keep-out spheres and vertical cylinders; each adds rows of orders
+        2-4 like a face (see the module docstring).
     recovery : str
         What a relaxed step returns when no command meets the rows:
         'backup' (default): near the rows (least relaxation's slack up to
@@ -306,11 +314,14 @@ class FilterConfig:
     disturbance_timeout_s: float = 0.1
     disturbance_noise_sigmas: float = 3.0
     recovery: str = 'backup'
+    geofence: Geofence = field(default_factory=Geofence)
+    obstacles: Obstacles = field(default_factory=Obstacles)
 
     def __post_init__(self):
         """Validate every field; raise ValueError naming the first bad one."""
         for name, cls in (('box', SafeBox), ('gains', BarrierGains),
-                          ('vehicle', VehicleParams)):
+                          ('vehicle', VehicleParams), ('geofence', Geofence),
+                          ('obstacles', Obstacles)):
             if not isinstance(getattr(self, name), cls):
                 raise ValueError(f'{name}: expected a {cls.__name__}, got '
                                  f'{type(getattr(self, name)).__name__}')
@@ -324,7 +335,7 @@ class FilterConfig:
             _set_scalar(self, name, 0.0)
         for name in ('buffer_m', 'margin_m'):
             _set_scalar(self, name, 0.0, strict=False)
-        self.effective_box()  # raises if the margin leaves an empty box
+        self.safe_set()  # raises if radius and margin leave nothing inside
         _one_of('solver', self.solver, SOLVERS)
         for name, least in (('objective_refinements', 0),
                             ('max_iterations', 1)):
@@ -385,6 +396,11 @@ class FilterConfig:
             raise ValueError(f'flip_gains: expected two values > 0, got '
                              f'{list(fg)!r}')
         object.__setattr__(self, 'flip_gains', fg)
+        if self.flip_guard_tilt_deg is not None and (
+                self.geofence.is_polygon or len(self.obstacles)):
+            raise ValueError('flip_guard_tilt_deg: the flip gate works on the '
+                             'box fence alone; expected null with a polygon '
+                             'geofence or obstacles')
         if self.flip_guard_tilt_deg is None or self.rate_limit_rps is None:
             return
         if self.flip_commit_rate_rps >= self.rate_limit_rps:
@@ -403,16 +419,26 @@ class FilterConfig:
                 f'{math.degrees(room):.0f} deg')
 
     def effective_box(self):
-        """Return the box the filter enforces: ``box`` shrunk by ``margin_m``."""
-        if self.margin_m == 0.0:
-            return self.box
-        try:
-            return self.box.shrunk(self.margin_m)
-        except ValueError:
-            raise ValueError(
-                f'margin_m: {self.margin_m!r} m leaves no box inside '
-                f'min {list(self.box.min_m)} max {list(self.box.max_m)}'
-            ) from None
+        """
+        Return the box the filter enforces: ``box`` shrunk by ``margin_m``.
+
+        (And by the vehicle's radius.) With a polygon geofence: the
+        bounding box of the prism the filter enforces.
+        """
+        return self.safe_set().box
+
+    def safe_set(self):
+        """Return the :class:`.safe_set.SafeSet` the filter enforces."""
+        if self.margin_m > 0.0 and not self.geofence.is_polygon:
+            try:
+                self.box.shrunk(self.margin_m)
+            except ValueError:
+                raise ValueError(
+                    f'margin_m: {self.margin_m!r} m leaves no box inside '
+                    f'min {list(self.box.min_m)} max {list(self.box.max_m)}'
+                ) from None
+        return SafeSet(self.box, self.geofence, self.obstacles,
+                       self.vehicle.radius_m, self.margin_m)
 
 
 @dataclass(frozen=True, eq=False)

@@ -189,6 +189,10 @@ class VehicleParams:
     k_f : float
         Rotor thrust constant k_F in N s^2 (``f_i = k_F omega_i^2``), > 0;
         only for reporting rotor speeds.
+    radius_m : float
+        Radius of a ball around the centre that holds the vehicle (props
+        included), m, >= 0 (default 0: a point). The filter shrinks the
+        fence and grows every obstacle by it.
 
     """
 
@@ -204,6 +208,7 @@ class VehicleParams:
     rotor_thrust_max_n: float = 9.75
     motor_time_constant_s: float = 0.0
     k_f: float = 9.75e-6
+    radius_m: float = 0.0
     _inv_inertia: tuple = field(init=False, repr=False, compare=False)
     _alloc: np.ndarray = field(init=False, repr=False, compare=False)
     _alloc_inv: np.ndarray = field(init=False, repr=False, compare=False)
@@ -217,8 +222,11 @@ class VehicleParams:
         set_(self, 'u_max', _vec('u_max', self.u_max, 4))
         for name in ('gravity_mps2', 'k_f', 'km_over_kf_m',
                      'rotor_thrust_min_n', 'rotor_thrust_max_n',
-                     'motor_time_constant_s'):
+                     'motor_time_constant_s', 'radius_m'):
             set_(self, name, _scalar(name, getattr(self, name)))
+        if self.radius_m < 0.0:
+            raise ValueError(f'radius_m: expected a value >= 0 (m), got '
+                             f'{self.radius_m!r}')
         for name in ('mass_kg', 'gravity_mps2', 'k_f', 'km_over_kf_m'):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f'{name}: expected a value > 0, '
