@@ -144,6 +144,9 @@ def main(argv=None):
                     'trial, VALUE as YAML (e.g. recovery=least_violation, '
                     'disturbance_initial_bound_n=0); repeatable; pass the same '
                     'to a replay')
+    ap.add_argument('--no-limit', action='store_true',
+                    help='do not compute the physical limit (an optimal-control '
+                    'solve, ~5-20 s) of the trials that leave the box')
     ap.add_argument('--replay', type=int, metavar='TRIAL_SEED',
                     help='re-run the trial with this seed and print details')
     ap.add_argument('--only', type=int, metavar='I',
@@ -161,7 +164,7 @@ def main(argv=None):
             trial_seed(args.seed, args.only)
         rec = run_trial(seed, args.duration_s, args.solver, trace=True,
                         kind=args.kind, vehicle_model=args.vehicle,
-                        filter_options=options)
+                        filter_options=options, limit=not args.no_limit)
         print_record(rec)
         diagnose(rec)
         return 0
@@ -171,7 +174,7 @@ def main(argv=None):
             args.trials, args.seed, args.workers, args.duration_s, args.solver,
             Progress(), args.kind, dask_scheduler=args.dask_scheduler,
             dask_timeout_s=args.dask_timeout, vehicle_model=args.vehicle,
-            filter_options=options)
+            filter_options=options, limit=not args.no_limit)
     except DaskCampaignError as exc:
         print(f'falsify.py: error: {exc}', file=sys.stderr)
         return 2

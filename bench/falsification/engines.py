@@ -36,17 +36,19 @@ def _ignore_sigint():
 
 
 def _run_indexed(args):
-    """Pool entry point: (index, seed, duration, solver, kind, vehicle) -> (i, record)."""
-    index, seed, duration_s, solver, kind, vehicle_model, options = args
+    """Pool entry point: (index, seed, duration, solver, kind, vehicle, ...) -> (i, record)."""
+    index, seed, duration_s, solver, kind, vehicle_model, options, limit = args
     rec = run_trial(seed, duration_s, solver, kind=kind,
-                    vehicle_model=vehicle_model, filter_options=options)
+                    vehicle_model=vehicle_model, filter_options=options,
+                    limit=limit)
     rec['index'] = index
     return index, rec
 
 
 def run_campaign(trials, seed, workers=None, duration_s=None, solver='dense',
                  progress=None, kind=None, dask_scheduler=None,
-                 dask_timeout_s=10.0, vehicle_model='rotors', filter_options=()):
+                 dask_timeout_s=10.0, vehicle_model='rotors', filter_options=(),
+                 limit=True):
     """
     Run trials 0..trials-1 of campaign ``seed``; return (summary, records).
 
@@ -57,8 +59,9 @@ def run_campaign(trials, seed, workers=None, duration_s=None, solver='dense',
     workers : int, optional
         Local processes (default os.cpu_count()) with the 'spawn' start
         method; <= 1 runs in this process. Ignored with ``dask_scheduler``.
-    duration_s, solver, kind, vehicle_model, filter_options
-        As :func:`run_trial`.
+    duration_s, solver, kind, vehicle_model, filter_options, limit
+        As :func:`run_trial` (``limit``: the physical limit of every trial
+        outside its box, :mod:`.oracle`).
     progress : callable, optional
         ``progress(done, total)``, called after every finished trial.
     dask_scheduler : str, optional
@@ -83,7 +86,7 @@ def run_campaign(trials, seed, workers=None, duration_s=None, solver='dense',
     """
     options = tuple(filter_options)
     jobs = [(i, trial_seed(seed, i), duration_s, solver, kind, vehicle_model,
-             options) for i in range(trials)]
+             options, bool(limit)) for i in range(trials)]
     records = [None] * trials
     t0 = time.perf_counter()
     pool = None

@@ -9,6 +9,7 @@ import numpy as np
 from quad_cbf_ros.core.filter.barriers import FACES
 
 from .nominals import NOMINAL_KINDS
+from .oracle import STATUSES as LIMIT_STATUSES
 from .trial import CONTROL_RATE_HZ, FEASIBLE_MARGIN_M, SUBSTEPS, VIOLATION_THRESHOLD_M
 
 #: summary fields that say where and how fast a campaign ran, not what it
@@ -16,7 +17,7 @@ from .trial import CONTROL_RATE_HZ, FEASIBLE_MARGIN_M, SUBSTEPS, VIOLATION_THRES
 RUN_FIELDS = ('elapsed_s', 'workers', 'engine')
 #: per-trial record fields that are wall-clock times (the rest is a function
 #: of the trial's seed, duration, solver and kind)
-RECORD_TIMING_FIELDS = ('wall_s', 'max_step_time_s')
+RECORD_TIMING_FIELDS = ('wall_s', 'max_step_time_s', 'limit_solve_s')
 
 
 def summarize(records, seed, workers, elapsed_s, duration_s, solver,
@@ -26,6 +27,14 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver,
 
     ``workers``, ``elapsed_s`` and ``engine`` (what ran the trials, a dict)
     are recorded as given: they are the :data:`RUN_FIELDS`.
+
+    The physical limits (:mod:`.oracle`, in the records of the trials
+    outside): 'limit_trials' (how many were computed), 'avoidable_trials'
+    and their seeds (the filter outside by more than
+    :data:`VIOLATION_THRESHOLD_M` where an optimal flight stayed within it),
+    'max_excess_m' (the largest known excess of the filter over the limit;
+    None when no limit is known), 'unknown_limits' and their seeds (solves
+    that failed: neither avoidable nor not).
     """
     viol = [r for r in records if r['max_violation_m'] > VIOLATION_THRESHOLD_M]
     viol_nr = [r for r in viol if not r['relaxed']]
@@ -46,6 +55,10 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver,
                                     for r in rs),
             'max_violation_m': max((r['max_violation_m'] for r in rs),
                                    default=0.0)}
+    limits = [r for r in viol if r.get('limit_status') in LIMIT_STATUSES]
+    known = [r for r in limits if r['limit_m'] is not None]
+    avoidable = [r for r in known if r['limit_m'] <= VIOLATION_THRESHOLD_M]
+    unknown = [r for r in limits if r['limit_m'] is None]
     return {
         'trials': len(records),
         'seed': seed,
@@ -77,6 +90,12 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver,
         'min_barrier_never_relaxed_m': min(
             (r['min_barrier_m'] for r in never), default=0.0),
         'max_tilt_deg': max((r['max_tilt_deg'] for r in records), default=0.0),
+        'limit_trials': len(limits),
+        'avoidable_trials': len(avoidable),
+        'avoidable_seeds': [r['seed'] for r in avoidable],
+        'max_excess_m': max((r['excess_m'] for r in known), default=None),
+        'unknown_limits': len(unknown),
+        'unknown_limit_seeds': [r['seed'] for r in unknown],
         'control_steps': sum(r['control_steps'] for r in records),
         'sampling': {
             'state_draws': draws,
@@ -137,6 +156,14 @@ def print_summary(summary, out=None):
         f" draws ({100 * smp['rejection_rate']:.1f} %: {smp['rejected_c0_c1']}"
         f" by v0/v1, {smp['rejected_lp']} by the LP)",
     ]
+    if s.get('limit_trials'):
+        excess = s['max_excess_m']
+        lines.append(
+            f"  physical limits of the {s['limit_trials']} trials outside: "
+            'avoidable (an optimal flight stayed within '
+            f"{s['violation_threshold_m'] * 1e3:g} mm) {s['avoidable_trials']}, "
+            f"unknown {s['unknown_limits']}, max excess over the limit "
+            + ('unknown' if excess is None else f'{excess:.4g} m'))
     ini = s['initial_states']
     if ini:
         lines.append(f"  initial states: tilt up to {ini['max_tilt_deg']:.0f} deg "
@@ -149,6 +176,9 @@ def print_summary(summary, out=None):
                      f"{k['relaxed_trials']:4d} relaxed, "
                      f"{k['violating_trials']:4d} violating, max "
                      f"{k['max_violation_m']:.3g} m")
+    if s.get('avoidable_seeds'):
+        lines.append('  avoidable, replay with --replay: '
+                     + ' '.join(map(str, s['avoidable_seeds'])))
     if s['violating_without_relaxation_seeds']:
         lines.append('  violating without relaxation, replay with --replay: '
                      + ' '.join(map(str, s['violating_without_relaxation_seeds'])))

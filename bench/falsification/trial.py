@@ -3,7 +3,10 @@ One trial: what it draws from its seed, flown by the filter and RK4.
 
 The nominal and the filter run at :data:`CONTROL_RATE_HZ`, the command is
 held over :data:`SUBSTEPS` RK4 steps and the box violation is measured
-after each of them.
+after each of them. A trial that leaves its box (by more than
+:data:`VIOLATION_THRESHOLD_M`) also gets the physical limit of its start
+(:mod:`.oracle`): the least excursion an optimal flight of its vehicle
+achieved, and the filter's excess over it.
 """
 
 import math
@@ -17,6 +20,7 @@ from quad_cbf_ros.core.model.dynamics import rk4_step_fast
 
 from .draws import draw_box, draw_gains, draw_initial_state, draw_vehicle
 from .nominals import draw_nominal
+from .oracle import trial_limit
 from .safe_set import safe_set_margin
 
 CONTROL_RATE_HZ = 200.0
@@ -28,6 +32,9 @@ VEHICLE_MODELS = ('rotors', 'ideal')
 MAX_LP_CHECKS = 50
 #: an LP margin above this (m) means the rows could have been met
 FEASIBLE_MARGIN_M = 1.0e-6
+#: limit_status of a trial whose limit was not computed: it stayed inside
+#: (its limit is 0, no solve needed), or the campaign ran without limits
+LIMIT_INSIDE, LIMIT_OFF = 'inside', 'off'
 
 
 def build_trial(seed, duration_s=None, kind=None, vehicle_model='rotors'):
@@ -69,7 +76,7 @@ def _violation(r, lo, hi):
 
 
 def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
-              vehicle_model='rotors', filter_options=()):
+              vehicle_model='rotors', filter_options=(), limit=True):
     """
     Simulate trial ``seed``; return its record (a JSON-able dict).
 
@@ -84,6 +91,15 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
     ``trace`` the record also holds 'trace': per physics step the time,
     the control step's status and the barriers v_0..v_4 (m) of every face
     with the held command.
+    With ``limit`` (default), a trial outside its box by more than
+    :data:`VIOLATION_THRESHOLD_M` gets the physical limit of its start
+    (:func:`.oracle.trial_limit`, same vehicle model and duration):
+    'limit_m' (None when unknown), 'excess_m' (the trial's
+    'max_violation_m' minus 'limit_m', None when unknown), 'limit_status'
+    ('viable', 'excursion' or 'unknown') and the solve's details; a trial
+    that stayed inside has 'limit_m' and 'excess_m' None and 'limit_status'
+    :data:`LIMIT_INSIDE` (nothing to compare), :data:`LIMIT_OFF` without
+    ``limit``.
     """
     wall0 = time.perf_counter()
     tr = build_trial(seed, duration_s, kind, vehicle_model)
@@ -205,6 +221,21 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
         'max_step_time_s': max_solve,
         'wall_s': time.perf_counter() - wall0,
     }
+    record.update(_limit_fields(tr, vehicle_model, max_viol, limit))
     if trace:
         record['trace'] = trace_rows
     return record
+
+
+def _limit_fields(tr, vehicle_model, max_viol, limit):
+    """Return the record's physical-limit fields (see :func:`run_trial`)."""
+    if not limit or max_viol <= VIOLATION_THRESHOLD_M:
+        return {'limit_m': None, 'excess_m': None,
+                'limit_status': LIMIT_OFF if not limit else LIMIT_INSIDE,
+                'limit_message': None, 'limit_predicted_m': None,
+                'limit_mismatch_m': None, 'limit_iterations': 0,
+                'limit_solve_s': 0.0}
+    fields = trial_limit(tr, vehicle_model).as_record()
+    lim = fields['limit_m']
+    fields['excess_m'] = None if lim is None else max_viol - lim
+    return fields
