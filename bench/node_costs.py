@@ -88,8 +88,11 @@ def main(argv=None):
     report = {}
     rclpy.init()
     try:
+        box = sc.filter_config.box          # the fence, explicit: no default box
         filt = cbf_filter_node.make_node(parameter_overrides=[
-            Parameter('odom_match_timeout_s', value=0.0)])
+            Parameter('odom_match_timeout_s', value=0.0),
+            Parameter('safe_box.min', value=[float(v) for v in box.min_m]),
+            Parameter('safe_box.max', value=[float(v) for v in box.max_m])])
         t_odom, t_cmd = [], []
         for (o,), (c,) in zip(odoms, cmds):
             t0 = time.thread_time_ns()

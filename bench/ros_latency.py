@@ -112,6 +112,8 @@ def _target_argv(target, namespace):
     from quad_cbf_ros.orchestrator import resolve_executable
     ros = ['--ros-args', '-r', f'__ns:={namespace}']
     if target == 'filter':
+        # the shipped file gives the fence (cbf_filter refuses to start without
+        # one); keyed '/**', it applies in the namespace
         params = os.path.join(ROOT, 'config', 'cbf_filter.yaml')
         return resolve_executable('cbf_filter') + ros[:1] + ['--params-file', params] + ros[1:]
     if target == 'echo':

@@ -1,7 +1,9 @@
 # Parameters of the barrel_roll node (the paper's constant command).
 # Run: ros2 run quad_cbf_ros barrel_roll --ros-args --params-file config/barrel_roll_node.yaml
 # Topics: odom in; wrench_nominal out.
-barrel_roll:
+# Keyed '/**': any node name, any namespace (-r __ns:=/quad1 too);
+# a key 'barrel_roll' would match /barrel_roll only.
+/**:
   ros__parameters:
     # Vehicle mass, kg (> 0).
     vehicle.mass: 1.5

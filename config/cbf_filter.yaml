@@ -1,13 +1,35 @@
 # Parameters of the cbf_filter node (defaults; the paper's spiral box).
+# The node refuses to start without a fence: safe_box.min and safe_box.max,
+# or geofence.polygon_xy_m.
 # Run: ros2 run quad_cbf_ros cbf_filter --ros-args --params-file config/cbf_filter.yaml
 # Topics: odom, wrench_nominal in; wrench_safe, cbf_status, /diagnostics,
-#         safe_box_markers (RViz/Foxglove: the box), cbf_status_marker out.
-cbf_filter:
+#         safe_box_markers (RViz/Foxglove: fence, obstacles), cbf_status_marker out.
+# Keyed '/**': any node name, any namespace (-r __ns:=/quad1 too);
+# a key 'cbf_filter' would match /cbf_filter only.
+/**:
   ros__parameters:
     # Safe box lower corner, m, world frame [x, y, z].
     safe_box.min: [-1.0, -1.0, 2.0]
     # Safe box upper corner, m, world frame [x, y, z].
     safe_box.max: [1.0, 1.0, 6.0]
+    # Fence polygon in the world x-y plane, m: [x1, y1, x2, y2, ...], convex, at least 3 vertices, either orientation; [] (default): safe_box is the fence.
+    geofence.polygon_xy_m: []
+    # Floor of the polygon fence, m (world z).
+    geofence.z_min_m: 2.0
+    # Ceiling of the polygon fence, m (> z_min_m).
+    geofence.z_max_m: 6.0
+    # Height of the vehicle's centre when it stands on the ground, m (below the floor): where landing lowers the floor to.
+    geofence.ground_z_m: 0.0
+    # Largest descent speed at geofence.ground_z_m while landing, m/s (> 0).
+    geofence.touchdown_speed_mps: 0.5
+    # true: a vehicle that starts below the floor may climb in (takeoff); the floor holds from its first step inside. false: the floor from the start.
+    geofence.floor_auto_enable: true
+    # true: landing, the floor is lowered to geofence.ground_z_m; false: the floor of the fence (set at runtime to land).
+    geofence.land: false
+    # Keep-out spheres, m, world frame: [cx, cy, cz, r, ...] (r > 0); [] (default): none.
+    obstacles.spheres_m: []
+    # Keep-out vertical pillars, infinite in z, m, world frame: [cx, cy, r, ...] (r > 0); [] (default): none.
+    obstacles.cylinders_m: []
     # ECBF gains p1..p4 of the x and y axes (> 0).
     gains.p_xy: [1.0, 4.0, 5.0, 5.0]
     # ECBF gains p1..p4 of the z axis (> 0).
@@ -32,6 +54,8 @@ cbf_filter:
     limits.rotor_thrust_max_n: 9.75
     # First-order lag of each rotor's thrust, s (>= 0; 0: instantaneous).
     vehicle.motor_time_constant_s: 0.0
+    # Radius of a ball around the centre that holds the vehicle, props included, m (>= 0; 0: a point): the fence is shrunk and every obstacle grown by it.
+    vehicle.radius_m: 0.0
     # The filter's input set: 'rotors' (every command one the four rotors can make, and in the input box) or 'box' (the input box alone, as in the paper).
     limits.input_model: 'rotors'
     # QP weights of (f_T, tau_x, tau_y, tau_z) (> 0).

@@ -1,7 +1,9 @@
 # Parameters of the pd_tracker node (the paper's spiral).
 # Run: ros2 run quad_cbf_ros pd_tracker --ros-args --params-file config/pd_tracker.yaml
 # Topics: odom in; wrench_nominal out.
-pd_tracker:
+# Keyed '/**': any node name, any namespace (-r __ns:=/quad1 too);
+# a key 'pd_tracker' would match /pd_tracker only.
+/**:
   ros__parameters:
     # Vehicle mass, kg (> 0).
     vehicle.mass: 1.5

@@ -1,7 +1,9 @@
 # Parameters of the quad_sim node (PyBullet, IF750A).
 # Run: ros2 run quad_cbf_ros quad_sim --ros-args --params-file config/quad_sim.yaml
 # Topics: wrench_safe in; odom, /clock out.
-quad_sim:
+# Keyed '/**': any node name, any namespace (-r __ns:=/quad1 too);
+# a key 'quad_sim' would match /quad_sim only.
+/**:
   ros__parameters:
     # Vehicle mass, kg (> 0).
     vehicle.mass: 1.5

@@ -129,17 +129,27 @@ def _ros_list(values):
 
 def node_parameters(scenario):
     """Return {node name: parameter dict} for the scenario's graph."""
-    from .nodes.common import VEHICLE_BODY, vehicle_to_parameters
+    from .nodes.common import VEHICLE_BODY, VEHICLE_FILTER, vehicle_to_parameters
     veh = scenario.vehicle
     cfg = scenario.filter_config
     vehicle = vehicle_to_parameters(veh, VEHICLE_BODY)
-    rotors = vehicle_to_parameters(veh)
+    rotors = vehicle_to_parameters(veh, VEHICLE_FILTER)
     plant = vehicle_to_parameters(scenario.plant.vehicle(veh))
+    fence = cfg.geofence
     filt = dict(rotors, **{
         'use_sim_time': True,
         'limits.input_model': cfg.input_model,
+        # the fence, always explicit: cbf_filter refuses to start without one
         'safe_box.min': _ros_list(cfg.box.min_m),
         'safe_box.max': _ros_list(cfg.box.max_m),
+        'geofence.polygon_xy_m': _ros_list(fence.polygon_xy_m),
+        'geofence.z_min_m': fence.z_min_m,
+        'geofence.z_max_m': fence.z_max_m,
+        'geofence.ground_z_m': fence.ground_z_m,
+        'geofence.touchdown_speed_mps': fence.touchdown_speed_mps,
+        'geofence.floor_auto_enable': fence.floor_auto_enable,
+        'obstacles.spheres_m': _ros_list(cfg.obstacles.spheres_m),
+        'obstacles.cylinders_m': _ros_list(cfg.obstacles.cylinders_m),
         'gains.p_xy': _ros_list(cfg.gains.p_xy),
         'gains.p_z': _ros_list(cfg.gains.p_z),
         'weights': _ros_list(cfg.weights),

@@ -65,14 +65,25 @@ def default_params(bag_dir):
 
 
 def parameter_values(path):
-    """Return the cbf_filter parameters of a ROS 2 parameter file."""
+    """
+    Return the cbf_filter parameters of a ROS 2 parameter file.
+
+    Every block whose key applies to a ``cbf_filter`` node in some
+    namespace (``/**``, ``/**/cbf_filter``, ``/ns/cbf_filter``, as the run's
+    and the shipped files are keyed), merged in file order.
+    """
     import yaml
     with open(path, encoding='utf-8') as fh:
-        data = yaml.safe_load(fh)
+        data = yaml.safe_load(fh) or {}
+    out, found = {}, False
     for key, block in data.items():
-        if key.split('/')[-1] == 'cbf_filter':
-            return dict(block['ros__parameters'])
-    raise ValueError(f'{path}: no cbf_filter parameters')
+        last = str(key).rstrip('/').split('/')[-1]
+        if last in ('cbf_filter', '**', '*'):
+            out.update((block or {}).get('ros__parameters', {}))
+            found = True
+    if not found:
+        raise ValueError(f'{path}: no cbf_filter parameters')
+    return out
 
 
 def _ticks(rec):

@@ -11,6 +11,7 @@ rclpy = pytest.importorskip('rclpy')
 from geometry_msgs.msg import WrenchStamped  # noqa: E402, I100
 from nav_msgs.msg import Odometry  # noqa: E402
 from quad_cbf_ros.core.filter.barriers import SafeBox  # noqa: E402
+from quad_cbf_ros.core.filter.safe_set import Geofence, Obstacles, SafeSet  # noqa: E402
 from quad_cbf_ros.core.model.dynamics import State  # noqa: E402
 from quad_cbf_ros.nodes import cbf_filter_node, markers  # noqa: E402
 from quad_cbf_ros.nodes.common import ns_to_stamp, state_to_odometry  # noqa: E402
@@ -19,6 +20,11 @@ from rclpy.parameter import Parameter  # noqa: E402
 from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
 BOX_MIN, BOX_MAX = [-2.0, -1.5, 1.0], [3.0, 1.0, 7.5]
+FENCE = [Parameter('safe_box.min', value=BOX_MIN), Parameter('safe_box.max', value=BOX_MAX)]
+#: a convex pentagon (clockwise), two spheres and a pillar
+PENTAGON = [0.0, 2.0, 2.0, 0.5, 1.2, -1.8, -1.2, -1.8, -2.0, 0.5]
+SPHERES = [0.5, 0.0, 3.0, 0.3, -0.5, -0.5, 4.0, 0.2]
+CYLINDERS = [-0.8, 0.4, 0.25]
 
 
 @pytest.fixture
@@ -161,7 +167,7 @@ def test_a_late_subscriber_gets_the_box_and_a_change_republishes_it(ctx):
 
 
 def test_status_marker_sits_at_the_vehicle_and_shows_the_worst_status(ctx):
-    filt = cbf_filter_node.make_node(context=ctx, parameter_overrides=[
+    filt = cbf_filter_node.make_node(context=ctx, parameter_overrides=FENCE + [
         Parameter('status_marker_period_s', value=0.05)])
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(filt)
@@ -219,6 +225,144 @@ def test_status_marker_sits_at_the_vehicle_and_shows_the_worst_status(ctx):
         assert 'ok' not in [m.markers[1].text for m in got]
         assert filt.counts['relaxed'] == 1
         first('idle')                           # no step since
+    finally:
+        ex.shutdown()
+        filt.destroy_node()
+        io.destroy_node()
+
+
+def polygon_area(xy):
+    """Return the (unsigned) shoelace area of a polygon (k, 2)."""
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * abs(float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)))
+
+
+def check_prism_edges(marker, vertices_xy, z_min, z_max):
+    """Check the LINE_LIST is the prism: the polygon at both heights, k verticals."""
+    assert marker.type == Marker.LINE_LIST and marker.action == Marker.ADD
+    v = np.asarray(vertices_xy, dtype=float)
+    k = len(v)
+    p = np.array([[q.x, q.y, q.z] for q in marker.points])
+    assert p.shape == (6 * k, 3)
+    edges = {frozenset((tuple(v[i]), tuple(v[(i + 1) % k]))) for i in range(k)}
+    flat = {z_min: 0, z_max: 0}
+    vertical = set()
+    for a, b in zip(p[0::2], p[1::2]):
+        if a[2] == b[2]:                        # along a polygon edge, at a face
+            assert a[2] in flat
+            assert frozenset((tuple(a[:2]), tuple(b[:2]))) in edges
+            flat[a[2]] += 1
+        else:                                   # at a vertex, floor to ceiling
+            assert np.array_equal(a[:2], b[:2]) and {a[2], b[2]} == {z_min, z_max}
+            vertical.add(tuple(a[:2]))
+    assert flat == {z_min: k, z_max: k}
+    assert vertical == {tuple(c) for c in v}
+
+
+def test_the_prism_and_the_obstacles_are_drawn():
+    fence = Geofence(polygon_xy_m=PENTAGON, z_min_m=1.0, z_max_m=5.0, ground_z_m=0.2)
+    obstacles = Obstacles(spheres_m=SPHERES, cylinders_m=CYLINDERS)
+    box = SafeBox(BOX_MIN, BOX_MAX)              # not drawn: the polygon is the fence
+    msg = markers.box_marker_array(box, 0.1, 'map', geofence=fence, obstacles=obstacles,
+                                   radius_m=0.15)
+    assert msg.markers[0].action == Marker.DELETEALL
+    adds, _ = by_id(msg)
+    assert {ns for ns, _ in adds} == {'geofence', 'sphere', 'cylinder', 'sphere_keep_out',
+                                      'cylinder_keep_out'}
+    verts = np.array(PENTAGON).reshape(5, 2)
+    check_prism_edges(adds[('geofence', 0)], verts, 1.0, 5.0)
+    # the volume: two triangles per side, fans for floor and ceiling, and
+    # their area is exactly the prism's surface
+    vol = adds[('geofence', 1)]
+    assert vol.type == Marker.TRIANGLE_LIST and 0.0 < vol.color.a < 0.5
+    tri = np.array([[q.x, q.y, q.z] for q in vol.points]).reshape(-1, 3, 3)
+    assert len(tri) == 2 * 5 + 2 * 3
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
+                                axis=1).sum()
+    perimeter = np.linalg.norm(verts - np.roll(verts, -1, axis=0), axis=1).sum()
+    assert area == pytest.approx(perimeter * 4.0 + 2.0 * polygon_area(verts))
+    assert set(np.round(tri[:, :, 2].ravel(), 12)) == {1.0, 5.0}
+    # the prism the centre is kept in: shrunk by margin plus radius
+    inner = SafeSet(box, fence, None, radius_m=0.15, margin_m=0.1)
+    check_prism_edges(adds[('geofence', 2)], inner.vertices_xy, 1.25, 4.75)
+    assert polygon_area(inner.vertices_xy) < polygon_area(verts)
+    for i, (cx, cy, cz, r) in enumerate(np.reshape(SPHERES, (-1, 4))):
+        for ns, diameter in (('sphere', 2 * r), ('sphere_keep_out', 2 * (r + 0.15))):
+            m = adds[(ns, i)]
+            assert m.type == Marker.SPHERE
+            p = m.pose.position
+            assert (p.x, p.y, p.z) == (cx, cy, cz)
+            assert (m.scale.x, m.scale.y, m.scale.z) == pytest.approx((diameter,) * 3)
+    assert adds[('sphere', 0)].color.a > adds[('sphere_keep_out', 0)].color.a
+    (cx, cy, r), = np.reshape(CYLINDERS, (-1, 3))
+    for ns, diameter in (('cylinder', 2 * r), ('cylinder_keep_out', 2 * (r + 0.15))):
+        m = adds[(ns, 0)]
+        assert m.type == Marker.CYLINDER
+        p, sc = m.pose.position, m.scale
+        assert (p.x, p.y) == (cx, cy)
+        # from the ground (landing takes the floor there) to the ceiling
+        assert (p.z - sc.z / 2, p.z + sc.z / 2) == pytest.approx((0.2, 5.0))
+        assert (sc.x, sc.y) == pytest.approx((diameter, diameter))
+    assert len(adds) == 3 + 2 * 3
+    for m in msg.markers:
+        assert m.header.frame_id == 'map'
+        assert (m.header.stamp.sec, m.header.stamp.nanosec) == (0, 0)
+    # no size, no margin: no shrunk prism and no grown obstacles
+    adds, _ = by_id(markers.box_marker_array(box, 0.0, 'map', geofence=fence,
+                                             obstacles=obstacles))
+    assert ('geofence', 2) not in adds and len(adds) == 2 + 3
+    # the box fence: the pillars span its floor..ceiling (the ground is below)
+    adds, _ = by_id(markers.box_marker_array(box, 0.0, geofence=Geofence(ground_z_m=0.0),
+                                             obstacles=obstacles))
+    m = adds[('cylinder', 0)]
+    assert (m.pose.position.z - m.scale.z / 2, m.pose.position.z + m.scale.z / 2) == \
+        pytest.approx((0.0, BOX_MAX[2]))
+    check_edges(adds[(markers.BOX_NAMESPACE, markers.ID_BOX_EDGES)], BOX_MIN, BOX_MAX)
+
+
+def test_the_node_draws_its_polygon_and_obstacles_and_redraws_on_a_change(ctx):
+    filt = cbf_filter_node.make_node(context=ctx, parameter_overrides=FENCE + [
+        Parameter('geofence.polygon_xy_m', value=PENTAGON),
+        Parameter('geofence.z_min_m', value=1.0), Parameter('geofence.z_max_m', value=5.0),
+        Parameter('obstacles.spheres_m', value=SPHERES),
+        Parameter('status_marker_period_s', value=0.0)])
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(filt)
+    io = rclpy.create_node('fence_marker_listener', context=ctx)
+    ex.add_node(io)
+    try:
+        got = []
+        io.create_subscription(MarkerArray, markers.BOX_MARKER_TOPIC, got.append,
+                               markers.BOX_MARKER_QOS)
+        spin_until(ex, lambda: len(got) >= 1)
+        adds, _ = by_id(got[0])
+        check_prism_edges(adds[('geofence', 0)], np.reshape(PENTAGON, (5, 2)), 1.0, 5.0)
+        assert sorted(k for k in adds if k[0] != 'geofence') == [('sphere', 0), ('sphere', 1)]
+
+        # refused (not convex): nothing new; a pillar added: redrawn with it
+        dent = [0.0, 0.0, 2.0, 0.0, 1.0, 0.5, 2.0, 2.0, 0.0, 2.0]
+        assert not filt.set_parameters([Parameter('geofence.polygon_xy_m',
+                                                  value=dent)])[0].successful
+        spin_for(ex, 0.3)
+        assert len(got) == 1
+        assert filt.set_parameters([Parameter('obstacles.cylinders_m',
+                                              value=CYLINDERS)])[0].successful
+        spin_until(ex, lambda: len(got) >= 2)
+        adds, _ = by_id(got[1])
+        m = adds[('cylinder', 0)]
+        assert (m.pose.position.z - m.scale.z / 2, m.pose.position.z + m.scale.z / 2) == \
+            pytest.approx((0.0, 5.0))
+        assert ('geofence', 0) in adds and ('sphere', 1) in adds
+
+        # the polygon removed: the box (given) is the fence again
+        assert filt.set_parameters([Parameter('geofence.polygon_xy_m',
+                                              value=[])])[0].successful
+        spin_until(ex, lambda: len(got) >= 3)
+        adds, actions = by_id(got[2])
+        assert actions[0] == Marker.DELETEALL
+        assert not any(ns == 'geofence' for ns, _ in adds)
+        check_edges(adds[(markers.BOX_NAMESPACE, markers.ID_BOX_EDGES)], BOX_MIN, BOX_MAX)
+        assert filt._box_marker_count == 3
     finally:
         ex.shutdown()
         filt.destroy_node()

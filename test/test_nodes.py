@@ -22,6 +22,18 @@ from rclpy.parameter import Parameter  # noqa: E402
 
 HOVER = 1.5 * 9.81
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: the fence every test node is given (the node refuses to start without one)
+FENCE = [Parameter('safe_box.min', value=[-1.0, -1.0, 2.0]),
+         Parameter('safe_box.max', value=[1.0, 1.0, 6.0])]
+#: a convex pentagon, clockwise, and a keep-out sphere and pillar
+PENTAGON = [0.0, 2.0, 2.0, 0.5, 1.2, -1.8, -1.2, -1.8, -2.0, 0.5]
+SPHERES = [0.5, 0.0, 3.0, 0.3]
+CYLINDERS = [-0.8, 0.4, 0.25]
+
+
+def fenced(*overrides):
+    """Return the test fence followed by ``overrides`` (which win)."""
+    return FENCE + list(overrides)
 
 
 @pytest.fixture
@@ -39,7 +51,7 @@ class Harness:
         self.context = context
         # hand-made states, no force to expect: the observer starts without
         # the start-up bound (which would tighten the first second's rows)
-        overrides = [Parameter('disturbance.initial_bound_n', value=0.0)] + list(overrides)
+        overrides = fenced(Parameter('disturbance.initial_bound_n', value=0.0), *overrides)
         self.filter = cbf_filter_node.make_node(
             context=context, parameter_overrides=overrides)
         self.io = rclpy.create_node('filter_test_io', context=context)
@@ -188,15 +200,40 @@ BAD_PARAMETERS = [
     ('on_command_timeout', 'panic', 'on_command_timeout'),
     ('command_timeout_s', -1.0, 'command_timeout_s'),
     ('startup_subscribers', -1, 'startup_subscribers'),
+    # the fence beyond the box: the core's one line, under the parameter's name
+    ('geofence.polygon_xy_m', [0.0, 0.0, 2.0, 0.0, 1.0, 0.5, 2.0, 2.0, 0.0, 2.0],
+     'geofence.polygon_xy_m: expected a convex polygon'),
+    ('geofence.polygon_xy_m', [0.0, 2.0, 1.2, -1.8, -2.0, 0.5, 2.0, 0.5, -1.2, -1.8],
+     'geofence.polygon_xy_m: expected a simple polygon'),
+    ('geofence.polygon_xy_m', [0.0, 0.0, 1.0, 1.0, 2.0, 2.0],
+     'geofence.polygon_xy_m: expected a polygon of non-zero area'),
+    ('geofence.polygon_xy_m', [0.0, 0.0, 1.0, 0.0], 'geofence.polygon_xy_m: expected at least 3'),
+    ('geofence.polygon_xy_m', [0.0, 0.0, 1.0, 0.0, 1.0],
+     'geofence.polygon_xy_m: expected a multiple of 2'),
+    ('geofence.z_max_m', 1.0, 'geofence.z_max_m: expected a ceiling above the floor'),
+    ('geofence.touchdown_speed_mps', 0.0, 'geofence.touchdown_speed_mps'),
+    ('geofence.floor_auto_enable', 'yes', 'geofence.floor_auto_enable'),
+    ('geofence.land', 1, 'geofence.land'),
+    ('obstacles.spheres_m', [0.0, 0.0, 3.0], 'obstacles.spheres_m: expected a multiple of 4'),
+    ('obstacles.spheres_m', [0.0, 0.0, 3.0, -0.5], 'obstacles.spheres_m: expected a radius > 0'),
+    ('obstacles.cylinders_m', [0.0, 0.0, 0.5, 1.0],
+     'obstacles.cylinders_m: expected a multiple of 3'),
+    ('vehicle.radius_m', -0.1, 'vehicle.radius_m: expected a value >= 0'),
+    ('vehicle.radius_m', 5.0, 'vehicle.radius_m: a radius plus margin'),
 ]
 
 
 @pytest.mark.parametrize('name, value, needle',
-                         BAD_PARAMETERS + [('not_a_parameter', 1.0, 'not_a_parameter')])
+                         BAD_PARAMETERS + [
+                             ('not_a_parameter', 1.0, 'not_a_parameter'),
+                             ('geofence.polygon_xy_m', 'square',
+                              'geofence.polygon_xy_m: expected a list of numbers'),
+                             ('obstacles.spheres_m', [True, False],
+                              'obstacles.spheres_m: expected a list of numbers')])
 def test_bad_parameters_refuse_start(ctx, name, value, needle):
     with pytest.raises(ParameterError) as err:
         cbf_filter_node.make_node(context=ctx,
-                                  parameter_overrides=[Parameter(name, value=value)])
+                                  parameter_overrides=fenced(Parameter(name, value=value)))
     text = str(err.value)
     assert needle in text
     assert '\n' not in text          # one clear line
@@ -204,7 +241,7 @@ def test_bad_parameters_refuse_start(ctx, name, value, needle):
 
 @pytest.mark.parametrize('name, value, needle', BAD_PARAMETERS)
 def test_bad_runtime_set_is_rejected_and_the_old_value_stays(ctx, name, value, needle):
-    node = cbf_filter_node.make_node(context=ctx)
+    node = cbf_filter_node.make_node(context=ctx, parameter_overrides=FENCE)
     try:
         old = node.get_parameter(name).value
         res = node.set_parameters([Parameter(name, value=value)])[0]
@@ -218,7 +255,7 @@ def test_bad_runtime_set_is_rejected_and_the_old_value_stays(ctx, name, value, n
 
 def test_undeclared_runtime_parameter_is_rejected(ctx):
     from rclpy.exceptions import ParameterNotDeclaredException
-    node = cbf_filter_node.make_node(context=ctx)
+    node = cbf_filter_node.make_node(context=ctx, parameter_overrides=FENCE)
     try:
         with pytest.raises(ParameterNotDeclaredException):
             node.set_parameters([Parameter('safe_box.mid', value=[0.0, 0.0, 0.0])])
@@ -453,7 +490,9 @@ def test_config_file_matches_the_node_defaults():
     for fname, (node, table, _) in NODE_PARAMETER_FILES.items():
         with open(os.path.join(root, 'config', fname), encoding='utf-8') as fh:
             data = yaml.safe_load(fh)
-        params = data[node]['ros__parameters']
+        # keyed '/**': the file applies to the node in any namespace
+        assert list(data) == ['/**'], fname
+        params = data['/**']['ros__parameters']
         assert set(params) == set(table), fname
         for name, (default, _) in table.items():
             assert params[name] == default, (fname, name)
@@ -471,3 +510,150 @@ def test_the_ros_graph_runs_the_scenarios_own_filter(name):
     values.update({k: v for k, v in params.items() if k != 'use_sim_time'})
     cfg, _ = cbf_filter_node.settings_from_parameters(values)
     assert cfg == sc.filter_config
+
+
+def test_a_node_without_a_fence_refuses_to_start(ctx):
+    """The built-in default box is nobody's fence: no start without one."""
+    for overrides, got in (([], 'got neither'),
+                           ([FENCE[0]], 'got only safe_box.min'),
+                           ([Parameter('geofence.polygon_xy_m', value=[])], 'got neither')):
+        with pytest.raises(ParameterError) as err:
+            cbf_filter_node.make_node(context=ctx, parameter_overrides=overrides)
+        text = str(err.value)
+        assert '\n' not in text and got in text, text
+        for name in ('safe_box.min', 'safe_box.max', 'geofence.polygon_xy_m'):
+            assert name in text, text
+    # either fence is enough: the box corners, or a polygon alone
+    for overrides in (FENCE, [Parameter('geofence.polygon_xy_m', value=PENTAGON)]):
+        cbf_filter_node.make_node(context=ctx, parameter_overrides=overrides).destroy_node()
+
+
+def test_empty_lists_are_double_arrays_at_start_and_at_runtime(ctx):
+    from rclpy.parameter import get_parameter_value
+    node = cbf_filter_node.make_node(context=ctx, parameter_overrides=FENCE)
+    try:
+        for name in cbf_filter_node.DOUBLE_ARRAYS:
+            p = node.get_parameter(name)
+            assert p.type_ == Parameter.Type.DOUBLE_ARRAY and list(p.value) == [], name
+        name = 'geofence.polygon_xy_m'
+        # integers (a file without decimals) are taken as doubles
+        square = [0, 0, 4, 0, 4, 4, 0, 4]
+        assert node.set_parameters([Parameter(name, value=square)])[0].successful
+        p = node.get_parameter(name)
+        assert p.type_ == Parameter.Type.DOUBLE_ARRAY
+        assert list(p.value) == [0.0, 0.0, 4.0, 0.0, 4.0, 4.0, 0.0, 4.0]
+        assert node._filter.config.geofence.polygon_xy_m == tuple(float(v) for v in square)
+        # every way an empty list arrives: rclpy's inference (bytes), the CLI's
+        # '[]' (bool array) and "not set" (which would undeclare the parameter)
+        empties = [Parameter(name, value=[]),
+                   Parameter.from_parameter_msg(_msg(name, get_parameter_value('[]'))),
+                   Parameter(name)]
+        for empty in empties:
+            assert node.set_parameters([Parameter(name, value=square)])[0].successful
+            assert node.set_parameters([empty])[0].successful, empty.type_
+            p = node.get_parameter(name)
+            assert p.type_ == Parameter.Type.DOUBLE_ARRAY and list(p.value) == []
+            assert not node._filter.config.geofence.is_polygon      # the box again
+        res = node.set_parameters([Parameter(name, value='square')])[0]
+        assert not res.successful and name in res.reason and '\n' not in res.reason
+        assert list(node.get_parameter(name).value) == []
+    finally:
+        node.destroy_node()
+
+
+def _msg(name, value):
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    return ParameterMsg(name=name, value=value)
+
+
+def test_a_polygon_fence_with_obstacles_is_configured_and_kept(ctx):
+    node = cbf_filter_node.make_node(context=ctx, parameter_overrides=[
+        Parameter('geofence.polygon_xy_m', value=PENTAGON),
+        Parameter('geofence.z_min_m', value=1.0), Parameter('geofence.z_max_m', value=5.0),
+        Parameter('geofence.ground_z_m', value=0.1),
+        Parameter('geofence.touchdown_speed_mps', value=0.3),
+        Parameter('geofence.floor_auto_enable', value=False),
+        Parameter('obstacles.spheres_m', value=SPHERES),
+        Parameter('obstacles.cylinders_m', value=CYLINDERS),
+        Parameter('vehicle.radius_m', value=0.2)])
+    try:
+        cfg = node._filter.config
+        g = cfg.geofence
+        assert g.polygon_xy_m == tuple(PENTAGON) and (g.z_min_m, g.z_max_m) == (1.0, 5.0)
+        assert (g.ground_z_m, g.touchdown_speed_mps, g.floor_auto_enable) == (0.1, 0.3, False)
+        assert cfg.obstacles.spheres_m == tuple(SPHERES)
+        assert cfg.obstacles.cylinders_m == tuple(CYLINDERS)
+        assert cfg.vehicle.radius_m == 0.2
+        assert 'polygon of 5 vertices' in cbf_filter_node.describe_fence(cfg)
+        # the polygon is the only fence given: removing it would leave the
+        # built-in box in force, refused; with both corners in the same set it is taken
+        name = 'geofence.polygon_xy_m'
+        res = node.set_parameters([Parameter(name, value=[])])[0]
+        assert not res.successful and name in res.reason and 'safe_box.max' in res.reason
+        assert node._filter.config.geofence.polygon_xy_m == tuple(PENTAGON)
+        assert node.counts['param_rejected'] == 1
+        res = node.set_parameters_atomically(FENCE + [Parameter(name, value=[])])
+        assert res.successful, res.reason
+        assert not node._filter.config.geofence.is_polygon
+        assert node._filter.config.obstacles.spheres_m == tuple(SPHERES)
+        # from now on the box is a fence someone gave
+        assert node.set_parameters([Parameter(name, value=PENTAGON)])[0].successful
+        assert node.set_parameters([Parameter(name, value=[])])[0].successful
+    finally:
+        node.destroy_node()
+
+
+def test_status_and_diagnostics_name_the_fence_mode_and_the_active_constraints(ctx):
+    from diagnostic_msgs.msg import DiagnosticArray
+    h = Harness(ctx, [Parameter('diagnostics_period_s', value=0.1)])
+    status, diags = [], []
+    h.io.create_subscription(DiagnosticArray, 'cbf_status', status.append, 50)
+    h.io.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+    try:
+        h.step(State(position_m=(0.0, 0.0, 4.0)), [HOVER, 0, 0, 0], 1_000_000)
+        h.step(State(position_m=(0, 0, 5.9), velocity_mps=(0, 0, 0.4)),
+               [30.0, 0.0, 0.0, 0.0], 2_000_000)
+        h.spin_until(lambda: len(status) >= 2)
+        first, second = ({kv.key: kv.value for kv in m.status[0].values} for m in status[:2])
+        assert first['fence_mode'] == second['fence_mode'] == 'fenced'
+        assert first['active_faces'] == ''                     # passed through
+        assert status[0].status[0].message == 'pass_through'
+        assert 'z_max' in second['active_faces'].split()       # climbing into the ceiling
+        h.spin_until(lambda: any(
+            {kv.key: kv.value for kv in d.status[0].values}.get('active_faces') for d in diags))
+        dv = {kv.key: kv.value for kv in diags[-1].status[0].values}
+        assert dv['fence_mode'] == 'fenced'
+        assert 'z_max' in dv['active_faces'].split()
+        assert dv['fence'] == 'box [-1.0, -1.0, 2.0]..[1.0, 1.0, 6.0], 0 spheres, 0 cylinders'
+    finally:
+        h.close()
+
+
+def test_landing_is_a_runtime_parameter(ctx):
+    """geofence.land hands the floor to the core's landing, or is refused without it."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from quad_cbf_ros.core.filter.safety_filter import SafetyFilter
+    h = Harness(ctx)
+    status = []
+    h.io.create_subscription(DiagnosticArray, 'cbf_status', status.append, 50)
+    try:
+        node = h.filter
+        res = node.set_parameters([Parameter('geofence.land', value=True)])[0]
+        if not hasattr(SafetyFilter, 'set_landing'):
+            assert not res.successful and 'geofence.land' in res.reason
+            assert node.get_parameter('geofence.land').value is False
+            return
+        assert res.successful, res.reason
+        x = State(position_m=(0.0, 0.0, 2.5), velocity_mps=(0.0, 0.0, -0.2))
+        h.step(x, [HOVER - 1.0, 0, 0, 0], 1_000_000)
+        h.spin_until(lambda: len(status) >= 1)
+        vals = {kv.key: kv.value for kv in status[-1].status[0].values}
+        assert vals['fence_mode'] == 'landing' == node._filter.fence_mode
+        # a rebuilt filter (another box) keeps landing
+        assert node.set_parameters([Parameter('safe_box.max', value=[1.0, 1.0, 5.0])])[0] \
+            .successful
+        assert node._filter.fence_mode == 'landing'
+        assert node.set_parameters([Parameter('geofence.land', value=False)])[0].successful
+        assert node._filter.fence_mode != 'landing'
+    finally:
+        h.close()

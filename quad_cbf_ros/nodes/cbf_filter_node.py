@@ -35,24 +35,49 @@ import time
 import numpy as np
 
 from .cdr import parse_odometry, parse_wrench, StepStatusWriter, WrenchWriters
-from .common import (as_bool, as_float, as_floats, as_int, as_list, as_str, COMMAND_QOS,
-                     declare_all, InputRejected, ns_to_stamp, ODOM_QOS, odometry_fields_to_state,
-                     ParameterError, run_node, vehicle_from_parameters, vehicle_parameters,
-                     wrench_fields_to_command, write_stats)
+from .common import (as_bool, as_double_array, as_float, as_floats, as_int, as_list, as_str,
+                     COMMAND_QOS, declare_all, double_array_coercion, InputRejected, ns_to_stamp,
+                     ODOM_QOS, odometry_fields_to_state, ParameterError, run_node,
+                     unmatched_parameter_files, VEHICLE_FILTER, vehicle_from_parameters,
+                     vehicle_parameters, wrench_fields_to_command, write_stats)
 from ..core.filter.barriers import BarrierGains, SafeBox
+from ..core.filter.safe_set import FenceMode, Geofence, Obstacles
 from ..core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
 from ..core.scenarios.controllers import HoverController, open_loop_hover
 
 NODE_NAME = 'cbf_filter'
 _F = FilterConfig()
+_G = _F.geofence
 
 #: name -> (default, description); the one list of this node's parameters
 PARAMETERS = {
     'safe_box.min': (as_list(_F.box.min_m), 'Safe box lower corner, m, world frame [x, y, z].'),
     'safe_box.max': (as_list(_F.box.max_m), 'Safe box upper corner, m, world frame [x, y, z].'),
+    'geofence.polygon_xy_m': ([], 'Fence polygon in the world x-y plane, m: [x1, y1, x2, y2, '
+                                  '...], convex, at least 3 vertices, either orientation; '
+                                  '[] (default): safe_box is the fence.'),
+    'geofence.z_min_m': (_G.z_min_m, 'Floor of the polygon fence, m (world z).'),
+    'geofence.z_max_m': (_G.z_max_m, 'Ceiling of the polygon fence, m (> z_min_m).'),
+    'geofence.ground_z_m': (_G.ground_z_m, "Height of the vehicle's centre when it stands on "
+                                           'the ground, m (below the floor): where landing '
+                                           'lowers the floor to.'),
+    'geofence.touchdown_speed_mps': (_G.touchdown_speed_mps, 'Largest descent speed at '
+                                                             'geofence.ground_z_m while '
+                                                             'landing, m/s (> 0).'),
+    'geofence.floor_auto_enable': (_G.floor_auto_enable, 'true: a vehicle that starts below '
+                                                         'the floor may climb in (takeoff); '
+                                                         'the floor holds from its first '
+                                                         'step inside. false: the floor '
+                                                         'from the start.'),
+    'geofence.land': (False, 'true: landing, the floor is lowered to geofence.ground_z_m; '
+                             'false: the floor of the fence (set at runtime to land).'),
+    'obstacles.spheres_m': ([], 'Keep-out spheres, m, world frame: [cx, cy, cz, r, ...] '
+                                '(r > 0); [] (default): none.'),
+    'obstacles.cylinders_m': ([], 'Keep-out vertical pillars, infinite in z, m, world '
+                                  'frame: [cx, cy, r, ...] (r > 0); [] (default): none.'),
     'gains.p_xy': (as_list(_F.gains.p_xy), 'ECBF gains p1..p4 of the x and y axes (> 0).'),
     'gains.p_z': (as_list(_F.gains.p_z), 'ECBF gains p1..p4 of the z axis (> 0).'),
-    **vehicle_parameters(),
+    **vehicle_parameters(VEHICLE_FILTER),
     'limits.input_model': (_F.input_model, "The filter's input set: 'rotors' (every "
                                            'command one the four rotors can make, and '
                                            "in the input box) or 'box' (the input box "
@@ -128,6 +153,10 @@ PARAMETERS = {
 }
 
 STALE_FALLBACKS = ('level_hover', 'zero_thrust', 'hold_last')
+#: lists that may be empty: declared as double arrays (see common.declare_all)
+DOUBLE_ARRAYS = ('geofence.polygon_xy_m', 'obstacles.spheres_m', 'obstacles.cylinders_m')
+#: the parameters that make a fence: both box corners, or a polygon
+BOX_PARAMETERS = ('safe_box.min', 'safe_box.max')
 
 #: DiagnosticStatus level of each per-step status
 _LEVEL = {'pass_through': b'\x00', 'active': b'\x00', 'disabled': b'\x01',
@@ -199,8 +228,22 @@ def settings_from_parameters(values):
                       as_floats('safe_box.max', v['safe_box.max'], 3))
         gains = BarrierGains(as_floats('gains.p_xy', v['gains.p_xy'], 4),
                              as_floats('gains.p_z', v['gains.p_z'], 4))
+        geofence = Geofence(
+            polygon_xy_m=tuple(as_double_array('geofence.polygon_xy_m',
+                                               v['geofence.polygon_xy_m'])),
+            z_min_m=as_float('geofence.z_min_m', v['geofence.z_min_m']),
+            z_max_m=as_float('geofence.z_max_m', v['geofence.z_max_m']),
+            ground_z_m=as_float('geofence.ground_z_m', v['geofence.ground_z_m']),
+            touchdown_speed_mps=as_float('geofence.touchdown_speed_mps',
+                                         v['geofence.touchdown_speed_mps']),
+            floor_auto_enable=as_bool('geofence.floor_auto_enable',
+                                      v['geofence.floor_auto_enable']))
+        obstacles = Obstacles(
+            spheres_m=tuple(as_double_array('obstacles.spheres_m', v['obstacles.spheres_m'])),
+            cylinders_m=tuple(as_double_array('obstacles.cylinders_m',
+                                              v['obstacles.cylinders_m'])))
         cfg = FilterConfig(
-            box=box, gains=gains, vehicle=vehicle,
+            box=box, gains=gains, vehicle=vehicle, geofence=geofence, obstacles=obstacles,
             input_model=as_str('limits.input_model', v['limits.input_model']),
             weights=as_floats('weights', v['weights'], 4),
             slack_penalty=as_float('slack_penalty', v['slack_penalty']),
@@ -261,7 +304,11 @@ def settings_from_parameters(values):
         'stale_fallback': as_str('stale_fallback', v['stale_fallback']),
         'on_command_timeout': as_str('on_command_timeout', v['on_command_timeout']),
         'startup_subscribers': as_int('startup_subscribers', v['startup_subscribers']),
+        'land': as_bool('geofence.land', v['geofence.land']),
     }
+    if node['land'] and not hasattr(SafetyFilter, 'set_landing'):
+        raise ParameterError('parameter geofence.land: expected false, got True: this '
+                             'filter core cannot land (no SafetyFilter.set_landing)')
     if node['startup_subscribers'] < 0:
         raise ParameterError('parameter startup_subscribers: expected an integer '
                              f">= 0, got {node['startup_subscribers']!r}")
@@ -283,6 +330,40 @@ def settings_from_parameters(values):
     return cfg, node
 
 
+def fence_problem(values, given):
+    """
+    Return why no fence is configured, or None when one is.
+
+    A fence is a polygon (``geofence.polygon_xy_m`` not empty) or both box
+    corners given explicitly (``given``: the names a parameter file, the
+    command line or a runtime set gave): the built-in default box is
+    nobody's fence, and a filter must not run on it by accident (a
+    parameter file keyed for another node name applies nothing).
+    """
+    if values['geofence.polygon_xy_m']:
+        return None
+    missing = [n for n in BOX_PARAMETERS if n not in given]
+    if not missing:
+        return None
+    got = ('only ' + ' and '.join(n for n in BOX_PARAMETERS if n in given)
+           if len(missing) < len(BOX_PARAMETERS) else 'neither')
+    return ('no fence configured: expected safe_box.min and safe_box.max (m, world frame) '
+            f'or geofence.polygon_xy_m, got {got}; the filter does not run on a built-in '
+            'box nobody gave it')
+
+
+def describe_fence(cfg):
+    """Return a short text of the fence and obstacles of a FilterConfig."""
+    g = cfg.geofence
+    if g.is_polygon:
+        fence = (f'polygon of {len(g.polygon_xy_m) // 2} vertices, z {g.z_min_m:g}..'
+                 f'{g.z_max_m:g} m')
+    else:
+        fence = f'box {list(cfg.box.min_m)}..{list(cfg.box.max_m)}'
+    n_s, n_c = len(cfg.obstacles.spheres_m) // 4, len(cfg.obstacles.cylinders_m) // 3
+    return f'{fence}, {n_s} spheres, {n_c} cylinders'
+
+
 def make_node(**node_kwargs):
     """Build the cbf_filter node (rclpy must be initialised)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -297,9 +378,18 @@ def make_node(**node_kwargs):
 
         def __init__(self):
             super().__init__(NODE_NAME, **node_kwargs)
-            self._values = declare_all(self, PARAMETERS)
+            self._values = declare_all(self, PARAMETERS, DOUBLE_ARRAYS)
             cfg, self._settings = settings_from_parameters(self._values)
+            #: the fence parameters given explicitly (file, command line, runtime)
+            self._given = {n for n in BOX_PARAMETERS
+                           if n in (getattr(self, '_parameter_overrides', None) or {})}
+            problem = fence_problem(self._values, self._given)
+            if problem is not None:
+                import sys
+                hint = unmatched_parameter_files(sys.argv, self.get_fully_qualified_name())
+                raise ParameterError(problem + (f'; {hint}' if hint else ''))
             self._filter = SafetyFilter(cfg)
+            self._apply_landing()
             self._hover = HoverController(cfg.vehicle)
             self._msgs = (WrenchStamped, DiagnosticArray, DiagnosticStatus,
                           KeyValue)
@@ -308,7 +398,7 @@ def make_node(**node_kwargs):
             self._status_out = StepStatusWriter(
                 f'{self.get_fully_qualified_name()}: step',
                 ('slack_m', 'solve_time_us', 'disturbance_n', 'disturbance_bound_n',
-                 'tightening_m'))
+                 'tightening_m', 'fence_mode', 'active_faces'))
             self._odom_buf = deque(maxlen=32)        # (stamp_ns, x, t_recv)
             self._last_odom_stamp = None
             self._last_cmd_stamp = None
@@ -330,6 +420,8 @@ def make_node(**node_kwargs):
             self._diag_count = 0
             self._last = None                        # last FilterResult
             self._warned = {}
+            self._coerce = double_array_coercion(DOUBLE_ARRAYS)
+            self.add_pre_set_parameters_callback(self._coerce)
             self.add_on_set_parameters_callback(self._on_set_parameters)
             self._pub = self.create_publisher(WrenchStamped, 'wrench_safe',
                                               COMMAND_QOS)
@@ -349,8 +441,20 @@ def make_node(**node_kwargs):
             self._match_timer = self.create_timer(0.005, self._watchdog, clock=wall)
             self._start_markers(wall)
             self.get_logger().info(
-                f'filtering with box {list(cfg.box.min_m)}..{list(cfg.box.max_m)}, '
+                f'filtering with {describe_fence(cfg)}, fence mode {self.fence_mode}, '
                 f'solver {cfg.solver}, enabled {self._settings["enabled"]}')
+
+        @property
+        def fence_mode(self):
+            """Return the filter's fence mode ('takeoff', 'fenced', 'landing')."""
+            # a core without fence modes always enforces the whole fence
+            return getattr(self._filter, 'fence_mode', FenceMode.FENCED)
+
+        def _apply_landing(self):
+            """Hand ``geofence.land`` to the filter (it cannot be on without set_landing)."""
+            set_landing = getattr(self._filter, 'set_landing', None)
+            if set_landing is not None:
+                set_landing(self._settings['land'])
 
         def _wait_for_subscribers(self, need, timeout_s=5.0):
             """
@@ -391,6 +495,13 @@ def make_node(**node_kwargs):
 
         # -- parameters -------------------------------------------------
         def _on_set_parameters(self, params):
+            wrong = dict(self._coerce.wrong)        # lists of the wrong type
+            self._coerce.wrong.clear()
+            if wrong:
+                self.counts['param_rejected'] += 1
+                reason = next(iter(wrong.values()))
+                self.get_logger().warning(f'rejected parameter change: {reason}')
+                return SetParametersResult(successful=False, reason=reason)
             new = dict(self._values)
             for p in params:
                 if p.name == 'use_sim_time':
@@ -400,21 +511,35 @@ def make_node(**node_kwargs):
                     return SetParametersResult(
                         successful=False, reason=f'unknown parameter {p.name}')
                 new[p.name] = p.value
+            given = self._given | {p.name for p in params if p.name in BOX_PARAMETERS}
             try:
                 cfg, settings = settings_from_parameters(new)
+                problem = fence_problem(new, given)
+                if problem is not None:
+                    raise ParameterError('parameter geofence.polygon_xy_m: ' + problem)
             except ParameterError as exc:
                 self.counts['param_rejected'] += 1
                 self.get_logger().warning(f'rejected parameter change: {exc}')
                 return SetParametersResult(successful=False, reason=str(exc))
             self._values = new
-            if cfg != self._filter.config:
+            self._given = given
+            rebuilt = cfg != self._filter.config
+            if rebuilt:
                 self._filter = SafetyFilter(cfg)
                 self._hover = HoverController(cfg.vehicle)
-                self.get_logger().info('new filter configuration in force')
+                self.get_logger().info(f'new filter configuration in force: '
+                                       f'{describe_fence(cfg)}')
+            land_changed = settings['land'] != self._settings['land']
+            if land_changed:
+                self.get_logger().info('landing: the floor goes down to geofence.ground_z_m'
+                                       if settings['land'] else
+                                       'landing off: the fence floor again')
             if settings['diagnostics_period_s'] != self._settings['diagnostics_period_s']:
                 self._diag_timer.timer_period_ns = int(
                     settings['diagnostics_period_s'] * 1e9)
             self._settings = settings
+            if rebuilt or land_changed:     # a rebuilt filter starts with the floor up
+                self._apply_landing()
             self._update_markers()
             return SetParametersResult(successful=True)
 
@@ -439,10 +564,14 @@ def make_node(**node_kwargs):
         def _update_markers(self):
             """Republish the box and retime the status marker if they changed."""
             cfg = self._filter.config
-            key = (cfg.box, cfg.margin_m, self._settings['world_frame'])
+            key = (cfg.box, cfg.margin_m, self._settings['world_frame'], cfg.geofence,
+                   cfg.obstacles, cfg.vehicle.radius_m)
             if key != self._box_marker_key:
                 self._box_marker_key = key
-                self._box_marker_pub.publish(self._markers.box_marker_array(*key))
+                self._box_marker_pub.publish(self._markers.box_marker_array(
+                    cfg.box, cfg.margin_m, self._settings['world_frame'],
+                    geofence=cfg.geofence, obstacles=cfg.obstacles,
+                    radius_m=cfg.vehicle.radius_m))
                 self._box_marker_count += 1
             period = self._settings['status_marker_period_s']
             if period != self._status_period:
@@ -665,11 +794,16 @@ def make_node(**node_kwargs):
             solve = result.solve_time_s * 1e6 if result is not None else float('nan')
             if result is not None:
                 d, b = result.disturbance_n, result.disturbance_bound_n
+                # nothing is at its bound when the nominal passes (the
+                # active faces cost a pass over the rows)
+                active = ('' if result.status is FilterStatus.PASS_THROUGH
+                          else ' '.join(result.active_faces))
                 extra = (f'{d[0]:.4g} {d[1]:.4g} {d[2]:.4g}',
                          f'{b[0]:.4g} {b[1]:.4g} {b[2]:.4g}',
-                         f'{result.tightening_m:.4g}')
+                         f'{result.tightening_m:.4g}',
+                         getattr(result, 'fence_mode', None) or self.fence_mode, active)
             else:
-                extra = ('nan nan nan', 'nan nan nan', 'nan')
+                extra = ('nan nan nan', 'nan nan nan', 'nan', self.fence_mode, '')
             self._status_pub.publish(self._status_out.pack(
                 header[0], header[1], header[2], _LEVEL[status], status,
                 (repr(float(slack)), f'{solve:.1f}') + extra))
@@ -695,7 +829,10 @@ def make_node(**node_kwargs):
             st.hardware_id = self.get_namespace()
             st.level = bytes([level])
             st.message = text
+            cfg = self._filter.config
             kv = [('status', res.status.value if res else 'none'),
+                  ('fence_mode', self.fence_mode),
+                  ('fence', describe_fence(cfg)),
                   ('in_safe_set', str(in_safe_set(res)) if res else 'unknown'),
                   ('active_faces', ' '.join(res.active_faces) if res else ''),
                   ('min_barrier', f'{res.min_barrier:.6g}' if res else 'nan'),

@@ -30,9 +30,11 @@ QoS (chosen on purpose):
   ``/diagnostics``: reliable, keep-last 10.
 """
 
+import array
 import json
 import math
 import os
+import re
 
 import numpy as np
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
@@ -251,6 +253,7 @@ VEHICLE_PARAMETER_NAMES = {
     'rotor_thrust_min_n': 'limits.rotor_thrust_min_n',
     'rotor_thrust_max_n': 'limits.rotor_thrust_max_n',
     'motor_time_constant_s': 'vehicle.motor_time_constant_s',
+    'radius_m': 'vehicle.radius_m',
 }
 _VEHICLE_DESCRIPTIONS = {
     'mass_kg': 'Vehicle mass, kg (> 0).',
@@ -267,12 +270,17 @@ _VEHICLE_DESCRIPTIONS = {
     'rotor_thrust_max_n': 'Largest thrust of one rotor, N.',
     'motor_time_constant_s': "First-order lag of each rotor's thrust, s (>= 0; "
                              '0: instantaneous).',
+    'radius_m': 'Radius of a ball around the centre that holds the vehicle, '
+                'props included, m (>= 0; 0: a point): the fence is shrunk and '
+                'every obstacle grown by it.',
 }
 #: groups of vehicle fields a node may declare
 VEHICLE_BODY = ('mass_kg', 'inertia_kgm2', 'u_min', 'u_max')
 VEHICLE_ROTORS = VEHICLE_BODY + ('rotor_positions_m', 'rotor_directions',
                                  'km_over_kf_m', 'rotor_thrust_min_n',
                                  'rotor_thrust_max_n', 'motor_time_constant_s')
+#: the filter's: the rotors and the vehicle's size
+VEHICLE_FILTER = VEHICLE_ROTORS + ('radius_m',)
 
 
 def vehicle_parameters(fields=VEHICLE_ROTORS):
@@ -340,21 +348,45 @@ def vehicle_to_parameters(vehicle, fields=VEHICLE_ROTORS):
     return out
 
 
-def declare_all(node, spec):
+def as_double_array(name, value):
+    """
+    Check a parameter holds a list of numbers; return it as a list of floats.
+
+    rcl reads an empty YAML list (and ``-p name:=[]``) as "not set" (None)
+    and rclpy infers an empty list as a byte array: both are the empty
+    list here. Integers (a file written without decimals) become floats.
+    """
+    if value is None:
+        return []
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple, array.array)):
+        raise _expect(name, 'a list of numbers', value)
+    vals = list(value)
+    if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in vals):
+        raise _expect(name, 'a list of numbers', vals)
+    return [float(v) for v in vals]
+
+
+def declare_all(node, spec, double_arrays=()):
     """
     Declare every parameter of ``spec`` and refuse unknown overrides.
 
     ``spec`` maps name -> (default, description). Parameters are declared
     with dynamic typing so a wrong type reaches our validation (which names
-    it) rather than failing inside rclpy. Returns {name: value}.
+    it) rather than failing inside rclpy; but the names in
+    ``double_arrays`` (lists that may be empty) are declared statically as
+    double arrays, so that an empty list is a double array rather than a
+    parameter of no type (see :func:`as_double_array`; pair with
+    :func:`double_array_coercion` for runtime sets). Returns {name: value}.
 
     Raises
     ------
     ParameterError
-        A parameter file or command line set a name that is not in spec.
+        A parameter file or command line set a name that is not in spec,
+        or something other than a list of numbers for a double array.
 
     """
-    from rcl_interfaces.msg import ParameterDescriptor
+    from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+    from rclpy.parameter import Parameter
     overrides = getattr(node, '_parameter_overrides', {}) or {}
     unknown = sorted(n for n in overrides
                      if n not in spec and n != 'use_sim_time')
@@ -364,9 +396,92 @@ def declare_all(node, spec):
             f'known: {sorted(spec)}')
     values = {}
     for name, (default, description) in spec.items():
+        if name in double_arrays:
+            given = overrides.get(name)
+            value = as_double_array(name, default if given is None else given.value)
+            desc = ParameterDescriptor(description=description,
+                                       type=ParameterType.PARAMETER_DOUBLE_ARRAY)
+            node.declare_parameter(name, Parameter.Type.DOUBLE_ARRAY, desc,
+                                   ignore_override=True)
+            node.set_parameters([Parameter(name, Parameter.Type.DOUBLE_ARRAY, value)])
+            values[name] = value
+            continue
         desc = ParameterDescriptor(description=description, dynamic_typing=True)
         values[name] = node.declare_parameter(name, default, desc).value
     return values
+
+
+def double_array_coercion(names):
+    """
+    Return a pre-set-parameters callback that makes ``names`` double arrays.
+
+    For ``Node.add_pre_set_parameters_callback``: an empty list of any
+    type, a "not set" value (which rclpy would take as undeclaring the
+    parameter) and a list of integers become double arrays before rclpy
+    checks the declared type. Anything else would be refused by rclpy in
+    words that do not name the parameter: it becomes ``[nan]`` and the
+    callback's ``wrong`` dict ({name: our one-line reason}, reset on every
+    call) tells the on-set callback to refuse it with that reason.
+    """
+    from rclpy.parameter import Parameter
+
+    def coerce(params):
+        coerce.wrong.clear()
+        out = []
+        for p in params:
+            if p.name in names and p.type_ != Parameter.Type.DOUBLE_ARRAY:
+                try:
+                    value = as_double_array(p.name, p.value)
+                except ParameterError as exc:
+                    coerce.wrong[p.name] = str(exc)
+                    value = [math.nan]
+                p = Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, value)
+            out.append(p)
+        return out
+    coerce.wrong = {}
+    return coerce
+
+
+def node_key_matches(key, fully_qualified_name):
+    """
+    Tell whether a parameter file's node key applies to a node.
+
+    As rcl matches them: a key without a leading ``/`` is absolute, ``*``
+    stands for one name and ``/**`` for any number of namespaces.
+    """
+    key = '/' + str(key).lstrip('/')
+    pattern = ''
+    for seg in key.split('/')[1:]:
+        if seg == '**':
+            pattern += '(/[^/]+)*'
+        else:
+            pattern += '/' + '[^/]+'.join(re.escape(p) for p in seg.split('*'))
+    return re.fullmatch(pattern, fully_qualified_name) is not None
+
+
+def unmatched_parameter_files(argv, fully_qualified_name):
+    """
+    Return a line on ``--params-file`` files none of whose keys fit the node.
+
+    A file keyed ``cbf_filter:`` does not apply to ``/quad1/cbf_filter``
+    (rcl matches the fully qualified name): the node then runs on its
+    defaults. None when every file has a key that applies (or there is none).
+    """
+    import yaml
+    paths = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == '--params-file']
+    out = []
+    for path in paths:
+        try:
+            with open(path, encoding='utf-8') as fh:
+                data = yaml.safe_load(fh) or {}
+        except (OSError, yaml.YAMLError):
+            continue
+        keys = [str(k) for k in data] if isinstance(data, dict) else []
+        if keys and not any(node_key_matches(k, fully_qualified_name) for k in keys):
+            out.append(f'{path} holds parameters for {keys}, which do not apply to '
+                       f"this node {fully_qualified_name} (key them '/**:' for any "
+                       f"namespace, or '{fully_qualified_name}:')")
+    return '; '.join(out) or None
 
 
 def as_list(value):

@@ -14,11 +14,12 @@ _RUN = 'Run: ros2 run quad_cbf_ros {node} --ros-args --params-file config/{file}
 NODE_PARAMETER_FILES = {
     'cbf_filter.yaml': ('cbf_filter', FILTER_PARAMETERS,
                         "Parameters of the cbf_filter node (defaults; the paper's "
-                        'spiral box).\n' + _RUN.format(node='cbf_filter',
-                                                       file='cbf_filter.yaml')
+                        'spiral box).\nThe node refuses to start without a fence: '
+                        'safe_box.min and safe_box.max,\nor geofence.polygon_xy_m.\n'
+                        + _RUN.format(node='cbf_filter', file='cbf_filter.yaml')
                         + '\nTopics: odom, wrench_nominal in; wrench_safe, '
                         'cbf_status, /diagnostics,\n        safe_box_markers '
-                        '(RViz/Foxglove: the box), cbf_status_marker out.'),
+                        '(RViz/Foxglove: fence, obstacles), cbf_status_marker out.'),
     'quad_sim.yaml': ('quad_sim', SIM_PARAMETERS,
                       'Parameters of the quad_sim node (PyBullet, IF750A).\n'
                       + _RUN.format(node='quad_sim', file='quad_sim.yaml')
