@@ -6,8 +6,9 @@ Subscribes ``odom`` (nav_msgs/Odometry) and ``wrench_nominal``
 stamp and frame of the nominal it answers), ``cbf_status`` (one
 diagnostic_msgs/DiagnosticArray per command: status, slack, solve time) and
 ``/diagnostics`` at ``diagnostics_period_s``, ``safe_box_markers``
-(visualization_msgs/MarkerArray, transient local: the box for RViz and
-Foxglove, republished when a parameter change takes effect) and
+(visualization_msgs/MarkerArray, transient local: the fence and the
+obstacles for RViz and Foxglove, republished when a parameter change takes
+effect) and
 ``cbf_status_marker`` (the worst recent status at the vehicle, every
 ``status_marker_period_s``; see :mod:`quad_cbf_ros.nodes.markers`). All
 names are relative except ``/diagnostics``, so a namespace or a remap moves
@@ -20,7 +21,13 @@ Run beside any controller::
 Parameters (see config/cbf_filter.yaml; defaults come from the core's
 dataclasses) are validated at start (the node refuses to start, naming the
 parameter) and on every runtime set (rejected with the reason; the old
-value stays). A valid new box or gain set takes effect on the next command.
+value stays). A valid new fence, obstacle or gain set takes effect on the
+next command; ``geofence.land`` switches landing on and off. The node
+refuses to start without a fence (both ``safe_box`` corners given, or
+``geofence.polygon_xy_m``): the built-in default box is nobody's fence.
+``cbf_status`` and ``/diagnostics`` carry the fence mode in force
+(``fence_mode``: takeoff, fenced, landing) and the active constraints by
+name (``active_faces``: ``z_max``, ``edge_3``, ``sphere_0``, ...).
 
 The per-command topics (``odom``, ``wrench_nominal`` in; ``wrench_safe``,
 ``cbf_status`` out) are taken and published as CDR bytes
