@@ -109,16 +109,28 @@ def test_motor_lag_enters_the_limit():
 
 def test_a_failed_solve_is_unknown_never_viable():
     # IPOPT stopped after one iteration: no claim at all
-    res = oracle.physical_limit(IF750A, BOX, INVERTED, intervals=10, max_iter=1)
+    res = oracle.physical_limit(IF750A, BOX, INVERTED, intervals=10, max_iter=1,
+                                retries=())
     assert res.status == 'unknown' and res.limit_m is None
-    assert 'Maximum_Iterations_Exceeded' in res.message
+    assert 'Maximum_Iterations_Exceeded' in res.message and res.attempts == 1
     # hover at the centre is viable, but not when the solver cannot finish
     centre = np.array([0.0, 0.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
                        0.0, 0.0, 0.0])
-    res = oracle.physical_limit(IF750A, BOX, centre, intervals=10, max_iter=1)
-    assert res.status == 'unknown' and res.limit_m is None
+    res = oracle.physical_limit(IF750A, BOX, centre, intervals=10, max_iter=1,
+                                retries=((10, 1),))
+    assert res.status == 'unknown' and res.limit_m is None and res.attempts == 2
     # a converged solve whose flight is not the NLP's is unknown too
-    res = oracle.physical_limit(IF750A, BOX, INVERTED, mismatch_tol_m=0.0)
+    res = oracle.physical_limit(IF750A, BOX, INVERTED, mismatch_tol_m=0.0,
+                                retries=())
     assert res.status == 'unknown' and res.limit_m is None
     assert 're-simulated' in res.message
     assert math.isfinite(res.mismatch_m) and res.mismatch_m > 0.0
+
+
+def test_an_unknown_solve_is_retried():
+    centre = np.array([0.0, 0.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+                       0.0, 0.0, 0.0])
+    res = oracle.physical_limit(IF750A, BOX, centre, intervals=10, max_iter=1,
+                                retries=((10, 300),))
+    assert res.attempts == 2 and 'attempt 2' in res.message
+    assert res.status == 'viable' and res.limit_m == 0.0

@@ -42,6 +42,7 @@ converging, or the re-simulated nodes drifting from the NLP's by more than
 ``'viable'``.
 """
 
+import dataclasses
 from dataclasses import dataclass, field
 import math
 import time
@@ -61,6 +62,10 @@ VIABLE_M = 1.0e-3
 CONVERGED = ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
 #: statuses of a :class:`LimitResult`
 STATUSES = ('viable', 'excursion', 'unknown')
+#: (intervals, max_iter) of the solves tried after an unknown one: finer
+#: commands (a flight that drifts from the NLP's between 80 ms nodes), more
+#: iterations
+RETRIES = ((80, 600),)
 
 _SOLVERS = {}
 
@@ -88,7 +93,9 @@ class LimitResult:
         Largest distance (m) between the NLP's nodes and the re-simulated
         flight's positions at the same instants.
     iterations : int
-        IPOPT iterations.
+        IPOPT iterations (of the last solve).
+    attempts : int
+        Solves tried (see ``retries``).
     interval_s : float
         How long each command is held, s.
     commands : ndarray (intervals, 4)
@@ -104,6 +111,7 @@ class LimitResult:
     predicted_m: object = None
     mismatch_m: object = None
     iterations: int = 0
+    attempts: int = 1
     interval_s: float = 0.0
     commands: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)),
                                  repr=False, compare=False)
@@ -115,6 +123,7 @@ class LimitResult:
                 'limit_predicted_m': self.predicted_m,
                 'limit_mismatch_m': self.mismatch_m,
                 'limit_iterations': self.iterations,
+                'limit_attempts': self.attempts,
                 'limit_solve_s': self.solve_time_s}
 
 
@@ -301,7 +310,8 @@ def box_violation(box, positions):
 def physical_limit(vehicle, box, x0, duration_s=None, horizon_s=4.0,
                    intervals=50, substeps=4, vehicle_model='rotors',
                    max_iter=300, max_wall_s=30.0, mismatch_tol_m=0.01,
-                   inner_margin_m=0.01, regularization=1.0e-4):
+                   inner_margin_m=0.01, regularization=1.0e-4,
+                   retries=RETRIES):
     """
     Return the least excursion (m) the trial's vehicle can achieve from x0.
 
@@ -336,12 +346,36 @@ def physical_limit(vehicle, box, x0, duration_s=None, horizon_s=4.0,
     regularization : float
         Weight of the commands' squared distance from hover (each
         normalised by its range), averaged over the intervals.
+    retries : sequence of (intervals, max_iter)
+        Solves tried in turn, finer, while the result is unknown (default
+        :data:`RETRIES`); the first known one is returned, else the last.
 
     Returns
     -------
     LimitResult
 
     """
+    kwargs = {'duration_s': duration_s, 'horizon_s': horizon_s,
+              'substeps': substeps, 'vehicle_model': vehicle_model,
+              'max_wall_s': max_wall_s, 'mismatch_tol_m': mismatch_tol_m,
+              'inner_margin_m': inner_margin_m,
+              'regularization': regularization}
+    spent = 0.0
+    tries = ((intervals, max_iter),) + tuple(retries)
+    for attempt, (n, iters) in enumerate(tries, 1):
+        res = _solve(vehicle, box, x0, intervals=n, max_iter=iters, **kwargs)
+        spent += res.solve_time_s
+        if res.status != 'unknown' or attempt == len(tries):
+            break
+    note = '' if attempt == 1 else f' (attempt {attempt}: {n} intervals)'
+    return dataclasses.replace(res, solve_time_s=spent, attempts=attempt,
+                               message=res.message + note)
+
+
+def _solve(vehicle, box, x0, duration_s, horizon_s, intervals, substeps,
+           vehicle_model, max_iter, max_wall_s, mismatch_tol_m,
+           inner_margin_m, regularization):
+    """Solve the NLP once and re-simulate its commands: :func:`physical_limit`'s work."""
     duration = horizon_s if duration_s is None else float(duration_s)
     total_steps = max(1, int(round(duration / PHYSICS_DT_S)))
     horizon = min(float(horizon_s), duration)

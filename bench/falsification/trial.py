@@ -234,7 +234,7 @@ def _limit_fields(tr, vehicle_model, max_viol, limit):
                 'limit_status': LIMIT_OFF if not limit else LIMIT_INSIDE,
                 'limit_message': None, 'limit_predicted_m': None,
                 'limit_mismatch_m': None, 'limit_iterations': 0,
-                'limit_solve_s': 0.0}
+                'limit_attempts': 0, 'limit_solve_s': 0.0}
     fields = trial_limit(tr, vehicle_model).as_record()
     lim = fields['limit_m']
     fields['excess_m'] = None if lim is None else max_viol - lim
