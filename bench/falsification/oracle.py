@@ -259,7 +259,8 @@ def resimulate(vehicle, x0, commands, steps_per_interval, total_steps,
     ``total_steps`` are flown by the package's PD tracker holding the last
     position at rest at :data:`CONTROL_DT_S` (``hold_after``) or with the
     last command held. Returns the positions after every physics step
-    ``(total_steps, 3)`` and at the interval ends ``(len(commands), 3)``.
+    ``(total_steps, 3)`` and at the ends of the intervals flown in full
+    ``(<= len(commands), 3)`` (the trial may end within the last one).
     """
     ideal = vehicle_model == 'ideal'
     actuator = make_actuator('wrench' if ideal else 'rotors', vehicle,
@@ -267,18 +268,18 @@ def resimulate(vehicle, x0, commands, steps_per_interval, total_steps,
     alloc = vehicle.allocation_matrix()
     x = np.array(x0, dtype=float)
     positions = np.empty((total_steps, 3))
-    nodes = np.empty((len(commands), 3))
+    nodes = []
     k = 0
-    for i, cmd in enumerate(commands):
+    for cmd in commands:
         u = np.asarray(cmd, dtype=float) if ideal else alloc @ np.asarray(cmd)
         n = min(steps_per_interval, total_steps - k)
         for wrench in actuator.wrenches(u, n):
             x = rk4_step_fast(x, wrench, PHYSICS_DT_S, vehicle)
             positions[k] = x[0:3]
             k += 1
-        nodes[i] = x[0:3]
+        if n == steps_per_interval:    # a node the NLP has too
+            nodes.append(x[0:3])
         if k >= total_steps:
-            nodes = nodes[:i + 1]
             break
     last = u
     tracker = None
@@ -293,7 +294,7 @@ def resimulate(vehicle, x0, commands, steps_per_interval, total_steps,
             x = rk4_step_fast(x, wrench, PHYSICS_DT_S, vehicle)
             positions[k] = x[0:3]
             k += 1
-    return positions, nodes
+    return positions, np.array(nodes).reshape(-1, 3)
 
 
 def box_violation(box, positions):
@@ -458,7 +459,7 @@ def _solve(vehicle, box, x0, duration_s, horizon_s, intervals, substeps,
     positions, nodes = resimulate(vehicle, x0, commands, spi, total_steps,
                                   vehicle_model, hold_after=terminal)
     mismatch = float(np.linalg.norm(nodes - (xs[1:len(nodes) + 1, 0:3] + centre),
-                                    axis=1).max())
+                                    axis=1).max(initial=0.0))
     limit = box_violation(box, positions)
     common.update(predicted_m=predicted, mismatch_m=mismatch, commands=commands)
     if not (mismatch <= mismatch_tol_m and math.isfinite(limit)):
