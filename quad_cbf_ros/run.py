@@ -107,7 +107,10 @@ def write_outputs(log, scenario, out_dir, wall_time_s, plots=True, extra=None):
     os.makedirs(out_dir, exist_ok=True)
     log.write_csv(os.path.join(out_dir, 'log.csv'))
     metrics = compute_metrics(log, scenario.filter_config.box,
-                              1.0 / scenario.control_rate_hz, wall_time_s)
+                              1.0 / scenario.control_rate_hz, wall_time_s,
+                              safe_set=scenario.safe_set(),
+                              ground_z_m=scenario.plant.ground_z_m,
+                              land_at_s=scenario.land_at_s)
     metrics['scenario'] = scenario.name
     if extra:
         metrics.update(extra)

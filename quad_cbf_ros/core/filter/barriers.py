@@ -253,7 +253,7 @@ class BarrierModel:
         a = np.empty((9, 3))
         from .kernel import kernels
         kernels().lifted_rows(np.ascontiguousarray(x, dtype=float),
-                              self.constants, c, a)
+                              self.constants, c, a, np.empty(15))
         return c, a
 
     def row_values(self, x, u):
@@ -344,8 +344,16 @@ def model_constants(model):
     return cst
 
 
-def lifted_rows(x, cst, c, a):
-    """Write the rows c (9,) and a (9, 3) of BarrierModel.lifted_rows."""
+def flat_terms(x, cst, t):
+    """
+    Write the flat-output terms of the state x into t (15,).
+
+    With f_T held, in the world frame and per kg: the acceleration is
+    ``f_T t[0:3] - G z_I`` (t[0:3] = z_B / m), the jerk ``f_T t[3:6]``
+    (``(w_I x z_B) / m``) and the snap ``f_T t[6:9] + S w`` with
+    ``w = f_T (tau_x, tau_y)`` and ``S = [[t[9], t[10]], [t[11], t[12]],
+    [t[13], t[14]]]``.
+    """
     qx, qy, qz, qw, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11], x[12]
     r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
     r01 = 2.0 * (qx * qy - qw * qz)
@@ -375,19 +383,32 @@ def lifted_rows(x, cst, c, a):
     e0 = r00 * d0 + r01 * d1 + r02 * d2
     e1 = r10 * d0 + r11 * d1 + r12 * d2
     e2 = r20 * d0 + r21 * d1 + r22 * d2
-    vec = (r02 * m_inv, r12 * m_inv, r22 * m_inv,
-           c0 * m_inv, c1 * m_inv, c2 * m_inv,
-           (wi1 * c2 - wi2 * c1 - (e1 * r22 - e2 * r12)) * m_inv,
-           (wi2 * c0 - wi0 * c2 - (e2 * r02 - e0 * r22)) * m_inv,
-           (wi0 * c1 - wi1 * c0 - (e0 * r12 - e1 * r02)) * m_inv)
+    t[0] = r02 * m_inv
+    t[1] = r12 * m_inv
+    t[2] = r22 * m_inv
+    t[3] = c0 * m_inv
+    t[4] = c1 * m_inv
+    t[5] = c2 * m_inv
+    t[6] = (wi1 * c2 - wi2 * c1 - (e1 * r22 - e2 * r12)) * m_inv
+    t[7] = (wi2 * c0 - wi0 * c2 - (e2 * r02 - e0 * r22)) * m_inv
+    t[8] = (wi0 * c1 - wi1 * c0 - (e0 * r12 - e1 * r02)) * m_inv
     sx = ix * m_inv
     sy = iy * m_inv
-    s00 = -r01 * sx
-    s01 = r00 * sy
-    s10 = -r11 * sx
-    s11 = r10 * sy
-    s20 = -r21 * sx
-    s21 = r20 * sy
+    t[9] = -r01 * sx
+    t[10] = r00 * sy
+    t[11] = -r11 * sx
+    t[12] = r10 * sy
+    t[13] = -r21 * sx
+    t[14] = r20 * sy
+
+
+def lifted_rows(x, cst, c, a, t):
+    """
+    Write the rows c (9,) and a (9, 3) of BarrierModel.lifted_rows.
+
+    And the state's flat terms into t (15,), see :func:`flat_terms`.
+    """
+    flat_terms(x, cst, t)
     for i in range(9):
         acc = 0.0
         for j in range(6):
@@ -395,14 +416,14 @@ def lifted_rows(x, cst, c, a):
         c[i] = acc + cst[C_KG + i]
         acc = 0.0
         for j in range(9):
-            acc += cst[C_KF + 9 * i + j] * vec[j]
+            acc += cst[C_KF + 9 * i + j] * t[j]
         a[i, 0] = acc
         k0 = cst[C_KSNAP + 3 * i]
         k1 = cst[C_KSNAP + 3 * i + 1]
         k2 = cst[C_KSNAP + 3 * i + 2]
-        a[i, 1] = k0 * s00 + k1 * s10 + k2 * s20
-        a[i, 2] = k0 * s01 + k1 * s11 + k2 * s21
+        a[i, 1] = k0 * t[9] + k1 * t[11] + k2 * t[13]
+        a[i, 2] = k0 * t[10] + k1 * t[12] + k2 * t[14]
 
 
 #: the rows' kernels, compiled with the filter's step
-KERNELS = ('lifted_rows',)
+KERNELS = ('flat_terms', 'lifted_rows')

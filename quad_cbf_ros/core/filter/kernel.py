@@ -13,16 +13,14 @@ import math
 
 import numpy as np
 
-from .barriers import lifted_rows, MODEL_SIZE
+from .barriers import C_MINV, lifted_rows, MODEL_SIZE
 from .dense_qp import INFEASIBLE, INVALID, MAX_ITER, qp_solve, SOLVED
 from .observer import observer_update
 from ..jit import objmode
 
 # -- the filter's step (see .filter: the QP, _attempt, _solve_rotors) --------
 #: constant vector (``cst``) of one filter: offsets
-C_ROW_LO = MODEL_SIZE  # 9: the model's row bounds (after BarrierModel's)
-C_ROW_HI = 187     # 9
-C_SCALE = 196      # 9: 1 / Q_k
+#: 178-204 free (the rows' bounds and scales are in the tables at C_EXT)
 C_FGAIN = 205      # 9: Gamma_k2 / m
 C_UMIN = 214       # 4: the input box (= the torque box of the step)
 C_UMAX = 218       # 4
@@ -45,32 +43,51 @@ C_FMAX_BOX = 284   # u_max[0] (the pinned-thrust test)
 C_M = 285          # QP rows
 C_NROT = 286       # projected rotor rows
 C_I_ROT = 287      # first rotor row of the QP; the gate's row is the last
-C_QP = 288         # m x 6 template of A, then m of l, m of u, 6 of p, 6 of q
-C_SIZE_FIXED = 288
-#: then the projected rotor rows: NROT x 4 (g0, gx, gy, c)
+C_NR = 288         # barrier rows: 9 of the box axes + 3 per output
+C_NOUT = 289       # outputs beyond the box axes: fence edges, obstacles
+C_NVAR = 290       # QP variables n: 6, or 7 with outputs (their slack)
+C_I_EXT = 291      # first QP row of the outputs' order-4 rows
+C_EXT = 292        # where the rows' tables start (see below)
+C_FLOOR_Q = 293    # 3: Q_k of the z rows (the floor's bound is Q_k z_floor)
+C_OBS_G = 296      # 15: an obstacle's Gamma_k,j (k = 2..4, j = 0..4)
+C_QP = 311         # m x n template of A, then m of l, m of u, n of p, n of q
+C_SIZE_FIXED = 311
+#: then the projected rotor rows: NROT x 4 (g0, gx, gy, c); then, at
+#: C_EXT, per barrier row (NR): 1 / its scale, its lower and its upper
+#: bound; then per output 5 numbers: kind (.safe_set.EDGE, SPHERE,
+#: CYLINDER) and (n_x, n_y, d, 0) or (c_x, c_y, c_z, R)
 
 #: output vector (``out``) of filter_step: offsets
 O_KIND = 0         # -1 not finite, 0 pass-through, 1 solved, 2 no command
 O_CMD = 1          # 4
-O_G = 5            # 9: rows at the command
-O_LO = 14          # 9: the rows' bounds of this step
-O_HI = 23          # 9
-O_C = 32           # 9: lifted rows, constant part (shifted by the estimate)
-O_A = 41           # 9 x 3
-O_EST = 68         # 6: force estimate and its bound
-O_VERIFIED = 74
-O_CONVERGED = 75
-O_ITERS = 76
-O_MESSAGE = 77     # MSG_* code
-O_OBS = 78         # observer outcome code, -1 without the observer
-O_MAX_RES = 79     # largest row violation at the command (>= 0)
-O_SLACK = 80       # largest violation in m (may be < 0)
-O_ROTOR = 81       # rotor violation of the command, N
-O_TIGHT = 82       # largest tightening, m
-O_BEYOND = 83      # 1.0: the estimate is beyond the thrust
-O_EXTRA = 84       # largest violation of the rate and gate rows (>= 0)
-O_RESCUED = 85     # 1.0: the rescue backend supplied the command
-O_SIZE = 86
+O_EST = 5          # 6: force estimate and its bound
+O_VERIFIED = 11
+O_CONVERGED = 12
+O_ITERS = 13
+O_MESSAGE = 14     # MSG_* code
+O_OBS = 15         # observer outcome code, -1 without the observer
+O_MAX_RES = 16     # largest row violation at the command (>= 0)
+O_SLACK = 17       # largest violation in m (may be < 0)
+O_ROTOR = 18       # rotor violation of the command, N
+O_TIGHT = 19       # largest tightening, m
+O_BEYOND = 20      # 1.0: the estimate is beyond the thrust
+O_EXTRA = 21       # largest violation of the rate and gate rows (>= 0)
+O_RESCUED = 22     # 1.0: the rescue backend supplied the command
+O_ROWS = 23
+#: then, for NR rows (:func:`out_offsets`): the rows at the command, their
+#: lower and upper bounds of this step, the lifted rows' constant part
+#: (shifted by the estimate) and their coefficients (NR x A_WIDTH, see
+#: :func:`rows_at`: of f_T, w_x, w_y, f_T^2, then an obstacle's robust
+#: term; zero where a row has none)
+A_WIDTH = 10
+
+
+def out_offsets(nr):
+    """Return the offsets (g, lo, hi, c, a, size) of ``out`` for NR rows."""
+    return (O_ROWS, O_ROWS + nr, O_ROWS + 2 * nr, O_ROWS + 3 * nr,
+            O_ROWS + 4 * nr, O_ROWS + (4 + A_WIDTH) * nr)
+
+
 #: the step's input and state (``sin``): the torque box of the step and the
 #: recoverability rows, as BodyRateBarrier.torque_box and SafetyFilter._set_gate_row
 #: form them
@@ -84,15 +101,17 @@ S_GATE_TAU = 18    # the gate's row depends on the torque
 S_GATE_ACTIVE = 19  # the rows are in force; False once solved without them
 S_GATE_BUF = 20    # the gate's buffer in this attempt (m)
 S_WITHOUT = 21     # written: 1.0 when the answer is the one without them
-S_SIZE = 22
+S_FLOOR_SET = 22   # 1.0: the floor rows' lower bounds below, not the table's
+S_FLOOR = 23       # 3: those bounds (takeoff: -INF; landing: the ground's)
+S_SIZE = 26
 #: workspace (``ws``): the last active set of the dense QP, as a hint, and
 #: the solvers the step is handed
 W_NHINT = 0
-W_HINT = 1         # 6
-W_SOLVER = 7       # 0: the dense solver; k > 0: the backend registered as k
-W_RESCUE = 8       # 0: none; k > 0: the backend that solves a failed QP again
-W_RESCUE_UNVERIFIED = 9  # 1.0: also when the answer fails the rows (OSQP)
-W_SIZE = 10
+W_HINT = 1         # 8 (at most n = 7 are used)
+W_SOLVER = 9       # 0: the dense solver; k > 0: the backend registered as k
+W_RESCUE = 10      # 0: none; k > 0: the backend that solves a failed QP again
+W_RESCUE_UNVERIFIED = 11  # 1.0: also when the answer fails the rows (OSQP)
+W_SIZE = 12
 #: solver messages
 MSG_SOLVED = 0
 MSG_INFEASIBLE = 1
@@ -109,20 +128,154 @@ _THRUST_ROWS = (0, 1, 3, 4, 6, 7)
 
 
 def rows_at(c, a, u, g):
-    """Write the true rows g (9,) at the command u: ``c + a (f, f tau)``."""
+    """
+    Write the true rows g (NR,) at the command u.
+
+    ``c + a[:, 0:3] (f, f tau_x, f tau_y)``; on the outputs' rows (9 and
+    up) also ``+ a[:, 3] f^2 - sum_i |a[:, 4 + i] + f a[:, 7 + i]|``: an
+    obstacle's f^2 term (order 4) and its robust term (see
+    :func:`output_rows`), exact, not the QP's tangent and secant.
+    """
     f = u[0]
     w1 = f * u[1]
     w2 = f * u[2]
     for i in range(9):
         g[i] = c[i] + (a[i, 0] * f + a[i, 1] * w1 + a[i, 2] * w2)
+    for i in range(9, g.shape[0]):
+        g[i] = c[i] + (a[i, 0] * f + a[i, 1] * w1 + a[i, 2] * w2) \
+            + a[i, 3] * f * f - (abs(a[i, 4] + f * a[i, 7])
+                                 + abs(a[i, 5] + f * a[i, 8])
+                                 + abs(a[i, 6] + f * a[i, 9]))
 
 
 def violation(g, lo, hi):
     """Return the largest violation of the rows, in row units; <= 0: all hold."""
     out = -math.inf
-    for i in range(9):
+    for i in range(g.shape[0]):
         out = max(out, lo[i] - g[i], g[i] - hi[i])
     return out
+
+
+def output_rows(x, t, est, use_obs, cst, c, a, lo, hi):
+    """
+    Write the rows of the outputs beyond the box axes (rows 9..NR-1).
+
+    Three rows (orders 2, 3, 4) per output, after the box axes' rows c, a
+    (shifted by the estimate) and the state's flat terms t (15,); a[:, 3]
+    is the f_T^2 coefficient.
+
+    * A fence edge ``n . r <= d`` (n horizontal): ``n_x`` times the x
+      rows plus ``n_y`` times the y rows (x and y share their gains), at
+      most ``Q_k d``, tightened by ``|n_x| |dx| + |n_y| |dy|`` of the
+      axes' tightening.
+    * An obstacle, ``h = |P e|^2 - R^2``, ``e = r - c``: with
+      ``A0 = -G z_I + d / m`` and the flat terms ``A1, J1, S1, S``::
+
+          h'    = 2 e.v
+          h''   = 2 v.v + 2 e.A0 + f 2 e.A1
+          h'''  = 6 v.A0 + f (6 v.A1 + 2 e.J1)
+          h'''' = 6 A0.A0 + f (12 A0.A1 + 8 v.J1 + 2 e.S1)
+                  + f^2 6 A1.A1 + 2 e.S w
+
+      (``a.b`` the P-product), and ``v_k = sum_j Gamma_k,j h^(j)`` at
+      least 0. The error ``delta`` of the estimate (``|delta_i| <= b_i``)
+      moves v_k by ``sum_i s_i(f) delta_i`` with ``s(f) = P (2 Gamma_k2 e +
+      6 Gamma_k3 v + 12 Gamma_k4 (A0 + f A1)) / m``, plus, in order 4,
+      ``6 |P delta|^2 / m^2 >= 0``: the row less ``sum_i b_i |s_i(f)|``
+      holds for every such delta. That robust term, affine in f inside
+      each absolute value, is a[:, 4:10] (``b_i s_i = a[4 + i] + f a[7 +
+      i]``); the QP bounds it above by its secant over the thrust range it
+      allows (sufficient), the check takes it exactly.
+    """
+    nout = int(cst[C_NOUT])
+    nr = 9 + 3 * nout
+    ext = int(cst[C_EXT])
+    m_inv = cst[C_MINV]
+    grav = cst[C_HOVER] * m_inv
+    b0 = 0.0
+    b1 = 0.0
+    b2 = 0.0
+    d0 = 0.0
+    d1 = 0.0
+    d2 = 0.0
+    if use_obs:
+        d0 = est[0] * m_inv
+        d1 = est[1] * m_inv
+        d2 = est[2] * m_inv
+        b0 = est[3]
+        b1 = est[4]
+        b2 = est[5]
+    for j in range(nout):
+        base = ext + 3 * nr + 5 * j
+        kind = cst[base]
+        i0 = 9 + 3 * j
+        if kind == 0.0:
+            nx = cst[base + 1]
+            ny = cst[base + 2]
+            for k in range(3):
+                i = i0 + k
+                c[i] = nx * c[k] + ny * c[3 + k]
+                for col in range(3):
+                    a[i, col] = nx * a[k, col] + ny * a[3 + k, col]
+                for col in range(3, A_WIDTH):
+                    a[i, col] = 0.0
+                lo[i] = cst[ext + nr + i]
+                hi[i] = cst[ext + 2 * nr + i] - (
+                    abs(nx) * abs(cst[C_FGAIN + k]) * b0
+                    + abs(ny) * abs(cst[C_FGAIN + 3 + k]) * b1)
+            continue
+        pz = 1.0 if kind == 1.0 else 0.0
+        e0 = x[0] - cst[base + 1]
+        e1 = x[1] - cst[base + 2]
+        e2 = (x[2] - cst[base + 3]) * pz
+        v0 = x[3]
+        v1 = x[4]
+        v2 = x[5] * pz
+        a00 = d0
+        a01 = d1
+        a02 = (d2 - grav) * pz
+        a10 = t[0]
+        a11 = t[1]
+        a12 = t[2] * pz
+        rad = cst[base + 4]
+        h = (e0 * e0 + e1 * e1 + e2 * e2 - rad * rad,
+             2.0 * (e0 * v0 + e1 * v1 + e2 * v2),
+             2.0 * (v0 * v0 + v1 * v1 + v2 * v2)
+             + 2.0 * (e0 * a00 + e1 * a01 + e2 * a02),
+             6.0 * (v0 * a00 + v1 * a01 + v2 * a02),
+             6.0 * (a00 * a00 + a01 * a01 + a02 * a02))
+        hf2 = 2.0 * (e0 * a10 + e1 * a11 + e2 * a12)
+        hf3 = 6.0 * (v0 * a10 + v1 * a11 + v2 * a12) + 2.0 * (
+            e0 * t[3] + e1 * t[4] + e2 * t[5] * pz)
+        hf4 = (12.0 * (a00 * a10 + a01 * a11 + a02 * a12)
+               + 8.0 * (v0 * t[3] + v1 * t[4] + v2 * t[5] * pz)
+               + 2.0 * (e0 * t[6] + e1 * t[7] + e2 * t[8] * pz))
+        hq4 = 6.0 * (a10 * a10 + a11 * a11 + a12 * a12)
+        hx4 = 2.0 * (e0 * t[9] + e1 * t[11] + e2 * t[13] * pz)
+        hy4 = 2.0 * (e0 * t[10] + e1 * t[12] + e2 * t[14] * pz)
+        for k in range(3):
+            i = i0 + k
+            gk = C_OBS_G + 5 * k
+            acc = 0.0
+            for jj in range(5):
+                acc += cst[gk + jj] * h[jj]
+            c[i] = acc
+            g2 = cst[gk + 2]
+            g3 = cst[gk + 3]
+            g4 = cst[gk + 4]
+            a[i, 0] = g2 * hf2 + g3 * hf3 + g4 * hf4
+            a[i, 1] = g4 * hx4
+            a[i, 2] = g4 * hy4
+            a[i, 3] = g4 * hq4
+            k4 = 12.0 * g4 * m_inv
+            a[i, 4] = b0 * (2.0 * g2 * e0 + 6.0 * g3 * v0 + 12.0 * g4 * a00) * m_inv
+            a[i, 5] = b1 * (2.0 * g2 * e1 + 6.0 * g3 * v1 + 12.0 * g4 * a01) * m_inv
+            a[i, 6] = b2 * (2.0 * g2 * e2 + 6.0 * g3 * v2 + 12.0 * g4 * a02) * m_inv
+            a[i, 7] = b0 * k4 * a10
+            a[i, 8] = b1 * k4 * a11
+            a[i, 9] = b2 * k4 * a12
+            lo[i] = cst[ext + nr + i]
+            hi[i] = cst[ext + 2 * nr + i]
 
 
 def rotor_violation(u, cst):
@@ -186,7 +339,7 @@ def yaw_interval(f_t, tx, ty, cst):
 
 def _row_violation_sum(f, a_f, lo_t, hi_t, shift):
     total = 0.0
-    for k in range(6):
+    for k in range(a_f.shape[0]):
         ai = a_f[k]
         li = lo_t[k] - shift
         hk = hi_t[k] + shift
@@ -199,7 +352,8 @@ def thrust_interval(a_f, lo_t, hi_t, shift, cst):
     Return the thrust interval (N) meeting, or least violating, 1-D rows.
 
     The rows of order 2 and 3, ``lo_t - shift <= a_f f <= hi_t + shift``
-    (scaled, m; 6): ``(f_lo, f_hi, True)`` where all hold, else ``(f_lo,
+    (scaled, m; 6 of the box axes, 2 per output): ``(f_lo, f_hi, True)``
+    where all hold, else ``(f_lo,
     f_hi, False)``, the minimisers of the summed violation (convex and
     piecewise linear: an interval between breakpoints).
     """
@@ -208,7 +362,8 @@ def thrust_interval(a_f, lo_t, hi_t, shift, cst):
     f_lo = f_min
     f_hi = f_max
     ok = True
-    for k in range(6):
+    nt = a_f.shape[0]
+    for k in range(nt):
         ai = a_f[k]
         li = lo_t[k] - shift
         hk = hi_t[k] + shift
@@ -223,11 +378,11 @@ def thrust_interval(a_f, lo_t, hi_t, shift, cst):
     if ok and f_lo <= f_hi:
         return f_lo, f_hi, True
     # the minimisers of the summed violation: an interval between breakpoints
-    pts = np.empty(14)
+    pts = np.empty(2 + 2 * nt)
     pts[0] = f_min
     pts[1] = f_max
     npts = 2
-    for k in range(6):
+    for k in range(nt):
         ai = a_f[k]
         if ai != 0.0:
             pts[npts] = min(max((lo_t[k] - shift) / ai, f_min), f_max)
@@ -253,7 +408,10 @@ def fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, region_lo, region_hi,
 
     ``aq``, ``lq``, ``uq`` already hold the step's rows 0-6 bounds; this
     writes the entries that depend on f_ref, the torque guess (tx, ty) and
-    (with rotors) the thrust region and the tangent point: the objective in
+    (with rotors) the thrust region and the tangent point: the outputs'
+    order-4 rows (``a_snap[3:]``: coefficients, f^2 coefficient, bounds),
+    an obstacle's f^2 bounded by its tangent at the tangent point (at f_ref
+    with the input box); the objective in
     ``v = w / f_ref`` with the first-order term of the true torque cost in
     q[0], and the rotor rows (projected row ``g0 f + gx tx + gy ty <= c``
     times f_T, with ``f^2`` bounded by its secant over the region when
@@ -289,7 +447,8 @@ def fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, region_lo, region_hi,
         tan_a = 2.0 * tangent
         tan_b = tangent * tangent
         i_rot = int(cst[C_I_ROT])
-        base = C_QP + int(cst[C_M]) * 8 + 12
+        n = int(cst[C_NVAR])
+        base = C_QP + int(cst[C_M]) * (n + 2) + 2 * n
         for k in range(int(cst[C_NROT])):
             g0 = cst[base + 4 * k]
             ck = cst[base + 4 * k + 3]
@@ -299,6 +458,35 @@ def fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, region_lo, region_hi,
             aq[i_rot + k, 1] = cst[base + 4 * k + 1]
             aq[i_rot + k, 2] = cst[base + 4 * k + 2]
             uq[i_rot + k] = g0 * k_b * inv
+    nout = int(cst[C_NOUT])
+    if nout > 0:
+        # the outputs' order-4 rows; an obstacle's f^2 by its tangent at t
+        # (below f^2 everywhere: sufficient)
+        # (below f^2 everywhere: sufficient), the robust term by its secant
+        # over the thrust range this QP allows (above it there: sufficient)
+        if cst[C_ROTORS] != 0.0:
+            t = tangent
+            s_lo = region_lo
+            s_hi = region_hi
+        else:
+            t = min(max(f_ref, f_lo), f_hi)
+            s_lo = f_lo
+            s_hi = f_hi
+        i_ext = int(cst[C_I_EXT])
+        for j in range(nout):
+            r = 3 + j
+            qs = a_snap[r, 3]
+            r_lo = 0.0
+            r_hi = 0.0
+            for col in range(3):
+                r_lo += abs(a_snap[r, 6 + col] + s_lo * a_snap[r, 9 + col])
+                r_hi += abs(a_snap[r, 6 + col] + s_hi * a_snap[r, 9 + col])
+            slope = (r_hi - r_lo) / (s_hi - s_lo) if s_hi > s_lo else 0.0
+            aq[i_ext + j, 0] = a_snap[r, 0] + 2.0 * qs * t - slope
+            aq[i_ext + j, 1] = a_snap[r, 1] * f_ref
+            aq[i_ext + j, 2] = a_snap[r, 2] * f_ref
+            lq[i_ext + j] = a_snap[r, 4] + qs * t * t + r_lo - slope * s_lo
+            uq[i_ext + j] = a_snap[r, 5]
     if sin[S_HAS_GATE] != 0.0:
         i = int(cst[C_M]) - 1
         if sin[S_GATE_ACTIVE] != 0.0 and sin[S_GATE_TAU] != 0.0:
@@ -505,11 +693,11 @@ def _qp(cst, ws, p, q, aq, lq, uq, z):
     key = int(ws[W_SOLVER])
     if key != 0:
         return _backend_qp(key, p, q, aq, lq, uq, int(cst[C_M]), z)
-    hint = np.empty(6, dtype=np.int64)
+    hint = np.empty(8, dtype=np.int64)
     n_hint = int(ws[W_NHINT])
     for i in range(n_hint):
         hint[i] = int(ws[W_HINT + i])
-    act = np.empty(6, dtype=np.int64)
+    act = np.empty(8, dtype=np.int64)
     status, iters, n_act = qp_solve(p, q, aq, lq, uq, int(cst[C_M]),
                                     int(cst[C_MAXIT]), z, hint, n_hint, act)
     if status != SOLVED and status != INVALID and n_hint > 0:
@@ -547,7 +735,7 @@ def _solve_box(cst, sin, ws, c, a, a_snap, u0, f_ref, f_lo, f_hi, p, q, aq,
     iters = 0
     tx = min(max(u0[1], sin[S_TLO + 1]), sin[S_THI + 1])
     ty = min(max(u0[2], sin[S_TLO + 2]), sin[S_THI + 2])
-    z = np.empty(6)
+    z = np.empty(int(cst[C_NVAR]))
     prev = np.empty(4)
     has = False
     for _ in range(1 + int(cst[C_REFINE])):
@@ -589,7 +777,7 @@ def _rotor_try(cst, sin, ws, c, a, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi,
                else min(max(f_ref, reg_lo), reg_hi))
     fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, reg_lo, reg_hi, tangent, f_lo,
             f_hi, p, q, aq, lq, uq)
-    z = np.empty(6)
+    z = np.empty(int(cst[C_NVAR]))
     status, it = _qp(cst, ws, p, q, aq, lq, uq, z)
     if status != SOLVED and status != ITERATE:
         return False, False, 2.0, 0.0, it, status
@@ -634,7 +822,7 @@ def _solve_rotors(cst, sin, ws, c, a, a_snap, u0, f_ref, lo, hi, f_lo, f_hi,
     centre = min(max(f_ref, f_lo), f_hi)
     reg_lo = max(f_lo, centre - half)
     reg_hi = min(f_hi, centre + half)
-    g = np.empty(9)
+    g = np.empty(int(cst[C_NR]))
     cand = np.empty(4)
     # the best candidate: (has, ok, converged, rank, command, region)
     solved, ok, r0, r1, it, status = _rotor_try(
@@ -717,19 +905,33 @@ def _attempt(cst, sin, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
     converged, iters, msg, rescued).
     """
     m = int(cst[C_M])
-    lo_s = np.empty(9)
-    hi_s = np.empty(9)
-    for i in range(9):
-        lo_s[i] = (lo[i] - c[i]) * cst[C_SCALE + i] + buf
-        hi_s[i] = (hi[i] - c[i]) * cst[C_SCALE + i] - buf
-    a_f = np.empty(6)
-    lo_t = np.empty(6)
-    hi_t = np.empty(6)
+    n = int(cst[C_NVAR])
+    nr = int(cst[C_NR])
+    nout = int(cst[C_NOUT])
+    ext = int(cst[C_EXT])
+    lo_s = np.empty(nr)
+    hi_s = np.empty(nr)
+    for i in range(nr):         # an open side (a polygon's x, y) stays open
+        lo_s[i] = -INF if lo[i] <= -INF else (lo[i] - c[i]) * cst[ext + i] + buf
+        hi_s[i] = INF if hi[i] >= INF else (hi[i] - c[i]) * cst[ext + i] - buf
+    for i in range(9, nr):
+        if (i - 9) % 3 != 2:    # orders 2, 3: the robust term is a constant
+            lo_s[i] += abs(a_s[i, 4]) + abs(a_s[i, 5]) + abs(a_s[i, 6])
+    nt = 6 + 2 * nout
+    a_f = np.empty(nt)
+    lo_t = np.empty(nt)
+    hi_t = np.empty(nt)
     for k in range(6):
         i = _THRUST_ROWS[k]
         a_f[k] = a_s[i, 0]
         lo_t[k] = lo_s[i]
         hi_t[k] = hi_s[i]
+    for j in range(nout):
+        for k in range(2):
+            i = 9 + 3 * j + k
+            a_f[6 + 2 * j + k] = a_s[i, 0]
+            lo_t[6 + 2 * j + k] = lo_s[i]
+            hi_t[6 + 2 * j + k] = hi_s[i]
     f_lo, f_hi, ok = thrust_interval(a_f, lo_t, hi_t, 0.0, cst)
     if not ok and buf > 0.0:
         f_lo0, f_hi0, ok0 = thrust_interval(a_f, lo_t, hi_t, buf, cst)
@@ -743,26 +945,34 @@ def _attempt(cst, sin, ws, c, a, a_s, u0, lo, hi, buf, cmd, g):
             and sin[S_GATE_TAU] == 0.0):
         f_lo, f_hi = gate_interval(sin, f_lo, f_hi, buf)
     # the QP of this attempt, from the template
-    aq = np.empty((m, 6))
+    aq = np.empty((m, n))
     lq = np.empty(m)
     uq = np.empty(m)
-    p = np.empty(6)
-    q = np.empty(6)
+    p = np.empty(n)
+    q = np.empty(n)
     for i in range(m):
-        for j in range(6):
-            aq[i, j] = cst[C_QP + 6 * i + j]
-        lq[i] = cst[C_QP + 6 * m + i]
-        uq[i] = cst[C_QP + 7 * m + i]
-    for j in range(6):
-        p[j] = cst[C_QP + 8 * m + j]
-        q[j] = cst[C_QP + 8 * m + 6 + j]
-    a_snap = np.empty((3, 3))
+        for j in range(n):
+            aq[i, j] = cst[C_QP + n * i + j]
+        lq[i] = cst[C_QP + n * m + i]
+        uq[i] = cst[C_QP + (n + 1) * m + i]
+    for j in range(n):
+        p[j] = cst[C_QP + (n + 2) * m + j]
+        q[j] = cst[C_QP + (n + 2) * m + n + j]
+    a_snap = np.empty((3 + nout, 12))
     for k in range(3):
         i = 3 * k + 2
         uq[k] = hi_s[i]
         lq[3 + k] = lo_s[i]
         for j in range(3):
             a_snap[k, j] = a_s[i, j]
+    for j in range(nout):
+        i = 9 + 3 * j + 2
+        for col in range(4):
+            a_snap[3 + j, col] = a_s[i, col]
+        a_snap[3 + j, 4] = lo_s[i]
+        a_snap[3 + j, 5] = hi_s[i]
+        for col in range(6):
+            a_snap[3 + j, 6 + col] = a_s[i, 4 + col]
     lq[6] = f_lo
     uq[6] = f_hi
     # f_T* usually sits at an end of the thrust interval when that is what
@@ -821,7 +1031,7 @@ def _solve_rows(cst, sin, ws, c, a, a_s, u0, lo, hi, cmd, g):
         # The buffered rows could not be met; the true ones may still be
         # (the buffer only guards against sampling and solver error).
         cmd0 = np.empty(4)
-        g0 = np.empty(9)
+        g0 = np.empty(int(cst[C_NR]))
         att = _attempt(cst, sin, ws, c, a, a_s, u0, lo, hi, 0.0, cmd0, g0)
         iters += att[3]
         has, ver, conv, msg, res, _ = _better(has, ver, conv, msg, res, cmd,
@@ -860,14 +1070,23 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
     if not math.isfinite(np.sum(x) + np.sum(u0)):
         out[O_KIND] = -1.0
         return
-    c = out[O_C:O_C + 9]
-    a = out[O_A:O_A + 27].reshape((9, 3))
-    lo = out[O_LO:O_LO + 9]
-    hi = out[O_HI:O_HI + 9]
-    g = out[O_G:O_G + 9]
+    nr = int(cst[C_NR])
+    ext = int(cst[C_EXT])
+    o_g, o_lo, o_hi, o_c, o_a, _ = out_offsets(nr)
+    c = out[o_c:o_c + nr]
+    a = out[o_a:o_a + A_WIDTH * nr].reshape((nr, A_WIDTH))
+    lo = out[o_lo:o_lo + nr]
+    hi = out[o_hi:o_hi + nr]
+    g = out[o_g:o_g + nr]
     cmd = out[O_CMD:O_CMD + 4]
     est = out[O_EST:O_EST + 6]
-    lifted_rows(x, cst, c, a)
+    t = np.empty(15)
+    lifted_rows(x, cst, c, a, t)
+    for i in range(9):
+        for j in range(3, A_WIDTH):
+            a[i, j] = 0.0
+    floor_set = sin[S_FLOOR_SET] != 0.0
+    tight_max = -math.inf
     if use_obs:
         out[O_OBS] = observer_update(ost, oprm, t_s, x, last, est)
         for i in range(9):
@@ -875,16 +1094,35 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
             gain = cst[C_FGAIN + i]
             c[i] = c[i] + gain * est[ax]
             tight = abs(gain) * est[3 + ax]
-            r_lo = cst[C_ROW_LO + i]
-            r_hi = cst[C_ROW_HI + i]
+            r_lo = cst[ext + nr + i]
+            if floor_set and i >= 6:
+                r_lo = sin[S_FLOOR + i - 6]
+            r_hi = cst[ext + 2 * nr + i]
             mid = 0.5 * (r_lo + r_hi)
             lo[i] = min(r_lo + tight, mid)
             hi[i] = max(r_hi - tight, mid)
+            tight_max = max(tight_max, (lo[i] - r_lo) * cst[ext + i])
     else:
         out[O_OBS] = -1.0
         est[:] = 0.0
-        lo[:] = cst[C_ROW_LO:C_ROW_LO + 9]
-        hi[:] = cst[C_ROW_HI:C_ROW_HI + 9]
+        for i in range(9):
+            lo[i] = cst[ext + nr + i]
+            hi[i] = cst[ext + 2 * nr + i]
+        if floor_set:
+            for i in range(6, 9):
+                lo[i] = sin[S_FLOOR + i - 6]
+        tight_max = 0.0
+    if nr > 9:
+        output_rows(x, t, est, use_obs, cst, c, a, lo, hi)
+        if use_obs:
+            for i in range(9, nr):
+                if hi[i] < INF:             # an edge
+                    tight_max = max(tight_max, (cst[ext + 2 * nr + i] - hi[i])
+                                    * cst[ext + i])
+                else:                       # an obstacle's, at zero thrust
+                    tight_max = max(tight_max, (abs(a[i, 4]) + abs(a[i, 5])
+                                                + abs(a[i, 6])) * cst[ext + i])
+    out[O_TIGHT] = tight_max
     extra = sin[S_HAS_RATE] != 0.0 or sin[S_HAS_GATE] != 0.0
     sin[S_WITHOUT] = 0.0
     kind = 1.0
@@ -895,7 +1133,7 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
     if inside and (cst[C_ROTORS] == 0.0
                    or rotor_violation(u0, cst) <= 1e-9):
         rows_at(c, a, u0, g)
-        for i in range(9):
+        for i in range(nr):
             if not (lo[i] <= g[i] <= hi[i]):
                 inside = False
         if inside and (not extra or extra_residual(sin, u0) == 0.0):
@@ -906,10 +1144,10 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
             out[O_ITERS] = 0.0
             out[O_MESSAGE] = MSG_NONE
     if kind == 1.0:
-        a_s = np.empty((9, 3))
-        for i in range(9):
-            for j in range(3):
-                a_s[i, j] = a[i, j] * cst[C_SCALE + i]
+        a_s = np.empty((nr, A_WIDTH))
+        for i in range(nr):
+            for j in range(A_WIDTH):
+                a_s[i, j] = a[i, j] * cst[ext + i]
         has, ver, conv, iters, msg, res = _solve_rows(cst, sin, ws, c, a, a_s,
                                                       u0, lo, hi, cmd, g)
         if extra and not (has and ver):
@@ -921,7 +1159,7 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
                 sin[S_THI + i] = cst[C_UMAX + i]
             sin[S_GATE_ACTIVE] = 0.0
             cmd1 = np.empty(4)
-            g1 = np.empty(9)
+            g1 = np.empty(int(cst[C_NR]))
             alt = _solve_rows(cst, sin, ws, c, a, a_s, u0, lo, hi, cmd1, g1)
             iters += alt[3]
             has, ver, conv, msg, res, took = _better(
@@ -942,18 +1180,20 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
 
 
 def summarise(cmd, g, lo, hi, est, cst, out):
-    """Write the result's figures for the command: residual, slack, rotors."""
+    """
+    Write the result's figures for the command: residual, slack, rotors.
+
+    (The step's tightening, O_TIGHT, :func:`filter_step` writes.)
+    """
     max_res = 0.0
     slack = -math.inf
-    tight = -math.inf
-    for i in range(9):
+    ext = int(cst[C_EXT])
+    for i in range(g.shape[0]):
         d = max(lo[i] - g[i], g[i] - hi[i])
         max_res = max(max_res, d)
-        slack = max(slack, d * cst[C_SCALE + i])
-        tight = max(tight, (lo[i] - cst[C_ROW_LO + i]) * cst[C_SCALE + i])
+        slack = max(slack, d * cst[ext + i])
     out[O_MAX_RES] = max_res
     out[O_SLACK] = slack
-    out[O_TIGHT] = tight
     out[O_ROTOR] = rotor_violation(cmd, cst)
     n0 = -est[0]
     n1 = -est[1]
@@ -966,6 +1206,7 @@ def summarise(cmd, g, lo, hi, est, cst, out):
 KERNELS = ('rows_at', 'violation', 'rotor_violation', 'saturate',
            'realizable', 'yaw_interval', '_row_violation_sum',
            'thrust_interval', 'fill_qp', 'recover', '_qp', '_backend_qp',
+           'output_rows', 'out_offsets',
            '_cost', '_solve_box', '_rotor_try', '_solve_rotors', '_attempt',
            '_solve', '_better', '_solve_rows', 'filter_step', 'summarise',
            'fill_gate_row', 'gate_interval', 'gate_torque', 'extra_residual')
@@ -999,15 +1240,27 @@ def constants(filt):
     cfg = filt.config
     veh = cfg.vehicle
     model = filt.model
-    m = filt._a_qp.shape[0]
+    m, n = filt._a_qp.shape
     rot = filt._rotors
     n_rot = rot.rows if rot is not None else 0
-    cst = np.zeros(C_SIZE_FIXED + 8 * m + 12 + 4 * n_rot)
-    cst[:C_ROW_LO] = model.constants
-    cst[C_ROW_LO:C_ROW_LO + 9] = model.row_lower
-    cst[C_ROW_HI:C_ROW_HI + 9] = model.row_upper
-    cst[C_SCALE:C_SCALE + 9] = filt._inv_scale
+    outs = filt._outputs               # (kind, p0, p1, p2, p3) per output
+    nr = 9 + 3 * len(outs)
+    ext = C_SIZE_FIXED + (n + 2) * m + 2 * n + 4 * n_rot
+    cst = np.zeros(ext + 3 * nr + 5 * len(outs))
+    cst[:MODEL_SIZE] = model.constants
     cst[C_FGAIN:C_FGAIN + 9] = model.force_gain
+    cst[C_NR] = nr
+    cst[C_NOUT] = len(outs)
+    cst[C_NVAR] = n
+    cst[C_I_EXT] = filt._i_ext
+    cst[C_EXT] = ext
+    cst[C_FLOOR_Q:C_FLOOR_Q + 3] = model.q[2, 2:5]
+    cst[C_OBS_G:C_OBS_G + 15] = model.gamma[0, 2:5, :].reshape(15)
+    cst[ext:ext + nr] = filt._inv_scale
+    cst[ext + nr:ext + 2 * nr] = filt._rows_lower
+    cst[ext + 2 * nr:ext + 3 * nr] = filt._rows_upper
+    if outs:
+        cst[ext + 3 * nr:] = np.asarray(outs, dtype=float).reshape(-1)
     cst[C_UMIN:C_UMIN + 4] = filt._limits[0]
     cst[C_UMAX:C_UMAX + 4] = filt._limits[1]
     cst[C_TLIM:C_TLIM + 2] = filt._thrust_limits
@@ -1033,12 +1286,13 @@ def constants(filt):
     if filt._gate is not None:
         assert filt._i_gate == m - 1
     base = C_QP
-    cst[base:base + 6 * m] = filt._a_qp.reshape(6 * m)
-    cst[base + 6 * m:base + 7 * m] = filt._l_qp
-    cst[base + 7 * m:base + 8 * m] = filt._u_qp
-    cst[base + 8 * m:base + 8 * m + 6] = filt._p_qp
-    cst[base + 8 * m + 6:base + 8 * m + 12] = filt._q_qp
+    cst[base:base + n * m] = filt._a_qp.reshape(n * m)
+    cst[base + n * m:base + (n + 1) * m] = filt._l_qp
+    cst[base + (n + 1) * m:base + (n + 2) * m] = filt._u_qp
+    base += (n + 2) * m
+    cst[base:base + n] = filt._p_qp
+    cst[base + n:base + 2 * n] = filt._q_qp
     if n_rot:
         rows = np.concatenate([rot.proj_g, rot.proj_c[:, None]], axis=1)
-        cst[base + 8 * m + 12:] = rows.reshape(4 * n_rot)
+        cst[base + 2 * n:ext] = rows.reshape(4 * n_rot)
     return cst

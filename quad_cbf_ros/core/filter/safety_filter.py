@@ -139,7 +139,8 @@ from .observer import DisturbanceObserver, OP_SIZE, OS_SIZE
 from .qp import available_backends, INF, make_backend
 from .recovery import attitude_torque, BackupController
 from .rotor_set import RotorInputSet
-from .safe_set import FenceMode, Geofence, Obstacles, SafeSet
+from .safe_set import (CYLINDER, EDGE, FenceMode, Geofence, Obstacles,
+                       SafeSet, SPHERE)
 from ..model.rotation import rotation_matrix
 from ..model.vehicle import _one_of, _scalar, _set_scalar, _vec, VehicleParams
 
@@ -489,6 +490,9 @@ class FilterResult:
         True when holding the vehicle against the estimate would take more
         thrust than the rotors have (``|m G z_I - d_hat| > f_T,max``): the
         observer sees a force the vehicle cannot reject.
+    fence_mode : str
+        Which floor was in force (:class:`.safe_set.FenceMode`: 'takeoff',
+        'fenced', 'landing').
     state : ndarray (13,)
         The state the command was computed for.
 
@@ -511,6 +515,7 @@ class FilterResult:
     disturbance_bound_n: np.ndarray
     tightening_m: float
     disturbance_beyond_authority: bool
+    fence_mode: str
     state: np.ndarray
     _rows: np.ndarray = field(repr=False)
     _filter: object = field(repr=False)
@@ -523,8 +528,8 @@ class FilterResult:
         lo, hi = self._bounds
         out = np.empty((6, 5))
         out[:, 0:2] = model.state_barriers(self.state)
-        out[0::2, 2:5] = (self._rows - lo).reshape(3, 3)
-        out[1::2, 2:5] = (hi - self._rows).reshape(3, 3)
+        out[0::2, 2:5] = (self._rows[:9] - lo[:9]).reshape(3, 3)
+        out[1::2, 2:5] = (hi[:9] - self._rows[:9]).reshape(3, 3)
         return out
 
     @property
@@ -535,7 +540,11 @@ class FilterResult:
     @cached_property
     def active_faces(self):
         """
-        Faces (tuple of FACES names) with a row at its bound or violated.
+        Constraints with a row at its bound or violated (tuple of names).
+
+        The box's faces by FACES name (with a polygon, the floor and
+        ceiling only), then the outputs': 'edge_i', 'sphere_i',
+        'cylinder_i'.
 
         "At its bound" means within ``buffer_m`` (scaled to row units) plus
         10 * row_tolerance of it.
@@ -545,11 +554,18 @@ class FilterResult:
         # the QP aims buffer_m inside the rows: count that as "at the bound"
         near = -(filt.config.buffer_m * filt.row_scale
                  + 10.0 * filt.config.row_tolerance)
+        lo_hit = (row_lo - self._rows) >= near
+        hi_hit = (self._rows - row_hi) >= near
         axis = np.repeat(np.arange(3), 3)
-        lo = axis[(row_lo - self._rows) >= near] * 2
-        hi = axis[(self._rows - row_hi) >= near] * 2 + 1
-        return tuple(FACES[i] for i in sorted(set(lo.tolist())
-                                              | set(hi.tolist())))
+        lo = axis[lo_hit[:9]] * 2
+        hi = axis[hi_hit[:9]] * 2 + 1
+        box = [FACES[i] for i in sorted(set(lo.tolist()) | set(hi.tolist()))]
+        names = filt.row_names
+        more = []
+        for i in np.flatnonzero(lo_hit[9:] | hi_hit[9:]).tolist():
+            if names[9 + i] not in more:
+                more.append(names[9 + i])
+        return tuple(box + more)
 
 
 class SafetyFilter:
@@ -577,7 +593,9 @@ class SafetyFilter:
         self.config = config if config is not None else FilterConfig()
         cfg = self.config
         veh = cfg.vehicle
-        self.box = cfg.effective_box()
+        #: what the filter keeps the vehicle in (.safe_set.SafeSet)
+        self.safe_set = cfg.safe_set()
+        self.box = self.safe_set.box
         self.model = BarrierModel(self.box, cfg.gains, veh)
         self._wt = tuple(cfg.weights)
         self._limits = (tuple(veh.u_min), tuple(veh.u_max))
@@ -601,10 +619,7 @@ class SafetyFilter:
                 cfg.flip_commit_rate_rps, cfg.flip_commit_accel_rps2,
                 cfg.flip_brake_decel_rps2, cfg.flip_gains, veh, self.box,
                 cfg.gains)
-        orders = np.array([2, 3, 4] * 3)
-        #: Q_k of each of the 9 rows: row / Q_k is in metres
-        self.row_scale = self.model.q[np.repeat(np.arange(3), 3), orders]
-        self._inv_scale = 1.0 / self.row_scale
+        self._set_rows()
         self._rotors = None
         #: thrust range of the step (the box's; with rotors, also theirs)
         self._thrust_limits = (veh.u_min[0], veh.u_max[0])
@@ -633,7 +648,7 @@ class SafetyFilter:
                 cfg.disturbance_initial_bound_n, cfg.disturbance_timeout_s,
                 cfg.disturbance_noise_sigmas)
         #: the rows' bounds of this step (tightened by the observer's bound)
-        self._row_lo, self._row_hi = self.model.row_lower, self.model.row_upper
+        self._row_lo, self._row_hi = self._rows_lower, self._rows_upper
         self._est = None
         self._backup = None
         if cfg.recovery == 'backup':
@@ -641,9 +656,60 @@ class SafetyFilter:
         #: in recovery: from a relaxed step with a large slack until a step
         #: meets the rows again
         self._recovering = False
+        #: which floor is in force; None: decided on the first step
+        self._fence_mode = None
         self._build_problem(backend)
         self._last_command = self.hover_command()
         self._setup_kernel()
+
+    def _set_rows(self):
+        """
+        Lay out the barrier rows: the box axes', then 3 per output.
+
+        Outputs: a polygon's edges (then the box's x and y rows are open),
+        then the spheres and the cylinders. Sets ``_outputs`` (kind and 4
+        parameters each), the rows' bounds and ``row_scale`` (per row: Q_k;
+        an obstacle's Q_k 2 R, so that every row / scale is in metres near
+        its boundary), ``row_names``.
+        """
+        model = self.model
+        sset = self.safe_set
+        orders = np.array([2, 3, 4] * 3)
+        scale = list(model.q[np.repeat(np.arange(3), 3), orders])
+        lower = list(model.row_lower)
+        upper = list(model.row_upper)
+        names = [FACES[2 * (i // 3)][0] for i in range(9)]
+        q_xy = model.q[0, 2:5]
+        outs = []
+        if sset.is_polygon:
+            for i in range(6):                  # x and y: the edges decide
+                lower[i], upper[i] = -fk.INF, fk.INF
+            for (n, d), name in zip(sset.faces[:-2], sset.face_names[:-2]):
+                outs.append((EDGE, n[0], n[1], d, 0.0))
+                scale += list(q_xy)
+                lower += [-fk.INF] * 3
+                upper += list(q_xy * d)
+                names += [name] * 3
+        obstacles = [(SPHERE, *c, rad) for c, rad in sset.spheres]
+        obstacles += [(CYLINDER, c[0], c[1], 0.0, rad)
+                      for c, rad in sset.cylinders]
+        for out, name in zip(obstacles, sset.obstacle_names()):
+            outs.append(tuple(float(v) for v in out))
+            scale += list(q_xy * 2.0 * out[4])
+            lower += [0.0] * 3
+            upper += [fk.INF] * 3
+            names += [name] * 3
+        self._outputs = tuple(outs)
+        #: rows: the 9 box axes' (3 axes x orders 2, 3, 4), then 3 per
+        #: output (orders 2, 3, 4)
+        self.n_rows = len(scale)
+        #: per row, what divides it into metres (Q_k; an obstacle's Q_k 2 R)
+        self.row_scale = np.array(scale)
+        self._inv_scale = 1.0 / self.row_scale
+        self._rows_lower = np.array(lower)
+        self._rows_upper = np.array(upper)
+        #: per row: 'x', 'y', 'z' (box axes) or the output's name
+        self.row_names = tuple(names)
 
     def _setup_kernel(self):
         """
@@ -672,7 +738,9 @@ class SafetyFilter:
         obs = self._observer
         self._obs_arrays = ((obs.params, obs.state) if obs is not None else
                             (np.zeros(OP_SIZE), np.zeros(OS_SIZE)))
-        self._out = np.empty(fk.O_SIZE)
+        self._offsets = fk.out_offsets(self.n_rows)
+        self._out = np.empty(self._offsets[-1])
+        self._tight = 0.0
         x = np.zeros(13)
         x[2] = 0.5 * (self.box.min_m[2] + self.box.max_m[2])
         x[9] = 1.0
@@ -680,7 +748,8 @@ class SafetyFilter:
         self._kernel.filter_step(x, self.hover_command(), 0.0,
                                  obs is not None, self._last_command.copy(),
                                  self._cst, sin.copy(), prm.copy(),
-                                 ost.copy(), scratch, np.empty(fk.O_SIZE))
+                                 ost.copy(), scratch,
+                                 np.empty(self._offsets[-1]))
 
     def _register(self, backend):
         """Register a Python QP backend for the kernel; its key (0: none)."""
@@ -705,7 +774,10 @@ class SafetyFilter:
             7-10  v - (tau_max / f_ref) f_T <= 0 ;  v - (tau_min / f_ref) f_T >= 0
             rotors only: the projected rotor rows G (f_T, v) <= h
                   (:func:`.kernel.fill_qp`, 12 for a '+' frame)
-            then  sigma >= 0 (3 rows)
+            outputs only: their order-4 rows, ``-+ k_s sigma_4`` (an edge's
+                  at most its bound, an obstacle's at least), one slack
+                  sigma_4 shared by all (7 variables)
+            then  sigma >= 0 (3 rows; 4 with outputs)
 
         With ``k_s = sqrt(1 mm / rho)`` the quadratic slack cost is
         ``sigma^2`` and the linear one ``rho k_s sigma``.
@@ -723,11 +795,14 @@ class SafetyFilter:
         k_s = math.sqrt(self._SLACK_QUAD_M / rho)
         gate = self._gate is not None
         n_rot = self._rotors.rows if self._rotors is not None else 0
-        n = 6
+        n_out = len(self._outputs)
+        n_sl = 3 + (n_out > 0)                   # slack variables
+        n = 3 + n_sl
         i_rot = 11                               # first rotor row
-        i_sl = i_rot + n_rot                     # first slack row
-        m = i_sl + 3 + gate
-        self._i_gate = i_sl + 3
+        self._i_ext = i_rot + n_rot              # the outputs' rows
+        i_sl = self._i_ext + n_out               # first slack row
+        m = i_sl + n_sl + gate
+        self._i_gate = i_sl + n_sl
         a_qp = np.zeros((m, n))
         eye = np.eye(3)
         a_qp[0:3, 3:6] = -k_s * eye
@@ -735,7 +810,9 @@ class SafetyFilter:
         a_qp[6, 0] = 1.0
         a_qp[7, 1] = a_qp[8, 1] = 1.0
         a_qp[9, 2] = a_qp[10, 2] = 1.0
-        a_qp[i_sl:i_sl + 3, 3:6] = eye
+        for j, out in enumerate(self._outputs):
+            a_qp[self._i_ext + j, 6] = -k_s if out[0] == EDGE else k_s
+        a_qp[i_sl:i_sl + n_sl, 3:n] = np.eye(n_sl)
         mask = a_qp != 0.0
         mask[0:6, 0:3] = True                   # filled on every step
         mask[7:11, 0] = True
@@ -745,12 +822,14 @@ class SafetyFilter:
         self._a_qp = a_qp
         self._l_qp = np.array([-INF] * 3 + [0.0] * 3 + [0.0]
                               + [-INF, 0.0, -INF, 0.0] + [-INF] * n_rot
-                              + [0.0] * 3 + [-INF] * gate)
+                              + [-INF] * n_out
+                              + [0.0] * n_sl + [-INF] * gate)
         self._u_qp = np.array([0.0] * 3 + [INF] * 3 + [0.0]
                               + [0.0, INF, 0.0, INF] + [INF] * n_rot
-                              + [INF] * 3 + [INF] * gate)
+                              + [INF] * n_out
+                              + [INF] * n_sl + [INF] * gate)
         self._p_qp = np.full(n, 2.0)
-        self._q_qp = np.array([0.0] * 3 + [rho * k_s] * 3)
+        self._q_qp = np.array([0.0] * 3 + [rho * k_s] * n_sl)
         if n_rot and self._torque_rows_open and self._rate is None:
             # the rotor set lies inside the torque box: its rows are
             # redundant (kept, open, so the layout does not change)
@@ -820,10 +899,12 @@ class SafetyFilter:
         if x.shape != (13,) or u0.shape != (4,):
             raise ValueError(f'filter: expected x (13,) and u (4,), got '
                              f'{x.shape} and {u0.shape}')
-        out = np.empty(fk.O_SIZE)
+        out = np.empty(self._offsets[-1])
         prm, ost = self._obs_arrays
         use_obs = t_s is not None and self._observer is not None
         sin = self._sin
+        if self._fence_mode is not FenceMode.FENCED:
+            self._update_fence_mode(float(x[2]))
         extra = self._rate is not None or self._gate is not None
         if extra:
             if not math.isfinite(float(x.sum()) + float(u0.sum())):
@@ -846,10 +927,13 @@ class SafetyFilter:
         kind = out[fk.O_KIND]
         if kind < 0.0:
             raise ValueError('filter: state or nominal command is not finite')
-        self._row_lo = out[fk.O_LO:fk.O_LO + 9]
-        self._row_hi = out[fk.O_HI:fk.O_HI + 9]
+        nr = self.n_rows
+        o_g, o_lo, o_hi, o_c, o_a, _ = self._offsets
+        self._row_lo = out[o_lo:o_lo + nr]
+        self._row_hi = out[o_hi:o_hi + nr]
+        self._tight = out[fk.O_TIGHT]
         self._est = out[fk.O_EST:fk.O_EST + 6] if use_obs else None
-        g = out[fk.O_G:fk.O_G + 9]
+        g = out[o_g:o_g + nr]
         if extra and sin[fk.S_GATE_ACTIVE] == 0.0:
             # solved without the recoverability rows: the step's torque box
             # is the input box again
@@ -872,8 +956,8 @@ class SafetyFilter:
         iters = int(out[fk.O_ITERS])
         verified = out[fk.O_VERIFIED] == 1.0
         converged = out[fk.O_CONVERGED] == 1.0
-        c = out[fk.O_C:fk.O_C + 9]
-        a = out[fk.O_A:fk.O_A + 27].reshape(9, 3)
+        c = out[o_c:o_c + nr]
+        a = out[o_a:o_a + fk.A_WIDTH * nr].reshape(nr, fk.A_WIDTH)
         if cmd is not None and verified:
             status = FilterStatus.RELAXED      # the box holds, a helper not
         elif cmd is not None and converged:
@@ -888,6 +972,67 @@ class SafetyFilter:
                 g = self._rows_at(c, a, cmd)
                 message = f'{message}; recovery: backup (level and brake)'
         return self._result(x, cmd, status, g, t0, iters, message, rescued)
+
+    # -- takeoff and landing ------------------------------------------
+    @property
+    def fence_mode(self):
+        """Which floor is in force: a :class:`.safe_set.FenceMode` value."""
+        if self._fence_mode is None:
+            return (FenceMode.TAKEOFF if self.config.geofence.floor_auto_enable
+                    else FenceMode.FENCED)
+        return self._fence_mode
+
+    def _update_fence_mode(self, z_m):
+        """
+        Enforce the floor once the vehicle is inside (FENCE_AUTOENABLE).
+
+        Before the first step the mode is undecided: a vehicle at or above
+        the floor (or with ``floor_auto_enable`` off) is FENCED at once,
+        one below it in TAKEOFF until its centre reaches the floor.
+        """
+        if self._fence_mode is FenceMode.LANDING or not math.isfinite(z_m):
+            return
+        sin = self._sin
+        floor = self.safe_set.z_range[0]
+        if z_m >= floor or not self.config.geofence.floor_auto_enable:
+            self._fence_mode = FenceMode.FENCED
+            sin[fk.S_FLOOR_SET] = 0.0
+        else:
+            self._fence_mode = FenceMode.TAKEOFF
+            sin[fk.S_FLOOR_SET] = 1.0
+            sin[fk.S_FLOOR:fk.S_FLOOR + 3] = -fk.INF
+
+    def set_landing(self, on):
+        """
+        Lower the floor to the ground (``on``), or raise it again.
+
+        Landing: the floor rows move to ``z_g = ground_z_m -
+        touchdown_speed_mps / p_1`` (p_1 of the z gains), so that the
+        order-1 barrier ``v_z + p_1 (z - z_g) >= 0`` allows at most
+        ``touchdown_speed_mps`` of descent at ``ground_z_m``; every other
+        face and every obstacle stay. Off: the floor is decided again as
+        at the start (in force once the vehicle is inside).
+
+        Raises
+        ------
+        ValueError
+            If ``ground_z_m`` is not below the fence's floor.
+
+        """
+        geo = self.config.geofence
+        floor = self.safe_set.z_range[0]
+        sin = self._sin
+        if not on:
+            self._fence_mode = None
+            sin[fk.S_FLOOR_SET] = 0.0
+            return
+        if not geo.ground_z_m < floor:
+            raise ValueError(f'geofence.ground_z_m: expected a ground below '
+                             f'the floor ({floor!r} m), got {geo.ground_z_m!r}')
+        z_g = geo.ground_z_m - geo.touchdown_speed_mps / self.config.gains.p_z[0]
+        self._fence_mode = FenceMode.LANDING
+        sin[fk.S_FLOOR_SET] = 1.0
+        sin[fk.S_FLOOR:fk.S_FLOOR + 3] = self.model.q[2, 2:5] * z_g
 
     def _message(self, out, sin):
         """Return the status text of the step's last QP solve (see FilterResult)."""
@@ -984,13 +1129,13 @@ class SafetyFilter:
                 min(max(float(tau[1]), lo[2]), hi[2]))
 
     def _rows_at(self, c, a, u):
-        """Return the true rows (9,) at the command u (:func:`.kernel.rows_at`)."""
-        g = np.empty(9)
+        """Return the true rows (NR,) at the command u (:func:`.kernel.rows_at`)."""
+        g = np.empty(self.n_rows)
         self._kernel.rows_at(c, a, np.asarray(u, dtype=float), g)
         return g
 
     def _slack_m(self, g):
-        """Largest row violation of the rows g (9,) in metres (row / Q_k)."""
+        """Largest row violation of the rows g (NR,) in metres (row / scale)."""
         return float((np.maximum(self._row_lo - g, g - self._row_hi)
                       * self._inv_scale).max())
 
@@ -1037,6 +1182,7 @@ class SafetyFilter:
         """
         if out is None:
             out = self._out
+            out[fk.O_TIGHT] = self._tight
             lo, hi = self._row_lo, self._row_hi
             est = self._est if self._est is not None else _ZERO6
             self._kernel.summarise(cmd, g, lo, hi, est, self._cst, out)
@@ -1063,7 +1209,7 @@ class SafetyFilter:
         return _new_result(cmd, status, guarantee, slack, max_res,
                            time.perf_counter() - t0, iters, message,
                            bool(rescued), rotor, dist, bound,
-                           tight, beyond, x, g, self,
+                           tight, beyond, self.fence_mode, x, g, self,
                            (self._row_lo, self._row_hi))
 
 

@@ -58,6 +58,56 @@ class SpiralReference:
 
 
 @dataclass(frozen=True)
+class WaypointReference:
+    """
+    A path through waypoints at a constant speed (m, s, rad).
+
+    ``waypoints_m`` is flat ``x1, y1, z1, x2, ...`` (at least one point);
+    the reference starts at the first at ``t = 0`` and moves along the
+    straight segments at ``speed_mps``, then holds the last. Velocity is
+    the segment's, acceleration zero (a tracker cuts the corners).
+    """
+
+    waypoints_m: tuple = (0.0, 0.0, 3.0)
+    speed_mps: float = 0.5
+    yaw_rad: float = 0.0
+
+    def __post_init__(self):
+        """Validate: a multiple of 3 finite numbers, a speed > 0."""
+        pts = self.waypoints_m
+        if isinstance(pts, (str, bytes)) or not hasattr(pts, '__len__') \
+                or len(pts) < 3 or len(pts) % 3:
+            raise ValueError('waypoints_m: expected a flat list of x, y, z '
+                             f'(a multiple of 3 numbers, at least 3), got '
+                             f'{pts!r}')
+        object.__setattr__(self, 'waypoints_m',
+                           _vec('waypoints_m', pts, len(pts)))
+        for name in ('speed_mps', 'yaw_rad'):
+            object.__setattr__(self, name, _scalar(name, getattr(self, name)))
+        if self.speed_mps <= 0.0:
+            raise ValueError(f'speed_mps: expected a value > 0, got '
+                             f'{self.speed_mps!r}')
+        p = np.array(self.waypoints_m).reshape(-1, 3)
+        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        object.__setattr__(self, '_points', p)
+        object.__setattr__(self, '_times', np.concatenate(
+            [[0.0], np.cumsum(seg / self.speed_mps)]))
+
+    def __call__(self, t):
+        """Position, velocity, acceleration (3,) each, at time t (s)."""
+        p, times = self._points, self._times
+        zero = np.zeros(3)
+        if t <= 0.0 or len(p) == 1:
+            return p[0].copy(), zero, zero.copy()
+        if t >= times[-1]:
+            return p[-1].copy(), zero, zero.copy()
+        i = int(np.searchsorted(times, t, side='right')) - 1
+        span = times[i + 1] - times[i]
+        d = p[i + 1] - p[i]
+        return p[i] + d * ((t - times[i]) / span), d / span, zero
+
+
+@dataclass(frozen=True)
 class PDGains:
     """
     Gains of the cascaded PD tracker.

@@ -56,11 +56,20 @@ def tilt_deg(quaternions):
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def compute_metrics(log, box, dt_s, wall_time_s=None):
+def compute_metrics(log, box, dt_s, wall_time_s=None, safe_set=None,
+                    ground_z_m=None, land_at_s=None):
     """
     Metrics dict (JSON-ready) of a RunLog against a SafeBox.
 
     ``dt_s`` is the control period; ``wall_time_s`` the run's wall time.
+    ``safe_set`` (a :class:`..filter.safe_set.SafeSet`) with a polygon fence
+    or obstacles: the violation and margin are measured against it (the
+    fence and every obstacle), and ``max_fence_violation_m``,
+    ``min_obstacle_clearance_m`` are added. With ``ground_z_m`` (a vehicle
+    that takes off and lands) the floor counts only while it is in force:
+    from the first step the vehicle is inside up to ``land_at_s``; before
+    and after, the floor is the ground (``touchdown_speed_mps``: the
+    descent speed of the last step before the vehicle stands on it).
     """
     n = len(log)
     pos = log.state[:, 0:3]
@@ -92,4 +101,37 @@ def compute_metrics(log, box, dt_s, wall_time_s=None):
         'filter_median_us': float(np.median(ft)) if len(ft) else None,
         'filter_p99_us': float(np.percentile(ft, 99)) if len(ft) else None,
     }
+    if safe_set is not None and n and (safe_set.is_polygon
+                                       or safe_set.obstacle_names()):
+        probe = pos
+        if ground_z_m is not None:
+            floor = safe_set.z_range[0]
+            inside = pos[:, 2] >= floor
+            start = int(np.argmax(inside)) if inside.any() else n
+            stop = n if land_at_s is None else int(np.searchsorted(
+                log.t, land_at_s))
+            free = np.ones(n, dtype=bool)
+            free[start:max(start, stop)] = False
+            # where the floor is not in force, a height below it counts
+            # as at the floor (the ground is not the filter's)
+            probe = pos.copy()
+            probe[free, 2] = np.maximum(probe[free, 2], floor)
+            out['floor_enforced_s'] = [float(log.t[min(start, n - 1)]),
+                                       float(log.t[min(stop, n) - 1])]
+            on = np.flatnonzero(pos[:, 2] <= ground_z_m + 1e-9)
+            on = on[on > start]
+            out['touchdown_speed_mps'] = (
+                float(-log.state[on[0] - 1, 5]) if len(on) else None)
+        fence = np.array([safe_set.fence_violation(p) for p in probe])
+        edge = np.array([safe_set.fence_margins(p).min() for p in probe])
+        clear = (np.array([safe_set.obstacle_clearances(p) for p in pos])
+                 if safe_set.obstacle_names() else np.full((n, 1), np.inf))
+        worst_clear = clear.min(axis=1)
+        out['max_fence_violation_m'] = float(fence.max())
+        out['min_obstacle_clearance_m'] = (float(worst_clear.min())
+                                           if safe_set.obstacle_names()
+                                           else None)
+        out['max_violation_m'] = float(max(fence.max(),
+                                           -min(worst_clear.min(), 0.0)))
+        out['min_margin_m'] = float(np.minimum(edge, worst_clear).min())
     return out

@@ -37,8 +37,10 @@ import os
 
 import numpy as np
 
-from .controllers import ConstantCommand, PDGains, PDTracker, SpiralReference
+from .controllers import (ConstantCommand, PDGains, PDTracker, SpiralReference,
+                          WaypointReference)
 from ..filter.barriers import BarrierGains, SafeBox
+from ..filter.safe_set import Geofence, Obstacles
 from ..filter.safety_filter import FilterConfig
 from ..model.actuator import ACTUATORS
 from ..model.dynamics import State
@@ -46,7 +48,7 @@ from ..model.vehicle import _one_of, _scalar, _set_scalar, _vec, VehicleParams
 
 PACKAGE = 'quad_cbf_ros'
 BUILTIN_SCENARIOS = ('spiral', 'barrel_roll', 'spiral_paper',
-                     'barrel_roll_paper')
+                     'barrel_roll_paper', 'obstacles', 'takeoff_land')
 
 
 def config_dir():
@@ -120,11 +122,14 @@ class NominalSpec:
     reference: SpiralReference = field(default_factory=SpiralReference)
     gains: PDGains = field(default_factory=PDGains)
     command: tuple = (19.67, 0.0, -5.13, 0.0)
+    #: a waypoint path the PD tracker follows instead of the spiral
+    path: object = None
 
     def build(self, vehicle):
         """Return the controller, a callable ``(t, x) -> u``."""
         if self.kind == 'pd_tracker':
-            return PDTracker(self.reference, self.gains, vehicle)
+            ref = self.path if self.path is not None else self.reference
+            return PDTracker(ref, self.gains, vehicle)
         return ConstantCommand(self.command, vehicle)
 
 
@@ -139,11 +144,17 @@ class Plant:
         The true mass and every inertia are the vehicle's times this.
     external_force_n : tuple of 3 floats
         A constant external force on the vehicle (wind), world frame, N.
+    ground_z_m : float or None
+        Height of the vehicle's centre standing on flat ground (m); None
+        (default): no ground. A vehicle that reaches it stops there (a
+        perfectly inelastic contact: velocity and body rates zero) until
+        its thrust lifts it.
 
     """
 
     mass_scale: float = 1.0
     external_force_n: tuple = (0.0, 0.0, 0.0)
+    ground_z_m: object = None
 
     def __post_init__(self):
         """Validate the fields; raise ValueError naming them."""
@@ -151,6 +162,9 @@ class Plant:
         if scale <= 0.0:
             raise ValueError(f'mass_scale: expected a value > 0, got {scale!r}')
         object.__setattr__(self, 'mass_scale', scale)
+        if self.ground_z_m is not None:
+            object.__setattr__(self, 'ground_z_m',
+                               _scalar('ground_z_m', self.ground_z_m))
         object.__setattr__(self, 'external_force_n',
                            _vec('external_force_n', self.external_force_n, 3))
 
@@ -185,10 +199,16 @@ class Scenario:
     filter_config: FilterConfig = field(default_factory=FilterConfig)
     nominal: NominalSpec = field(default_factory=NominalSpec)
     plant: Plant = field(default_factory=Plant)
+    #: the time (s) the filter is told to land (``SafetyFilter.set_landing``);
+    #: None: never
+    land_at_s: object = None
 
     def __post_init__(self):
         """Validate the timing fields and the actuator."""
         _one_of('actuator', self.actuator, ACTUATORS)
+        if self.land_at_s is not None:
+            object.__setattr__(self, 'land_at_s',
+                               _scalar('land_at_s', self.land_at_s))
         for name in ('duration_s', 'control_rate_hz', 'physics_rate_hz'):
             _set_scalar(self, name, 0.0)
         ratio = self.physics_rate_hz / self.control_rate_hz
@@ -197,6 +217,18 @@ class Scenario:
                 'physics_rate_hz: expected an integer multiple of '
                 f'control_rate_hz, got {self.physics_rate_hz!r} for '
                 f'{self.control_rate_hz!r}')
+
+    def safe_set(self):
+        """
+        Return the set a run is scored against (.safe_set.SafeSet).
+
+        The filter's fence and obstacles with the vehicle's radius, without
+        the filter's own ``margin_m``.
+        """
+        from ..filter.safe_set import SafeSet
+        cfg = self.filter_config
+        return SafeSet(cfg.box, cfg.geofence, cfg.obstacles,
+                       cfg.vehicle.radius_m)
 
     @property
     def substeps(self):
@@ -263,6 +295,13 @@ def filter_config_from_dict(data, vehicle, path='filter'):
     box = _build(SafeBox, path, box, rename={'min_m': 'min', 'max_m': 'max'},
                  label='safe_box')
     gains = _build(BarrierGains, path, data.pop('gains', None), label='gains')
+    # Geofence and Obstacles name their fields 'geofence.z_min_m', ...
+    if 'geofence' in data:
+        data['geofence'] = _build(Geofence, path, data['geofence'],
+                                  label='geofence')
+    if 'obstacles' in data:
+        data['obstacles'] = _build(Obstacles, path, data['obstacles'],
+                                   label='obstacles')
     try:
         return FilterConfig(box=box, gains=gains, vehicle=vehicle, **data)
     except ValueError as exc:
@@ -275,14 +314,15 @@ def scenario_from_dict(data, source='<dict>'):
     sc = data['scenario'] or {}
     _check_keys('scenario', sc, {'name', 'duration_s', 'control_rate_hz',
                                  'physics_rate_hz', 'actuator', 'plant', 'vehicle',
-                                 'initial_state', 'filter', 'nominal'})
+                                 'initial_state', 'filter', 'nominal',
+                                 'land_at_s'})
     vehicle = _build(VehicleParams, 'scenario.vehicle', sc.get('vehicle'))
     state = _state_from('scenario.initial_state', sc.get('initial_state'))
     fcfg = filter_config_from_dict(sc.get('filter'), vehicle,
                                    'scenario.filter')
     nom = dict(sc.get('nominal') or {})
     _check_keys('scenario.nominal', nom, {'type', 'reference', 'gains',
-                                          'command'})
+                                          'command', 'path'})
     kind = nom.get('type', 'pd_tracker')
     if kind not in ('pd_tracker', 'constant'):
         raise ValueError("scenario.nominal.type: expected 'pd_tracker' or "
@@ -292,13 +332,16 @@ def scenario_from_dict(data, source='<dict>'):
         reference=_build(SpiralReference, 'scenario.nominal.reference',
                          nom.get('reference')),
         gains=_build(PDGains, 'scenario.nominal.gains', nom.get('gains')),
-        command=tuple(nom.get('command', NominalSpec.command)))
+        command=tuple(nom.get('command', NominalSpec.command)),
+        path=(None if nom.get('path') is None else
+              _build(WaypointReference, 'scenario.nominal.path', nom['path'])))
     try:
         spec.build(vehicle)
     except ValueError as exc:
         raise ValueError(f'scenario.nominal.{exc}') from None
     kw = {k: sc[k] for k in ('name', 'duration_s', 'control_rate_hz',
-                             'physics_rate_hz', 'actuator') if k in sc}
+                             'physics_rate_hz', 'actuator', 'land_at_s')
+          if k in sc}
     try:
         return Scenario(vehicle=vehicle, initial_state=state,
                         filter_config=fcfg, nominal=spec,

@@ -68,7 +68,12 @@ def run_offline(scenario, progress=None, safety_filter=None):
             return x
     step = filt.step
     every = max(1, n // 100)
+    ground = scenario.plant.ground_z_m
+    land_at = scenario.land_at_s
     for k, t_k in enumerate(t.tolist()):
+        if land_at is not None and t_k >= land_at:
+            filt.set_landing(True)
+            land_at = None
         u0 = nominal(t_k, x)
         res = step(x, u0, t_s=t_k)
         states[k] = x
@@ -78,9 +83,25 @@ def run_offline(scenario, progress=None, safety_filter=None):
         status[k] = res.status.value
         ftime[k] = res.solve_time_s
         x = advance(x, res.command, sub)
+        if ground is not None and x[2] < ground:
+            x = on_ground(x, ground)
         if progress is not None and (k % every == 0 or k == n - 1):
             progress((k + 1) * dt_c, scenario.duration_s)
     return RunLog(t, states, u_nom, u_safe, slack, status, ftime)
+
+
+def on_ground(x, ground_z_m):
+    """
+    Return the state x (13,) stopped by flat ground at ``ground_z_m`` (m).
+
+    A perfectly inelastic contact: the centre on the ground, velocity and
+    body rates zero, the attitude kept.
+    """
+    x = np.array(x, dtype=float)
+    x[2] = ground_z_m
+    x[3:6] = 0.0
+    x[10:13] = 0.0
+    return x
 
 
 def timed_run_offline(scenario, progress=None):
