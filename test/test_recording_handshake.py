@@ -39,6 +39,8 @@ def start_filter(ns, stats, log, extra):
     return subprocess.Popen(
         [sys.executable, '-c', code, '--ros-args', '-r', f'__ns:=/{ns}',
          '-p', 'diagnostics_period_s:=0.02', '-p', 'status_marker_period_s:=0.0',
+         # the node starts only on a fence somebody gave it
+         '-p', 'safe_box.min:=[-1.0,-1.0,2.0]', '-p', 'safe_box.max:=[1.0,1.0,6.0]',
          *extra], env=env, stdout=log, stderr=subprocess.STDOUT,
         stdin=subprocess.DEVNULL, start_new_session=True)
 
