@@ -9,7 +9,6 @@ vehicle against the set itself.
 """
 
 import itertools
-import math
 
 import numpy as np
 import pytest
@@ -207,8 +206,8 @@ def test_a_rectangle_fence_filters_like_the_box():
         if ra.guarantee and rb.guarantee:
             compared += 1
             assert np.allclose(ra.command, rb.command, atol=2e-5), (ra.command, rb.command)
-            assert ra.status is rb.status or FilterStatus.PASS_THROUGH not in (ra.status,
-                                                                              rb.status)
+            assert ra.status is rb.status or FilterStatus.PASS_THROUGH not in (
+                ra.status, rb.status)
     assert compared > 150
 
 
