@@ -606,7 +606,20 @@ signal.signal(signal.SIGTERM, handler)
 signal.signal(signal.SIGINT, handler)
 executor = MultiThreadedExecutor(num_threads=3)
 executor.add_node(node)
-spinner = threading.Thread(target=executor.spin, daemon=True)
+
+
+def spin():
+    # not executor.spin() in a daemon thread: Executor.shutdown() neither
+    # waits for it nor for the callbacks in flight (rclpy 7.1: its wait is
+    # skipped), so rclpy was torn down, and the interpreter finalized, while
+    # that thread was still inside rcl's wait: 'terminate called without an
+    # active exception' at exit, or 'cannot use Destroyable' in the thread.
+    # A loop of our own, joined before anything is destroyed.
+    while not stop.is_set():
+        executor.spin_once(timeout_sec=0.05)
+
+
+spinner = threading.Thread(target=spin)
 spinner.start()
 msgs = {t: make_message(s[2], 7) for t, s in spec.items()}
 i = 0
@@ -619,6 +632,7 @@ while not stop.is_set():
             total = sum(written.values())
         print('PROGRESS', total, flush=True)
     time.sleep(0.001)
+spinner.join()
 executor.shutdown()
 node.destroy_node()
 rclpy.shutdown()
