@@ -33,3 +33,9 @@
     gains.att_freq_rps: [12.0, 12.0, 4.0]
     # Attitude loop damping ratio.
     gains.att_damping: 0.9
+    # Waypoints [x1, y1, z1, x2, ...], m, world: the tracker follows the straight segments from the first (at t = 0) at path.speed_mps, then holds the last; [] (default): the spiral of reference.*.
+    path.waypoints_m: []
+    # Speed along the waypoint path, m/s (> 0).
+    path.speed_mps: 0.5
+    # Yaw reference along the waypoint path, rad.
+    path.yaw_rad: 0.0

@@ -59,3 +59,13 @@
     world_frame: 'world'
     # Odometry child_frame_id.
     body_frame: 'base_link'
+    # true: flat ground at ground_z_m (the offline contact: a centre below it is put on it at rest after each control step).
+    ground_contact: false
+    # Height of the vehicle's centre standing on the ground, m (with ground_contact; the start may stand on it, not below).
+    ground_z_m: 0.0
+    # Lockstep: before the first tick at or after the i-th of these simulation times (ascending, s), wait until resume_count >= i.
+    pause_at_s: []
+    # Wall time to wait at a pause, s; then go on.
+    pause_timeout_s: 30.0
+    # Runtime: how many pauses may be left behind (set by the orchestrator once it has done what the pause is for).
+    resume_count: 0

@@ -18,7 +18,16 @@ The ROS backend of ``quad_cbf_run``: start the graph, run, record, stop.
    ``log.csv`` from the topics afterwards;
 4. starts the simulator only when every endpoint is matched, shows progress
    in simulation time, and stops everything (SIGINT, then SIGTERM, then
-   SIGKILL) when the simulator finishes, a node dies, or the run stalls.
+   SIGKILL) when the simulator finishes, a node dies, or the run stalls;
+5. carries out the scenario's timed parameter changes
+   (:func:`timed_parameter_events`: ``land_at_s`` sets the filter's
+   ``geofence.land``) at exactly their tick: the simulator pauses there
+   (its ``pause_at_s``) once the filter has answered the tick before, the
+   change is made through the node's SetParameters service, and the
+   simulator is let go on (its ``resume_count``); each change is recorded
+   with its simulation and wall time (``parameter_events`` of the metrics),
+   and the filter's fence modes as its ``cbf_status`` reports them
+   (``fence_modes``).
 
 DDS stays on this machine: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
 ``ROS_DOMAIN_ID`` of its own are set unless the user set them.
@@ -127,6 +136,38 @@ def _ros_list(values):
     return [float(v) for v in values]
 
 
+def land_tick(scenario):
+    """
+    Return the control step k the filter is told to land at, or None.
+
+    The first ``k`` with ``k dt >= land_at_s`` (``dt = 1 / control_rate_hz``),
+    the offline loop's test; None without ``land_at_s`` or when it is past
+    the end of the run.
+    """
+    land = scenario.land_at_s
+    if land is None:
+        return None
+    dt = 1.0 / scenario.control_rate_hz
+    k = max(0, int(land * scenario.control_rate_hz) - 1)
+    while k * dt < land:
+        k += 1
+    return k if k < scenario.steps else None
+
+
+def timed_parameter_events(scenario):
+    """
+    Return the scenario's parameter changes during a run.
+
+    ``[(tick k, node name, {parameter: value})]``, in order: ``land_at_s``
+    sets ``geofence.land`` of cbf_filter at :func:`land_tick` (from tick 0
+    it is in the filter's parameter file instead, not an event).
+    """
+    k = land_tick(scenario)
+    if not k:
+        return []
+    return [(k, 'cbf_filter', {'geofence.land': True})]
+
+
 def node_parameters(scenario):
     """Return {node name: parameter dict} for the scenario's graph."""
     from .nodes.common import VEHICLE_BODY, VEHICLE_FILTER, vehicle_to_parameters
@@ -148,6 +189,8 @@ def node_parameters(scenario):
         'geofence.ground_z_m': fence.ground_z_m,
         'geofence.touchdown_speed_mps': fence.touchdown_speed_mps,
         'geofence.floor_auto_enable': fence.floor_auto_enable,
+        # landing from the first step; a later land_at_s is a timed event
+        'geofence.land': land_tick(scenario) == 0,
         'obstacles.spheres_m': _ros_list(cfg.obstacles.spheres_m),
         'obstacles.cylinders_m': _ros_list(cfg.obstacles.cylinders_m),
         'gains.p_xy': _ros_list(cfg.gains.p_xy),
@@ -190,6 +233,13 @@ def node_parameters(scenario):
         'control_rate_hz': scenario.control_rate_hz,
         'lockstep': True,
         'duration_s': float(scenario.duration_s),
+        'ground_contact': scenario.plant.ground_z_m is not None,
+        'ground_z_m': (0.0 if scenario.plant.ground_z_m is None
+                       else float(scenario.plant.ground_z_m)),
+        # the simulator stands still before each timed event's tick
+        # (half a tick early: its first tick k with k dt >= this is k)
+        'pause_at_s': [(k - 0.5) / scenario.control_rate_hz
+                       for k, _, _ in timed_parameter_events(scenario)],
     })
     nom = scenario.nominal
     if nom.kind == 'pd_tracker':
@@ -205,7 +255,13 @@ def node_parameters(scenario):
             'gains.kd_pos': _ros_list(g.kd_pos),
             'gains.att_freq_rps': _ros_list(g.att_freq_rps),
             'gains.att_damping': g.att_damping,
+            # [] (the spiral of reference.*) unless the scenario has a path
+            'path.waypoints_m': ([] if nom.path is None
+                                 else _ros_list(nom.path.waypoints_m)),
         })
+        if nom.path is not None:
+            nominal['path.speed_mps'] = nom.path.speed_mps
+            nominal['path.yaw_rad'] = nom.path.yaw_rad
         nominal_name = 'pd_tracker'
     else:
         nominal = dict(vehicle, use_sim_time=True,
@@ -455,6 +511,118 @@ class _Recorder:
         return [deserialize_message(d, cls) for d in self.raw[rel]]
 
 
+class _ParameterEvents:
+    """
+    The scenario's timed parameter changes, made while the simulator pauses.
+
+    For each event ``(k, node, values)`` of :func:`timed_parameter_events`
+    the simulator stands still before tick k (``pause_at_s``); once the
+    filter's answer to tick k - 1 is recorded, :meth:`poll` sets
+    ``values`` on ``node`` through its SetParameters service, waits for the
+    answer and sets the simulator's ``resume_count``: the change is in
+    force from tick k, as the offline loop makes it. The service calls are
+    spun on a node of their own (the recorder's wait set takes only its
+    subscriptions); the recorder's queues hold what arrives meanwhile.
+    """
+
+    #: wall time (s) to wait for a node's parameter service to answer
+    CALL_TIMEOUT_S = 10.0
+
+    def __init__(self, context, namespace, events, period_ns):
+        """Create the service clients of the nodes the events change."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.executors import SingleThreadedExecutor
+        self.events = list(events)
+        self.period_ns = period_ns
+        self.done = []
+        if not self.events:
+            return
+        import rclpy
+        self.node = rclpy.create_node('quad_cbf_run_events', context=context,
+                                      namespace=namespace,
+                                      start_parameter_services=False)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        names = {name for _, name, _ in self.events} | {'quad_sim'}
+        self.clients = {name: self.node.create_client(SetParameters,
+                                                      f'{name}/set_parameters')
+                        for name in names}
+        self.resumed = 0
+
+    def ready(self):
+        """Tell whether the services of the nodes the events change are up."""
+        return all(self.clients[name].service_is_ready() for _, name, _ in self.events)
+
+    def _call(self, name, values):
+        """Set ``values`` on node ``name``; return (successful, reason)."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+        req = SetParameters.Request()
+        req.parameters = [Parameter(k, value=v).to_parameter_msg()
+                          for k, v in values.items()]
+        client = self.clients[name]
+        if not client.wait_for_service(timeout_sec=self.CALL_TIMEOUT_S):
+            return False, f'{name} offers no set_parameters service'
+        future = client.call_async(req)
+        self.executor.spin_until_future_complete(future, timeout_sec=self.CALL_TIMEOUT_S)
+        if not future.done():
+            return False, f'no answer from {name} within {self.CALL_TIMEOUT_S} s'
+        results = future.result().results
+        bad = [r.reason for r in results if not r.successful]
+        return not bad, '; '.join(bad)
+
+    def poll(self, answered_ns):
+        """
+        Make the next change if the filter has answered the tick before it.
+
+        ``answered_ns``: the newest wrench_safe stamp recorded. Returns a
+        note for each change made (failed ones say so).
+        """
+        notes = []
+        while self.events and answered_ns >= (self.events[0][0] - 1) * self.period_ns:
+            k, name, values = self.events.pop(0)
+            t0 = time.perf_counter()
+            ok, reason = self._call(name, values)
+            self.resumed += 1
+            resumed, why = self._call('quad_sim', {'resume_count': self.resumed})
+            record = {'tick': k, 't_s': k * self.period_ns * 1e-9, 'node': name,
+                      'parameters': values, 'successful': ok,
+                      'wall_ms': (time.perf_counter() - t0) * 1e3,
+                      'simulator_resumed': resumed}
+            if reason:
+                record['reason'] = reason
+            self.done.append(record)
+            text = (f'set {values} on {name} at {record["t_s"]:.3f} s simulation time'
+                    + ('' if ok else f' FAILED: {reason}'))
+            if not resumed:
+                text += f'; the simulator did not take resume_count: {why}'
+            notes.append(text)
+        return notes
+
+    def close(self):
+        """Release the clients' node."""
+        if getattr(self, 'node', None) is not None:
+            self.executor.shutdown()
+            self.node.destroy_node()
+            self.node = None
+
+
+def fence_mode_changes(status):
+    """
+    Return ``[[t_s, mode], ...]``: the filter's fence mode where it changes.
+
+    ``status``: {stamp ns: the step's DiagnosticStatus} (its ``fence_mode``
+    key, as cbf_status reports it), taken in stamp order: the first entry
+    is the mode of the first step.
+    """
+    out = []
+    for t in sorted(status):
+        mode = next((kv.value for kv in status[t].values if kv.key == 'fence_mode'), None)
+        if mode is not None and (not out or out[-1][1] != mode):
+            out.append([t * 1e-9, mode])
+    return out
+
+
 def _message_class(type_name):
     pkg, _, name = type_name.split('/')
     mod = __import__(f'{pkg}.msg', fromlist=[name])
@@ -462,7 +630,12 @@ def _message_class(type_name):
 
 
 def build_log(recorder):
-    """Build the RunLog from the recorded topics, one row per odom tick."""
+    """
+    Build the RunLog from the recorded topics, one row per odom tick.
+
+    Returns ``(log, incomplete rows, fence mode changes)`` (the last from
+    cbf_status, :func:`fence_mode_changes`).
+    """
     from .core.scenarios.runlog import RunLog
     from .nodes.common import odometry_to_state, stamp_to_ns, wrench_to_command
     odom = {stamp_to_ns(m.header.stamp): m for m in recorder.messages('odom')}
@@ -498,7 +671,7 @@ def build_log(recorder):
         else:
             log.status[i] = 'unknown'
     incomplete = len(odom) - n
-    return log, incomplete
+    return log, incomplete, fence_mode_changes(status)
 
 
 def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
@@ -558,6 +731,9 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                              namespace=('/' + ns) if ns else None,
                              start_parameter_services=False)
     rec = _Recorder(node, bag, {resolved[t] for t in record})
+    period_ns = int(round(1e9 / scenario.control_rate_hz))
+    events = _ParameterEvents(context, ('/' + ns) if ns else None,
+                              timed_parameter_events(scenario), period_ns)
     executor = rec                    # the node has nothing but these subscriptions
     # the log needs the first four; odom is subscribed last (see below);
     # /diagnostics always, recorded or not: the filter's start-up handshake
@@ -597,7 +773,8 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         # wait until the filter and the nominal node are up and matched
         need = {resolved['wrench_nominal']: (1, 2), resolved['wrench_safe']: (1, 1),
                 resolved['cbf_status']: (1, 1)}
-        _wait_graph(node, executor, children, need, startup_timeout_s, interrupted)
+        _wait_graph(node, executor, children, need, startup_timeout_s, interrupted,
+                    ready=events.ready)
         # odom last: the simulator starts once it sees its three subscribers
         # (nominal, filter, recorder), i.e. once the whole graph is matched
         rec.subscribe('odom', resolved['odom'])
@@ -623,6 +800,14 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                 executor.spin_once(timeout_sec=left)
             if interrupted:
                 raise RunFailed(f'interrupted by signal {interrupted[0]}')
+            if events.events and rec.raw['wrench_safe']:
+                # CDR: 4-byte header, then the header's stamp (int32 sec, uint32 ns)
+                data = rec.raw['wrench_safe'][-1]
+                answered = (int.from_bytes(data[4:8], 'little', signed=True) * 1_000_000_000
+                            + int.from_bytes(data[8:12], 'little'))
+                for text in events.poll(answered):
+                    if on_event is not None:
+                        on_event(text)
             code = sim.poll()
             if code is not None:
                 if code != 0:
@@ -695,6 +880,7 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
             bag.close()
         for c in children:
             c.close()
+        events.close()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     wall = time.perf_counter() - t_start
@@ -717,8 +903,15 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
     extra['node_failures'] = failures
     extra['filter_restarts'] = sum(1 for c in children if c.name == 'cbf_filter') - 1
     extra['events'] = notes
-    log, incomplete = build_log(rec)
+    log, incomplete, modes = build_log(rec)
     extra['incomplete_rows'] = incomplete
+    if modes and (len(modes) > 1 or modes[0][1] != 'fenced'):
+        extra['fence_modes'] = modes
+    if events.done or events.events:
+        extra['parameter_events'] = events.done
+        extra['parameter_events_missed'] = [
+            {'tick': k, 'node': name, 'parameters': values}
+            for k, name, values in events.events]
     if failure is None and failures:
         failure = RunDegraded('; '.join(notes))
     if failure is not None:
@@ -729,8 +922,8 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
     return log, wall, extra
 
 
-def _wait_graph(node, executor, children, need, timeout_s, interrupted):
-    """Spin until every topic has its (publishers, subscribers) counts."""
+def _wait_graph(node, executor, children, need, timeout_s, interrupted, ready=None):
+    """Spin until every topic has its (publishers, subscribers) counts (and ``ready()``)."""
     deadline = time.monotonic() + timeout_s
     while True:
         executor.spin_once(timeout_sec=0.05)
@@ -742,7 +935,7 @@ def _wait_graph(node, executor, children, need, timeout_s, interrupted):
                                 f'{c.poll()}):\n' + c.tail())
         ok = all(node.count_publishers(t) >= p and node.count_subscribers(t) >= s
                  for t, (p, s) in need.items())
-        if ok:
+        if ok and (ready is None or ready()):
             return
         if time.monotonic() > deadline:
             state = {t: (node.count_publishers(t), node.count_subscribers(t))

@@ -1,7 +1,9 @@
 """
 The paper's two nominal controllers as ROS 2 nodes.
 
-* ``pd_tracker``: the cascaded PD tracker of the spiral (Section IV-A).
+* ``pd_tracker``: the cascaded PD tracker of the spiral (Section IV-A), or
+  of a waypoint path when ``path.waypoints_m`` is given (the core's
+  :class:`~quad_cbf_ros.core.scenarios.controllers.WaypointReference`).
 * ``barrel_roll``: the constant barrel-roll command (Section IV-B).
 
 Both answer every ``odom`` message with one ``wrench_nominal`` carrying that
@@ -13,14 +15,18 @@ messages, without building rclpy message objects on every tick.
 """
 
 from .cdr import parse_odometry, WrenchWriter
-from .common import (as_float, as_floats, as_list, as_str, COMMAND_QOS, declare_all, InputRejected,
-                     ODOM_QOS, odometry_fields_to_state, ParameterError, run_node, VEHICLE_BODY,
-                     vehicle_from_parameters, vehicle_parameters, write_stats)
+from .common import (as_double_array, as_float, as_floats, as_list, as_str, COMMAND_QOS,
+                     declare_all, InputRejected, ODOM_QOS, odometry_fields_to_state,
+                     ParameterError, run_node, VEHICLE_BODY, vehicle_from_parameters,
+                     vehicle_parameters, write_stats)
 from ..core.scenarios.controllers import (BARREL_ROLL_COMMAND, ConstantCommand, PDGains, PDTracker,
-                                          SpiralReference)
+                                          SpiralReference, WaypointReference)
 
 _R = SpiralReference()
 _G = PDGains()
+_W = WaypointReference()
+#: the pd_tracker's lists that may be empty: declared as double arrays
+PD_DOUBLE_ARRAYS = ('path.waypoints_m',)
 
 VEHICLE_PARAMETERS = {
     **vehicle_parameters(VEHICLE_BODY),
@@ -36,6 +42,12 @@ PD_PARAMETERS = dict(VEHICLE_PARAMETERS, **{
     'gains.kd_pos': (as_list(_G.kd_pos), 'Velocity D gains, 1/s.'),
     'gains.att_freq_rps': (as_list(_G.att_freq_rps), 'Attitude loop natural frequencies, rad/s.'),
     'gains.att_damping': (_G.att_damping, 'Attitude loop damping ratio.'),
+    'path.waypoints_m': ([], 'Waypoints [x1, y1, z1, x2, ...], m, world: the tracker follows '
+                             'the straight segments from the first (at t = 0) at '
+                             'path.speed_mps, then holds the last; [] (default): the spiral '
+                             'of reference.*.'),
+    'path.speed_mps': (_W.speed_mps, 'Speed along the waypoint path, m/s (> 0).'),
+    'path.yaw_rad': (_W.yaw_rad, 'Yaw reference along the waypoint path, rad.'),
 })
 BARREL_PARAMETERS = dict(VEHICLE_PARAMETERS, **{
     'command': (as_list(BARREL_ROLL_COMMAND),
@@ -43,9 +55,28 @@ BARREL_PARAMETERS = dict(VEHICLE_PARAMETERS, **{
 })
 
 
+def path_from_parameters(v):
+    """
+    Return the WaypointReference of the path.* values, or None (the spiral).
+
+    Validated by the core's WaypointReference (raises ParameterError naming
+    the parameter): a multiple of 3 finite numbers, a speed > 0.
+    """
+    points = as_double_array('path.waypoints_m', v['path.waypoints_m'])
+    speed = as_float('path.speed_mps', v['path.speed_mps'])
+    yaw = as_float('path.yaw_rad', v['path.yaw_rad'])
+    if not points:
+        return None
+    try:
+        return WaypointReference(tuple(points), speed, yaw)
+    except ValueError as exc:
+        raise ParameterError(f'parameter path.{exc}') from None
+
+
 def pd_controller_from_parameters(v):
     """Build the PDTracker from parameter values (raises ParameterError)."""
     veh = vehicle_from_parameters(v)
+    path = path_from_parameters(v)
     try:
         ref = SpiralReference(*(as_float(f'reference.{k}', v[f'reference.{k}'])
                                 for k in ('radial_rate_mps', 'angular_rate_rps',
@@ -58,7 +89,7 @@ def pd_controller_from_parameters(v):
         raise
     except ValueError as exc:
         raise ParameterError(f'parameter gains.{exc}') from None
-    return PDTracker(ref, gains, veh)
+    return PDTracker(ref if path is None else path, gains, veh)
 
 
 def barrel_controller_from_parameters(v):
@@ -67,7 +98,7 @@ def barrel_controller_from_parameters(v):
     return ConstantCommand(as_floats('command', v['command'], 4), veh)
 
 
-def _make(name, spec, build):
+def _make(name, spec, build, double_arrays=()):
     def make_node(**node_kwargs):
         from geometry_msgs.msg import WrenchStamped
         from nav_msgs.msg import Odometry
@@ -78,7 +109,7 @@ def _make(name, spec, build):
 
             def __init__(self):
                 super().__init__(name, **node_kwargs)
-                values = declare_all(self, spec)
+                values = declare_all(self, spec, double_arrays)
                 self._controller = build(values)
                 self._frame = as_str('body_frame', values['body_frame'])
                 self._writer = WrenchWriter(self._frame)
@@ -111,7 +142,8 @@ def _make(name, spec, build):
     return make_node
 
 
-make_pd_tracker = _make('pd_tracker', PD_PARAMETERS, pd_controller_from_parameters)
+make_pd_tracker = _make('pd_tracker', PD_PARAMETERS, pd_controller_from_parameters,
+                        PD_DOUBLE_ARRAYS)
 make_barrel_roll = _make('barrel_roll', BARREL_PARAMETERS,
                          barrel_controller_from_parameters)
 

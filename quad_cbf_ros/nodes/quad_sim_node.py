@@ -24,6 +24,22 @@ free-running
     Steps in real time (scaled by ``real_time_factor``) on a wall timer,
     applying the newest ``wrench_safe``; for outside controllers.
 
+Ground
+    With ``ground_contact`` the world has flat ground at ``ground_z_m``
+    (the height of the centre standing on it): the offline simulation's
+    contact (``core.scenarios.simulation.on_ground``, after every control
+    step: a centre below it is put on it at rest). The vehicle may start
+    standing on it.
+Pauses (lockstep)
+    Before publishing the first tick at or after each time of
+    ``pause_at_s`` (the i-th, counting from 1) the simulator waits (wall
+    clock, ``pause_timeout_s``) until its runtime parameter
+    ``resume_count`` is at least i: whoever set the pause (the
+    orchestrator, landing the filter at ``land_at_s``) changes the graph
+    while the simulation stands between two ticks, and the change takes
+    effect at exactly that tick. On a timeout it warns, counts a
+    ``pause_timeouts`` and goes on.
+
 With ``duration_s`` > 0 the node stops after that much simulated time and
 exits with code 0, once every subscriber has acknowledged its last odometry
 and ``/clock`` (at most ``ACK_TIMEOUT_S``).
@@ -36,10 +52,11 @@ message objects on every tick.
 import time
 
 from .cdr import ClockWriter, OdometryWriter, parse_wrench
-from .common import (as_bool, as_float, as_floats, as_int, as_str, CLOCK_QOS, COMMAND_QOS,
-                     declare_all, InputRejected, ODOM_QOS, ParameterError, run_node,
-                     state_to_odometry_fields, vehicle_from_parameters, vehicle_parameters,
-                     VEHICLE_ROTORS, wrench_fields_to_command, write_stats)
+from .common import (as_bool, as_double_array, as_float, as_floats, as_int, as_str, CLOCK_QOS,
+                     COMMAND_QOS, declare_all, InputRejected, ODOM_QOS, ParameterError,
+                     run_node, state_to_odometry_fields, vehicle_from_parameters,
+                     vehicle_parameters, VEHICLE_ROTORS, wrench_fields_to_command,
+                     write_stats)
 from ..core.model.actuator import ACTUATORS
 from ..core.model.dynamics import State
 
@@ -72,7 +89,18 @@ PARAMETERS = {
     'initial_command': ([0.0, 0.0, 0.0, 0.0], 'Command held until the first arrives.'),
     'world_frame': ('world', 'Odometry header.frame_id.'),
     'body_frame': ('base_link', 'Odometry child_frame_id.'),
+    'ground_contact': (False, 'true: flat ground at ground_z_m (the offline contact: a centre '
+                              'below it is put on it at rest after each control step).'),
+    'ground_z_m': (0.0, "Height of the vehicle's centre standing on the ground, m (with "
+                        'ground_contact; the start may stand on it, not below).'),
+    'pause_at_s': ([], 'Lockstep: before the first tick at or after the i-th of these '
+                       'simulation times (ascending, s), wait until resume_count >= i.'),
+    'pause_timeout_s': (30.0, 'Wall time to wait at a pause, s; then go on.'),
+    'resume_count': (0, 'Runtime: how many pauses may be left behind (set by the '
+                        'orchestrator once it has done what the pause is for).'),
 }
+#: the simulator's lists that may be empty: declared as double arrays
+DOUBLE_ARRAYS = ('pause_at_s',)
 
 
 def settings_from_parameters(v):
@@ -122,6 +150,22 @@ def settings_from_parameters(v):
                              f"got {s['actuator']!r}")
     s['world_frame'] = as_str('world_frame', v['world_frame'])
     s['body_frame'] = as_str('body_frame', v['body_frame'])
+    ground = as_float('ground_z_m', v['ground_z_m'])
+    s['ground_z_m'] = ground if as_bool('ground_contact', v['ground_contact']) else None
+    if s['ground_z_m'] is not None and state.position_m[2] < ground:
+        raise ParameterError(
+            'parameter initial_state.position_m: expected a start on or above the '
+            f'ground (ground_z_m {ground!r}), got z = {state.position_m[2]!r}')
+    pauses = as_double_array('pause_at_s', v['pause_at_s'])
+    if any(not (t >= 0.0 and t < float('inf')) for t in pauses) or pauses != sorted(pauses):
+        raise ParameterError('parameter pause_at_s: expected ascending times >= 0, '
+                             f'got {pauses!r}')
+    s['pause_at_s'] = pauses
+    s['pause_timeout_s'] = as_float('pause_timeout_s', v['pause_timeout_s'])
+    if s['pause_timeout_s'] <= 0.0:
+        raise ParameterError('parameter pause_timeout_s: expected a value > 0, got '
+                             f"{s['pause_timeout_s']!r}")
+    s['resume_count'] = as_int('resume_count', v['resume_count'])
     return s
 
 
@@ -141,12 +185,17 @@ def make_node(**node_kwargs):
 
         def __init__(self):
             super().__init__(NODE_NAME, **node_kwargs)
-            values = declare_all(self, PARAMETERS)
+            values = declare_all(self, PARAMETERS, DOUBLE_ARRAYS)
             s = self._s = settings_from_parameters(values)
             self._sim = PyBulletQuadSim(s['vehicle'], s['state'],
                                         physics_rate_hz=s['physics_rate_hz'],
                                         actuator=s['actuator'],
-                                        external_force_n=s['external_force_n'])
+                                        external_force_n=s['external_force_n'],
+                                        ground_z_m=s['ground_z_m'])
+            self._resume_count = s['resume_count']
+            self._pauses = list(s['pause_at_s'])    # still ahead
+            self._paused = 0                        # pauses reached
+            self.add_on_set_parameters_callback(self._on_set_parameters)
             self._x = self._sim.state()         # the state odometry reports next
             self._odom_pub = self.create_publisher(Odometry, 'odom', ODOM_QOS)
             self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
@@ -161,7 +210,8 @@ def make_node(**node_kwargs):
             self._u = np.array(s['initial_command'])
             self._latest = None                 # (stamp_ns, u) newest command
             self.counts = {'odom': 0, 'clock': 0, 'commands': 0, 'misses': 0,
-                           'rejected_command': 0, 'clipped': 0}
+                           'rejected_command': 0, 'clipped': 0, 'pauses': 0,
+                           'pause_timeouts': 0}
             self._last_warn = -1e9
             self.finished = False
             self._steps = (int(round(s['duration_s'] * s['control_rate_hz']))
@@ -170,6 +220,36 @@ def make_node(**node_kwargs):
                 f"{'lockstep' if s['lockstep'] else 'free-running'} at "
                 f"{s['control_rate_hz']:g} Hz control, {s['physics_rate_hz']:g} Hz "
                 f"physics, mass {s['vehicle'].mass_kg} kg")
+
+        def _on_set_parameters(self, params):
+            from rcl_interfaces.msg import SetParametersResult
+            for p in params:
+                if p.name == 'resume_count':
+                    try:
+                        self._resume_count = as_int('resume_count', p.value)
+                    except ParameterError as exc:
+                        return SetParametersResult(successful=False, reason=str(exc))
+            return SetParametersResult(successful=True)
+
+        def _pause_if_due(self, executor):
+            """Wait at a pause of pause_at_s until resume_count lets it go on."""
+            dt = 1.0 / self._s['control_rate_hz']
+            # the offline loop's test, t_k = k dt >= the time
+            if not self._pauses or self._k * dt < self._pauses[0]:
+                return
+            self._pauses.pop(0)
+            self._paused += 1
+            self.counts['pauses'] += 1
+            deadline = time.monotonic() + self._s['pause_timeout_s']
+            while self._resume_count < self._paused:
+                left = deadline - time.monotonic()
+                if left <= 0.0 or not self._rclpy.ok(context=self.context):
+                    self.counts['pause_timeouts'] += 1
+                    self.get_logger().warning(
+                        f'pause {self._paused} at {self._k * dt:.3f} s: not resumed within '
+                        f"{self._s['pause_timeout_s']} s; going on")
+                    return
+                executor.spin_once(timeout_sec=min(left, 0.05))
 
         def _on_cmd(self, data):
             stamp_ns, _, _, vals = parse_wrench(data)
@@ -248,6 +328,7 @@ def make_node(**node_kwargs):
             timeout = self._s['lockstep_timeout_s']
             while self._running():
                 t_ns = self._k * period
+                self._pause_if_due(executor)
                 self._publish(t_ns)
                 deadline = time.monotonic() + timeout
                 got = None

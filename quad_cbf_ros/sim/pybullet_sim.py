@@ -36,6 +36,12 @@ takes to make PyBullet simulate exactly eq. (1):
   does (0.102 > 0.039 + 0.051), so the exact diagonal is always set with
   ``changeDynamics`` after loading and read back.
 * Sleeping (deactivation) is disabled.
+* Ground (``ground_z_m``): flat ground with the offline simulation's
+  contact, :func:`quad_cbf_ros.core.scenarios.simulation.on_ground` (one
+  contact model): after each :meth:`PyBulletQuadSim.step` (a control step
+  in ``quad_sim``, as the offline loop checks after each control step) a
+  centre below the ground is put on it at rest, and the body is reset to
+  that state. The world has no ground body: nothing else touches.
 """
 
 import math
@@ -48,6 +54,7 @@ from .urdf import is_physical_inertia, write_quadrotor_urdf
 from ..core.model.actuator import make_actuator
 from ..core.model.dynamics import OMEGA, POS, QUAT, State, STATE_SIZE, VEL
 from ..core.model.rotation import rotation_matrix
+from ..core.scenarios.simulation import on_ground
 
 # Limit on every velocity coordinate (m/s, rad/s) instead of Bullet's 100.
 MAX_VELOCITY = 1e9
@@ -82,6 +89,9 @@ class PyBulletQuadSim:
         centre of mass).
     external_force_n : array_like of shape (3,)
         A constant force on the centre of mass (wind), world frame, N.
+    ground_z_m : float or None
+        Height of the centre standing on flat ground (m), None: no ground.
+        The initial state may stand on it (not below).
 
     Notes
     -----
@@ -91,13 +101,23 @@ class PyBulletQuadSim:
     """
 
     def __init__(self, vehicle, initial_state, physics_rate_hz=1000.0,
-                 actuator='rotors', external_force_n=(0.0, 0.0, 0.0)):
+                 actuator='rotors', external_force_n=(0.0, 0.0, 0.0),
+                 ground_z_m=None):
         """Connect a DIRECT physics client and load the vehicle."""
         rate = float(physics_rate_hz)
         if not math.isfinite(rate) or rate <= 0.0:
             raise ValueError('physics_rate_hz: expected a finite value > 0, '
                              f'got {physics_rate_hz!r}')
         x0 = _as_state_array(initial_state)
+        if ground_z_m is not None:
+            ground_z_m = float(ground_z_m)
+            if not math.isfinite(ground_z_m):
+                raise ValueError('ground_z_m: expected a finite height or None, '
+                                 f'got {ground_z_m!r}')
+            if x0[2] < ground_z_m:
+                raise ValueError(f'initial_state: the centre at z = {x0[2]!r} m is '
+                                 f'below the ground (ground_z_m {ground_z_m!r})')
+        self._ground = ground_z_m
         self._actuator = make_actuator(actuator, vehicle, 1.0 / rate)
         force = np.asarray(external_force_n, dtype=float).reshape(3)
         if not np.all(np.isfinite(force)):
@@ -175,6 +195,11 @@ class PyBulletQuadSim:
         return self._steps / self._rate_hz
 
     @property
+    def ground_z_m(self):
+        """Return the ground's height (m), or None when there is none."""
+        return self._ground
+
+    @property
     def client_id(self):
         """Return the PyBullet client id of this instance (None once closed)."""
         return self._client
@@ -198,15 +223,18 @@ class PyBulletQuadSim:
 
         """
         self._actuator.reset()
+        self._set_body(_as_state_array(state))
+        self._steps = 0
+
+    def _set_body(self, x):
+        """Put the body in state x (13,), the clock and the rotors as they are."""
         cid = self._cid()
-        x = _as_state_array(state)
         q = x[QUAT]
         omega_world = rotation_matrix(q) @ x[OMEGA]
         p.resetBasePositionAndOrientation(self._body, x[POS].tolist(), q.tolist(),
                                           physicsClientId=cid)
         p.resetBaseVelocity(self._body, x[VEL].tolist(), omega_world.tolist(),
                             physicsClientId=cid)
-        self._steps = 0
 
     def step(self, u, n_steps=1):
         """
@@ -224,7 +252,9 @@ class PyBulletQuadSim:
         Returns
         -------
         numpy.ndarray of shape (13,)
-            The state after the last step.
+            The state after the last step; with a ground, stopped on it
+            (:func:`~quad_cbf_ros.core.scenarios.simulation.on_ground`) when
+            the centre ended below it, and the body reset to that state.
 
         """
         self._cid()                       # raises once closed
@@ -240,7 +270,13 @@ class PyBulletQuadSim:
             self._step_rotors(self._actuator.thrusts(u, n))
         else:
             self._step_wrench(self._actuator.wrenches(u, n))
-        return self.state()
+        x = self.state()
+        if self._ground is not None and x[2] < self._ground:
+            x = on_ground(x, self._ground)
+            self._set_body(x)
+            # what PyBullet holds now (its quaternion normalised as state() does)
+            x = self.state()
+        return x
 
     def _step_wrench(self, wrenches):
         """Apply each row [f_T, tau] (body) at the centre of mass for a step."""
