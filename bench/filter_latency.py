@@ -1,7 +1,7 @@
 """
 Time the CBF safety filter's step, and the same QP written naively in cvxpy.
 
-Two scenarios are run offline once each, and their (state, time, nominal
+Three scenarios are run offline once each, and their (state, time, nominal
 command) triples are then fed, in order (warm starts and the observer are
 part of the real use), to a full ``SafetyFilter.step(x, u0, t_s=t)`` (rows,
 observer, solves, checks, result) for each solver configuration, after a
@@ -11,7 +11,12 @@ warm-up pass over the same data:
   disturbance observer fed the state's time, ``solver='dense'``) on the
   rotor-level spiral; the headline numbers and the goals are this one's;
 * ``spiral_paper``: the paper's configuration (the input box, OSQP with the
-  DAQP rescue, as config/spiral_paper.yaml pins it) on the paper's spiral.
+  DAQP rescue, as config/spiral_paper.yaml pins it) on the paper's spiral;
+* ``fence6_obstacles4`` (bench/scenarios/): the default configuration on
+  rotors with a 6-edge polygon fence, two pillars and two spheres on the
+  PD tracker's waypoint path (issue 17's speed goal: median <= 50 us, p99
+  <= 150 us); its own configuration only, no cvxpy baseline (the naive QP
+  knows the box alone).
 
 Each scenario is timed as its YAML configures it (``scenario``) and with
 the other solvers: ``dense``, ``osqp`` (with the exact DAQP rescue),
@@ -66,7 +71,15 @@ from quad_cbf_ros.core.scenarios.simulation import run_offline  # noqa: E402
 
 #: The scenarios: name -> the configuration its YAML gives is the one of
 #: the row 'scenario'.
-SCENARIOS = ('spiral', 'spiral_paper')
+SCENARIOS = ('spiral', 'spiral_paper', 'fence6_obstacles4')
+#: scenarios that are not the package's: name -> YAML file
+SCENARIO_FILES = {'fence6_obstacles4': os.path.join(
+    os.path.dirname(os.path.abspath(__file__)), 'scenarios',
+    'fence6_obstacles4.yaml')}
+#: scenarios timed in their own configuration only, without the naive
+#: cvxpy baseline (which knows the box alone), and their goals (issue 17:
+#: a 6-edge fence and 4 obstacles on rotors)
+SCENARIO_GOALS = {'fence6_obstacles4': {'median_us': 50.0, 'p99_us': 150.0}}
 #: Solver configurations: name -> FilterConfig overrides.
 CONFIGS = {
     'scenario': {},
@@ -124,7 +137,7 @@ def latency_stats(ns):
 
 def record_run(name):
     """Run scenario ``name`` offline once; return (scenario, log)."""
-    scenario = load_scenario(name)
+    scenario = load_scenario(SCENARIO_FILES.get(name, name))
     log = run_offline(scenario)
     return scenario, log
 
@@ -479,6 +492,10 @@ def print_summary(report):
             print(f'{sc_name:12s} speed-up over naive cvxpy: '
                   f"{sc['speedup_vs_cvxpy']:.0f}x (median), QP steps "
                   f"{sc['speedup_vs_cvxpy_qp_steps']:.0f}x")
+    for sc_name, sc in report['scenarios'].items():
+        for key, goal in sc.get('goals', {}).items():
+            print(f"goal {key} ({sc_name}): measured {goal['measured']:.1f}, "
+                  f"at most {goal['target_at_most']:g}, met {goal['met']}")
     for key, goal in report['goals'].items():
         print(f"goal {key} ({' / '.join(report['headline'])}): measured "
               f"{goal['measured']}, met {goal['met']}")
@@ -502,18 +519,27 @@ def run_scenario(name, args):
         'record_time_s': time.perf_counter() - t0,
     }
     n_cvx = min(args.cvxpy_samples, len(active))
+    if name in SCENARIO_GOALS:
+        n_cvx = 0
     idx = (active[np.unique(np.linspace(0, len(active) - 1, n_cvx)
                             .round().astype(int))] if n_cvx else
            np.zeros(0, dtype=int))
     configs = {}
     commands = {}
-    for conf in SELECTIONS[args.solver]:
+    for conf in (('scenario',) if name in SCENARIO_GOALS
+                 else SELECTIONS[args.solver]):
         block, cmds = time_filter(scenario, conf, states, log.t, nominal,
                                   args.repeat, idx)
         configs[conf] = block
         commands[conf] = cmds
     out['configurations'] = configs
     head = configs['scenario']
+    if name in SCENARIO_GOALS:
+        out['goals'] = {
+            key: {'target_at_most': target,
+                  'measured': head['all_steps'][key],
+                  'met': head['all_steps'][key] <= target}
+            for key, target in SCENARIO_GOALS[name].items()}
     out['median_us'] = head['all_steps']['median_us']
     out['p99_us'] = head['all_steps']['p99_us']
     out['qp_steps_median_us'] = head['qp_steps']['median_us']

@@ -177,9 +177,10 @@ def in_safe_set(result):
 
     True when the state is inside the box (v_0 >= 0), every v_1 >= 0 and
     the command meets every enforced row (the guarantee holds): the
-    condition of the paper's Theorem 1.
+    condition of the paper's Theorem 1, for the box or the prism and every
+    obstacle (:attr:`FilterResult.in_safe_set`).
     """
-    return bool(result.guarantee and result.barriers[:, 0:2].min() >= 0.0)
+    return result.in_safe_set
 
 
 def diagnostic_level(window, enabled):

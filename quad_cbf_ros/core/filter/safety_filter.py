@@ -534,8 +534,61 @@ class FilterResult:
 
     @property
     def min_barrier(self):
-        """Smallest barrier value over faces and orders at ``command``."""
-        return float(np.min(self.barriers))
+        """
+        Smallest barrier value over every constraint and order at ``command``.
+
+        v_0 and v_1 of every constraint in force (:attr:`state_barriers`)
+        and the margin of every row to its bound of this step (row units).
+        """
+        lo, hi = self._bounds
+        rows = np.minimum(self._rows - lo, hi - self._rows)
+        return float(min(self.state_barriers.min(), rows.min()))
+
+    @cached_property
+    def state_barriers(self):
+        """
+        v_0 and v_1 (h and ``h' + p_1 h``) of every constraint in force (k, 2).
+
+        The box faces (with a polygon: floor and ceiling only; in takeoff
+        without the floor, landing with the floor at the ground), then each
+        edge and each obstacle (``h = |P (r - c)|^2 - R^2``, m^2), in
+        ``row_names`` order of the outputs.
+        """
+        filt = self._filter
+        x = self.state
+        r, v = x[0:3], x[3:6]
+        box = filt.model.state_barriers(x)
+        keep = list(range(4, 6)) if filt.safe_set.is_polygon else list(range(6))
+        out = [box[i] for i in keep if not (i == 4 and self.fence_mode
+                                            == FenceMode.TAKEOFF)]
+        if self.fence_mode == FenceMode.LANDING:
+            z_g = filt._sin[fk.S_FLOOR] / filt.model.q[2, 2]
+            p1 = filt.config.gains.p_z[0]
+            out = [b for b, i in zip(out, keep) if i != 4]
+            out.append(np.array([r[2] - z_g, v[2] + p1 * (r[2] - z_g)]))
+        p1 = filt.config.gains.p_xy[0]
+        for kind, a, b, c, d in filt._outputs:
+            if kind == EDGE:
+                h = c - (a * r[0] + b * r[1])
+                out.append(np.array([h, -(a * v[0] + b * v[1]) + p1 * h]))
+                continue
+            pz = 1.0 if kind == SPHERE else 0.0
+            e = np.array([r[0] - a, r[1] - b, (r[2] - c) * pz])
+            h = float(e @ e) - d * d
+            out.append(np.array([h, 2.0 * (e[0] * v[0] + e[1] * v[1]
+                                           + e[2] * v[2] * pz) + p1 * h]))
+        return np.array(out).reshape(-1, 2)
+
+    @property
+    def in_safe_set(self):
+        """
+        Tell whether the state lies in the intersection of C_0..C_4.
+
+        Every v_0, v_1 in force >= 0 and the command meets every enforced
+        row (the guarantee holds): the condition of the paper's Theorem 1,
+        for the box and for every fence edge and obstacle.
+        """
+        return bool(self.guarantee and self.state_barriers.min() >= 0.0)
 
     @cached_property
     def active_faces(self):
