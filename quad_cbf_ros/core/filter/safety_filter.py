@@ -96,6 +96,56 @@ The step, cheapest first:
 
 A command is never NaN and always inside the input box.
 
+Fences beyond the box, obstacles, takeoff and landing
+-----------------------------------------------------
+``geofence`` with a polygon makes the fence a convex prism and
+``obstacles`` adds keep-out spheres and vertical cylinders
+(:mod:`.safe_set`; ``vehicle.radius_m`` shrinks the fence and grows the
+obstacles). Each is one more output of relative degree 4 with the x-y
+gains ``p_xy``, and adds its three rows (orders 2, 3, 4) after the box
+axes' nine (:func:`.kernel.output_rows`)::
+
+    edge  n . r <= d:      Gamma_k (n . X)          <=  Q_k d
+    obstacle:              v_k(|P (r - c)|^2 - R^2)  >=  0
+
+An edge's rows are ``n_x`` times the x rows plus ``n_y`` times the y rows
+(exact: with a polygon the box's x and y rows are left open and the floor
+and ceiling are the box's z rows). An obstacle's rows are affine in the
+lifted variables except a term ``q f_T^2`` (q >= 0) in order 4, from
+``6 |P r''|^2``; the QP takes it by its tangent at the thrust it expects
+(below ``q f_T^2`` everywhere: sufficient). With the observer, the
+estimate enters the obstacle's acceleration and its error ``delta``
+(``|delta_i| <= b_i``) moves row k by ``s(f_T) . delta`` plus, in order
+4, ``6 |P delta|^2 / m^2 >= 0``; each row is written less
+``sum_i b_i |s_i(f_T)|`` (robust for every such error; the QP bounds that
+term by its secant over the thrust range it allows, the check takes it
+exactly). Orders 2 and 3 join the thrust interval; every order-4 row is
+one QP row, with one slack ``sigma_4`` shared by all of them (seven
+variables instead of six)::
+
+    edge:      a_e (f_T, v) - k_s sigma_4 <= u_e
+    obstacle:  a_o (f_T, v) + k_s sigma_4 >= l_o,   sigma_4 >= 0
+
+Every command is checked on the true rows (exact f_T^2 and robust term),
+like the box's. **What is guaranteed**: while a command meets every row
+(status pass_through or active), every face's and every obstacle's set
+C_0..C_4 is forward invariant under the model (thrust held over a step,
+the force within the observer's bound), exactly as the box's in Theorem 1;
+where the fence and the obstacles leave no command (a corner, a
+deadlock between obstacles, a start too near an obstacle for the
+observer's first bound) the step is relaxed and reported like any other,
+and the recovery applies. Without a polygon and obstacles the QP, its rows
+and every result are exactly the box filter's.
+
+The floor has three modes (:class:`.safe_set.FenceMode`, reported as
+``FilterResult.fence_mode``): with ``geofence.floor_auto_enable`` a
+vehicle that starts below the floor takes off with every face but the
+floor in force, and the floor is enforced from the first step its centre
+is at or above it (ArduPilot's FENCE_AUTOENABLE);
+:meth:`SafetyFilter.set_landing` moves the floor rows to ``z_g =
+ground_z_m - touchdown_speed_mps / p_1`` (z gains), so that ``v_1 = z' + p_1 (z - z_g) >= 0`` holds the
+descent at the ground to ``touchdown_speed_mps``.
+
 Recoverability barriers (optional, off by default)
 --------------------------------------------------
 Two more barriers keep an aggressive nominal (the barrel roll) from
