@@ -12,7 +12,19 @@ figure; :func:`write_figures` writes all of them with stable file names:
 ``euler.png``           Z-Y-X roll, pitch, yaw in deg, unwrapped (Fig. 7)
 ``attitude_strip.png``  side-view snapshots of the vehicle and its z_B axis
                         (Fig. 9)
+``top_view.png``        with a polygon fence or obstacles only: the x-y
+                        plane with the polygon, the obstacles (grown by the
+                        vehicle's radius, dashed) and the path flown
 ======================  ===================================================
+
+With a polygon fence or obstacles (``safe_set``, a
+:class:`quad_cbf_ros.core.filter.safe_set.SafeSet`) the 3-D figure draws
+the prism (floor and ceiling outlines and a vertical edge at every vertex)
+and every sphere and pillar instead of the box; the user's geometry comes
+from ``safe_set.geofence`` and ``safe_set.obstacles``, the grown one from
+``safe_set.spheres`` and ``safe_set.cylinders``. The side views and the
+position bounds use the prism's extent then. A box fence without obstacles
+draws as before.
 
 The figures are drawn on :class:`matplotlib.figure.Figure` objects rendered
 by the Agg canvas, never through ``pyplot``: no display is needed, nothing
@@ -39,6 +51,10 @@ FIGURE_FILES = ('trajectory_3d.png', 'positions.png', 'inputs.png',
 MAX_SERIES_POINTS = 4000
 #: Most points drawn on the 3-D trajectory line.
 MAX_3D_POINTS = 1500
+#: The top view, written with a polygon fence or obstacles.
+TOP_VIEW_FILE = 'top_view.png'
+_OBSTACLE_COLOR = '#e63946'
+_FENCE_COLOR = '#1d5fa8'
 
 _AXES = 'xyz'
 _INPUT_LABELS = (r'$f_T$ (N)', r'$\tau_x$ (N m)', r'$\tau_y$ (N m)',
@@ -211,11 +227,149 @@ def _pad_limits(lo, hi, frac=0.06, min_span=1e-3):
     return mid - half, mid + half
 
 
+def needs_geometry(safe_set):
+    """Tell whether ``safe_set`` is more than a box: a polygon or obstacles."""
+    return safe_set is not None and (safe_set.is_polygon
+                                     or bool(safe_set.obstacle_names()))
+
+
+def fence_geometry(safe_set):
+    """
+    Return the fence a figure draws, from a SafeSet.
+
+    ``(vertices (N, 2), z_min, z_max)``: the user's polygon and floor and
+    ceiling (``safe_set.geofence``), or the box's corners and z range when
+    the fence is the box (as given, not shrunk by the vehicle's radius).
+    """
+    fence = safe_set.geofence
+    if fence.is_polygon:
+        verts = np.asarray(fence.polygon_xy_m, dtype=float).reshape(-1, 2)
+        return verts, float(fence.z_min_m), float(fence.z_max_m)
+    inset = safe_set.radius_m
+    lo = np.asarray(safe_set.box.min_m, dtype=float) - inset
+    hi = np.asarray(safe_set.box.max_m, dtype=float) + inset
+    verts = np.array([(lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1])])
+    return verts, float(lo[2]), float(hi[2])
+
+
+def fence_extent(safe_set):
+    """Return a SafeBox around the drawn fence (its bounding box)."""
+    from .core.filter.barriers import SafeBox
+    verts, z0, z1 = fence_geometry(safe_set)
+    lo, hi = verts.min(axis=0), verts.max(axis=0)
+    return SafeBox((float(lo[0]), float(lo[1]), z0), (float(hi[0]), float(hi[1]), z1))
+
+
+def _pillar_range(safe_set, z_lo, z_hi):
+    """Heights a pillar is drawn over: from the ground (or the floor) to the ceiling."""
+    fence = safe_set.geofence
+    bottom = min(float(fence.ground_z_m), z_lo) if fence.is_polygon else z_lo
+    return bottom, z_hi
+
+
+def draw_geometry_3d(ax, safe_set):
+    """
+    Draw the fence prism and the obstacles on a 3-D axis.
+
+    Returns ``{'floor': Line3D, 'ceiling': Line3D, 'edges': [Line3D],
+    'spheres': [surface], 'pillars': [surface]}``: the outlines closed
+    (first vertex repeated), one vertical edge per vertex, one wireframe
+    surface per obstacle at its own (not grown) radius.
+    """
+    verts, z0, z1 = fence_geometry(safe_set)
+    ring = np.vstack([verts, verts[:1]])
+    out = {'edges': [], 'spheres': [], 'pillars': []}
+    (out['floor'],) = ax.plot(ring[:, 0], ring[:, 1], np.full(len(ring), z0),
+                              color=_FENCE_COLOR, lw=1.0, ls='--', label='geofence')
+    (out['ceiling'],) = ax.plot(ring[:, 0], ring[:, 1], np.full(len(ring), z1),
+                                color=_FENCE_COLOR, lw=1.0, ls='--')
+    for x, y in verts:
+        (edge,) = ax.plot([x, x], [y, y], [z0, z1], color=_FENCE_COLOR, lw=0.8, ls='--')
+        out['edges'].append(edge)
+    u = np.linspace(0.0, 2.0 * np.pi, 25)
+    v = np.linspace(0.0, np.pi, 13)
+    first = True
+    for s in safe_set.obstacles.spheres():
+        cx, cy, cz, r = s
+        xs = cx + r * np.outer(np.cos(u), np.sin(v))
+        ys = cy + r * np.outer(np.sin(u), np.sin(v))
+        zs = cz + r * np.outer(np.ones_like(u), np.cos(v))
+        out['spheres'].append(ax.plot_wireframe(
+            xs, ys, zs, color=_OBSTACLE_COLOR, lw=0.5, alpha=0.6,
+            label='obstacle' if first else None))
+        first = False
+    bottom, top = _pillar_range(safe_set, z0, z1)
+    for c in safe_set.obstacles.cylinders():
+        cx, cy, r = c
+        zz = np.linspace(bottom, top, 6)
+        xs = cx + r * np.outer(np.cos(u), np.ones_like(zz))
+        ys = cy + r * np.outer(np.sin(u), np.ones_like(zz))
+        zs = np.outer(np.ones_like(u), zz)
+        out['pillars'].append(ax.plot_wireframe(
+            xs, ys, zs, color=_OBSTACLE_COLOR, lw=0.5, alpha=0.6,
+            label='obstacle' if first else None))
+        first = False
+    return out
+
+
+def draw_top_view(ax, safe_set, positions=None):
+    """
+    Draw the fence polygon, the obstacles and a path on an x-y axis.
+
+    Returns ``{'fence': Line2D, 'kept_in': Line2D or None, 'obstacles':
+    [Circle], 'grown': [Circle], 'path': Line2D or None}``: the polygon
+    closed (first vertex repeated); with a vehicle radius > 0 the polygon
+    the centre is kept in and each obstacle grown by the radius, dashed;
+    a sphere drawn at its radius (its widest section), a pillar at its
+    radius.
+    """
+    from matplotlib.patches import Circle
+    verts, _, _ = fence_geometry(safe_set)
+    ring = np.vstack([verts, verts[:1]])
+    out = {'kept_in': None, 'obstacles': [], 'grown': [], 'path': None}
+    (out['fence'],) = ax.plot(ring[:, 0], ring[:, 1], color=_FENCE_COLOR, lw=1.4,
+                              label='geofence')
+    grown = safe_set.radius_m > 0.0
+    if grown:
+        inner = np.vstack([safe_set.vertices_xy, safe_set.vertices_xy[:1]])
+        (out['kept_in'],) = ax.plot(inner[:, 0], inner[:, 1], color=_FENCE_COLOR, lw=1.0,
+                                    ls='--', label='kept in (radius)')
+    user = ([(s[0:2], s[3]) for s in safe_set.obstacles.spheres()]
+            + [(c[0:2], c[2]) for c in safe_set.obstacles.cylinders()])
+    big = ([(c[0:2], r) for c, r in safe_set.spheres]
+           + [(c, r) for c, r in safe_set.cylinders])
+    for i, (c, r) in enumerate(user):
+        patch = Circle((float(c[0]), float(c[1])), float(r), facecolor=_OBSTACLE_COLOR,
+                       alpha=0.35, edgecolor=_OBSTACLE_COLOR,
+                       label='obstacle' if i == 0 else None)
+        ax.add_patch(patch)
+        out['obstacles'].append(patch)
+    if grown:
+        for i, (c, r) in enumerate(big):
+            patch = Circle((float(c[0]), float(c[1])), float(r), fill=False,
+                           edgecolor=_OBSTACLE_COLOR, ls='--', lw=1.0,
+                           label='kept out (radius)' if i == 0 else None)
+            ax.add_patch(patch)
+            out['grown'].append(patch)
+    if positions is not None and len(positions):
+        r = np.asarray(positions, dtype=float)
+        idx = _stride_index(len(r), MAX_SERIES_POINTS)
+        (out['path'],) = ax.plot(r[idx, 0], r[idx, 1], color=_SAFE_COLOR, lw=1.3,
+                                 label='position')
+        ax.plot(*r[0, 0:2], 'o', color='#2a9d8f', ms=5, label='start')
+        ax.plot(*r[-1, 0:2], 'x', color='black', ms=6, label='end')
+    return out
+
+
 # --------------------------------------------------------------- figures
 
-def plot_trajectory_3d(log, box, path, title=None):
+def plot_trajectory_3d(log, box, path, title=None, safe_set=None):
     """
     Plot the 3-D position and the safe box as a wireframe (Figs. 3, 6).
+
+    With ``safe_set`` holding a polygon or obstacles (:func:`needs_geometry`)
+    the prism and the obstacles are drawn instead of ``box``
+    (:func:`draw_geometry_3d`).
 
     Parameters
     ----------
@@ -227,6 +381,8 @@ def plot_trajectory_3d(log, box, path, title=None):
         Output PNG.
     title : str, optional
         Figure title (default 'Position of the quadrotor').
+    safe_set : SafeSet, optional
+        With a polygon or obstacles: drawn instead of ``box``.
 
     Returns
     -------
@@ -246,19 +402,28 @@ def plot_trajectory_3d(log, box, path, title=None):
 
     fig = _new_figure((7.0, 6.6))
     ax = fig.add_subplot(projection='3d')
-    corners = np.array([[lo[0] if i & 1 == 0 else hi[0],
-                         lo[1] if i & 2 == 0 else hi[1],
-                         lo[2] if i & 4 == 0 else hi[2]] for i in range(8)])
-    first = True
-    for a in range(8):
-        for bit in (1, 2, 4):
-            b = a | bit
-            if b == a:
-                continue
-            seg = corners[[a, b]]
-            ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=_BOUND_COLOR,
-                    lw=0.9, ls='--', label='safe box' if first else None)
-            first = False
+    if needs_geometry(safe_set):
+        draw_geometry_3d(ax, safe_set)
+        ext = fence_extent(safe_set)
+        lo, hi = np.asarray(ext.min_m), np.asarray(ext.max_m)
+        lo[2] = min(lo[2], _pillar_range(safe_set, lo[2], hi[2])[0])
+        for c, rad in ((s[0:3], s[3]) for s in safe_set.obstacles.spheres()):
+            lo = np.minimum(lo, np.asarray(c) - rad)
+            hi = np.maximum(hi, np.asarray(c) + rad)
+    else:
+        corners = np.array([[lo[0] if i & 1 == 0 else hi[0],
+                             lo[1] if i & 2 == 0 else hi[1],
+                             lo[2] if i & 4 == 0 else hi[2]] for i in range(8)])
+        first = True
+        for a in range(8):
+            for bit in (1, 2, 4):
+                b = a | bit
+                if b == a:
+                    continue
+                seg = corners[[a, b]]
+                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=_BOUND_COLOR,
+                        lw=0.9, ls='--', label='safe box' if first else None)
+                first = False
     ax.plot(r[idx, 0], r[idx, 1], r[idx, 2], color=_SAFE_COLOR, lw=1.3,
             label='position')
     ax.scatter(*r[0], color='#2a9d8f', s=30, depthshade=False, label='start',
@@ -285,7 +450,7 @@ def plot_trajectory_3d(log, box, path, title=None):
     return _save(fig, path)
 
 
-def plot_positions(log, box, path, title=None):
+def plot_positions(log, box, path, title=None, bound_label='box bounds'):
     """
     Plot x, y, z against time with their box bounds dashed (Fig. 4).
 
@@ -299,6 +464,8 @@ def plot_positions(log, box, path, title=None):
         Output PNG.
     title : str, optional
         Figure title.
+    bound_label : str
+        Legend entry of the dashed lines.
 
     Returns
     -------
@@ -317,7 +484,7 @@ def plot_positions(log, box, path, title=None):
     for a, ax in enumerate(axes):
         ax.plot(t, r[idx, a], color=_SAFE_COLOR, lw=1.3, label='position')
         ax.axhline(hi[a], color=_BOUND_COLOR, ls='--', lw=1.0,
-                   label='box bounds')
+                   label=bound_label)
         ax.axhline(lo[a], color=_BOUND_COLOR, ls='--', lw=1.0)
         ax.set_ylim(*_pad_limits(min(lo[a], r[:, a].min()),
                                  max(hi[a], r[:, a].max())))
@@ -656,9 +823,51 @@ def plot_attitude_strip(log, box, path, n_snapshots=8, title=None,
     return _save(fig, path)
 
 
-def write_figures(log, box, out_dir, scenario_name, limits=None, rotors=None):
+def plot_top_view(log, safe_set, path, title=None):
     """
-    Write the five figures of a run into ``out_dir``.
+    Plot the x-y plane: the fence polygon, the obstacles and the path.
+
+    Drawn by :func:`draw_top_view` (with a vehicle radius > 0 the polygon
+    the centre is kept in and the grown obstacles dashed), equal scale on
+    x and y.
+
+    Parameters
+    ----------
+    log : RunLog
+        The run.
+    safe_set : SafeSet
+        The fence and obstacles (``Scenario.safe_set()``).
+    path : str or path-like
+        Output PNG.
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    str
+        ``path``.
+
+    """
+    _check_log(log)
+    r = np.asarray(log.state[:, 0:3], dtype=float)
+    fig = _new_figure((7.0, 6.6))
+    ax = fig.add_subplot()
+    draw_top_view(ax, safe_set, r)
+    ax.set_aspect('equal', adjustable='datalim')
+    ax.autoscale_view()
+    ax.set_xlabel('x (m)')
+    ax.set_ylabel('y (m)')
+    ax.grid(alpha=0.3)
+    ax.legend(loc='best', fontsize=8, framealpha=0.8)
+    ax.set_title(title or 'Top view')
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.08, top=0.93)
+    return _save(fig, path)
+
+
+def write_figures(log, box, out_dir, scenario_name, limits=None, rotors=None,
+                  safe_set=None):
+    """
+    Write the five figures of a run into ``out_dir`` (six with a polygon or obstacles).
 
     Parameters
     ----------
@@ -674,11 +883,15 @@ def write_figures(log, box, out_dir, scenario_name, limits=None, rotors=None):
         Input limits for the input figure.
     rotors : VehicleParams, optional
         Adds the rotor-thrust panel to the input figure.
+    safe_set : SafeSet, optional
+        ``Scenario.safe_set()``: with a polygon fence or obstacles the 3-D
+        figure draws them, the side views and position bounds use the
+        fence's extent, and :data:`TOP_VIEW_FILE` is written too.
 
     Returns
     -------
     list of str
-        Paths, in the order of :data:`FIGURE_FILES`.
+        Paths, in the order of :data:`FIGURE_FILES` (then the top view).
 
     Raises
     ------
@@ -693,12 +906,20 @@ def write_figures(log, box, out_dir, scenario_name, limits=None, rotors=None):
     os.makedirs(out_dir, exist_ok=True)
     p = [os.path.join(out_dir, name) for name in FIGURE_FILES]
     s = str(scenario_name)
-    return [
-        plot_trajectory_3d(log, box, p[0], title=f'{s}: position'),
-        plot_positions(log, box, p[1], title=f'{s}: position against time'),
+    geometry = needs_geometry(safe_set)
+    extent = fence_extent(safe_set) if geometry else box
+    paths = [
+        plot_trajectory_3d(log, box, p[0], title=f'{s}: position',
+                           safe_set=safe_set if geometry else None),
+        plot_positions(log, extent, p[1], title=f'{s}: position against time',
+                       bound_label='fence extent' if geometry else 'box bounds'),
         plot_inputs(log, p[2], limits=limits, title=f'{s}: control inputs',
                     rotors=rotors),
         plot_euler(log, p[3],
                    title=f'{s}: Euler angles (Z-Y-X, unwrapped)'),
-        plot_attitude_strip(log, box, p[4], title=f'{s}: attitude snapshots'),
+        plot_attitude_strip(log, extent, p[4], title=f'{s}: attitude snapshots'),
     ]
+    if geometry:
+        paths.append(plot_top_view(log, safe_set, os.path.join(out_dir, TOP_VIEW_FILE),
+                                   title=f'{s}: top view'))
+    return paths

@@ -122,7 +122,8 @@ def write_outputs(log, scenario, out_dir, wall_time_s, plots=True, extra=None):
         from .plots import write_figures
         veh = scenario.vehicle
         write_figures(log, scenario.filter_config.box, out_dir, scenario.name,
-                      limits=(veh.u_min, veh.u_max), rotors=veh)
+                      limits=(veh.u_min, veh.u_max), rotors=veh,
+                      safe_set=scenario.safe_set())
     return metrics
 
 

@@ -179,3 +179,87 @@ def test_status_spans_merge_runs_and_keep_single_rows():
     fallback = plots.status_spans(t, status, 'fallback')
     assert [(round(a, 9), round(w, 9)) for a, w in fallback] == [(0.8, 0.2)]
     assert plots.status_spans(t, status, 'pass_through') == []
+
+
+@pytest.fixture(scope='module')
+def obstacles_run():
+    scenario = load_scenario('obstacles').with_overrides(duration_s=0.5)
+    return scenario, run_offline(scenario)
+
+
+def test_a_polygon_scenario_gets_the_prism_the_obstacles_and_a_top_view(
+        obstacles_run, tmp_path):
+    scenario, log = obstacles_run
+    veh = scenario.vehicle
+    paths = plots.write_figures(log, scenario.filter_config.box, tmp_path, 'obstacles',
+                                limits=veh, rotors=veh, safe_set=scenario.safe_set())
+    names = [os.path.basename(p) for p in paths]
+    assert names == list(plots.FIGURE_FILES) + [plots.TOP_VIEW_FILE]
+    for path in paths:
+        _assert_png(path)
+
+
+def test_the_top_view_draws_the_polygon_the_obstacles_and_their_grown_outlines(
+        obstacles_run):
+    scenario, log = obstacles_run
+    safe = scenario.safe_set()
+    fence = scenario.filter_config.geofence
+    obst = scenario.filter_config.obstacles
+    poly = np.asarray(fence.polygon_xy_m).reshape(-1, 2)
+    fig = plt.figure()
+    try:
+        art = plots.draw_top_view(fig.add_subplot(), safe, log.state[:, 0:3])
+        x, y = art['fence'].get_data()
+        assert np.column_stack([x, y]) == pytest.approx(np.vstack([poly, poly[:1]]))
+        # the polygon the centre is kept in: shrunk by the radius, dashed
+        kx, ky = art['kept_in'].get_data()
+        assert np.column_stack([kx, ky]) == pytest.approx(
+            np.vstack([safe.vertices_xy, safe.vertices_xy[:1]]))
+        assert art['kept_in'].get_linestyle() == '--'
+        radius = scenario.vehicle.radius_m
+        assert radius > 0
+        given = [(s[0:2], s[3]) for s in obst.spheres()] + \
+            [(c[0:2], c[2]) for c in obst.cylinders()]
+        assert len(art['obstacles']) == len(art['grown']) == len(given) == 2
+        for (c, r), disc, ring in zip(given, art['obstacles'], art['grown']):
+            assert disc.center == pytest.approx(tuple(c)) and disc.radius == pytest.approx(r)
+            assert ring.center == pytest.approx(tuple(c))
+            assert ring.radius == pytest.approx(r + radius)
+            assert ring.get_linestyle() == '--'
+        px, py = art['path'].get_data()
+        assert (px[0], py[0]) == pytest.approx(tuple(log.state[0, 0:2]))
+    finally:
+        plt.close(fig)
+
+
+def test_the_3d_figure_draws_the_prism_and_every_obstacle(obstacles_run):
+    scenario, _ = obstacles_run
+    fence = scenario.filter_config.geofence
+    poly = np.asarray(fence.polygon_xy_m).reshape(-1, 2)
+    ring = np.vstack([poly, poly[:1]])
+    fig = plt.figure()
+    try:
+        art = plots.draw_geometry_3d(fig.add_subplot(projection='3d'),
+                                     scenario.safe_set())
+        for key, z in (('floor', fence.z_min_m), ('ceiling', fence.z_max_m)):
+            xs, ys, zs = art[key].get_data_3d()
+            assert np.column_stack([xs, ys]) == pytest.approx(ring), key
+            assert np.all(np.asarray(zs) == z), key
+        assert len(art['edges']) == len(poly)
+        for (x, y), edge in zip(poly, art['edges']):
+            xs, ys, zs = edge.get_data_3d()
+            assert list(xs) == [x, x] and list(ys) == [y, y]
+            assert list(zs) == [fence.z_min_m, fence.z_max_m]
+        assert len(art['spheres']) == 1 and len(art['pillars']) == 1
+    finally:
+        plt.close(fig)
+
+
+def test_a_box_scenario_draws_as_before_and_gets_no_top_view(barrel, tmp_path):
+    scenario, log = barrel
+    safe = scenario.safe_set()
+    assert not plots.needs_geometry(safe)
+    paths = plots.write_figures(log, scenario.filter_config.box, tmp_path, 'b',
+                                safe_set=safe)
+    assert [os.path.basename(p) for p in paths] == list(plots.FIGURE_FILES)
+    assert not (tmp_path / plots.TOP_VIEW_FILE).exists()
