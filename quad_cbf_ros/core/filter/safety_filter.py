@@ -143,8 +143,9 @@ vehicle that starts below the floor takes off with every face but the
 floor in force, and the floor is enforced from the first step its centre
 is at or above it (ArduPilot's FENCE_AUTOENABLE);
 :meth:`SafetyFilter.set_landing` moves the floor rows to ``z_g =
-ground_z_m - touchdown_speed_mps / p_1`` (z gains), so that ``v_1 = z' + p_1 (z - z_g) >= 0`` holds the
-descent at the ground to ``touchdown_speed_mps``.
+ground_z_m - touchdown_speed_mps / p_1`` (z gains), so that
+``v_1 = z' + p_1 (z - z_g) >= 0`` holds the descent at the ground to
+``touchdown_speed_mps``.
 
 Recoverability barriers (optional, off by default)
 --------------------------------------------------
@@ -654,21 +655,13 @@ class FilterResult:
         """
         filt = self._filter
         row_lo, row_hi = self._bounds
-        # the QP aims buffer_m inside the rows: count that as "at the bound"
-        near = -(filt.config.buffer_m * filt.row_scale
-                 + 10.0 * filt.config.row_tolerance)
-        lo_hit = (row_lo - self._rows) >= near
-        hi_hit = (self._rows - row_hi) >= near
-        axis = np.repeat(np.arange(3), 3)
-        lo = axis[lo_hit[:9]] * 2
-        hi = axis[hi_hit[:9]] * 2 + 1
-        box = [FACES[i] for i in sorted(set(lo.tolist()) | set(hi.tolist()))]
-        names = filt.row_names
-        more = []
-        for i in np.flatnonzero(lo_hit[9:] | hi_hit[9:]).tolist():
-            if names[9 + i] not in more:
-                more.append(names[9 + i])
-        return tuple(box + more)
+        hit_lo = np.flatnonzero(row_lo - self._rows >= filt._near)
+        hit_hi = np.flatnonzero(self._rows - row_hi >= filt._near)
+        if not (len(hit_lo) or len(hit_hi)):
+            return ()
+        ids = set(filt._lo_id[hit_lo].tolist()) | set(
+            filt._hi_id[hit_hi].tolist())
+        return tuple(filt._constraint_names[i] for i in sorted(ids))
 
 
 class SafetyFilter:
@@ -813,6 +806,17 @@ class SafetyFilter:
         self._rows_upper = np.array(upper)
         #: per row: 'x', 'y', 'z' (box axes) or the output's name
         self.row_names = tuple(names)
+        # for FilterResult.active_faces: the constraint of each row's lower
+        # and upper bound (the box faces, then one per output) and how near
+        # a bound counts as at it (the QP aims buffer_m inside the rows)
+        outputs = list(dict.fromkeys(names[9:]))
+        self._constraint_names = FACES + tuple(outputs)
+        axis = [2 * (i // 3) for i in range(9)]
+        out_id = [6 + outputs.index(n) for n in names[9:]]
+        self._lo_id = np.array(axis + out_id)
+        self._hi_id = np.array([a + 1 for a in axis] + out_id)
+        self._near = -(self.config.buffer_m * self.row_scale
+                       + 10.0 * self.config.row_tolerance)
 
     def _setup_kernel(self):
         """
