@@ -657,3 +657,59 @@ def test_landing_is_a_runtime_parameter(ctx):
         assert node._filter.fence_mode != 'landing'
     finally:
         h.close()
+
+
+def test_the_scenarios_waypoint_path_reaches_the_pd_tracker_node(tmp_path):
+    """Hand the obstacles path through the node's parameter file into the node."""
+    from quad_cbf_ros.core.scenarios.controllers import WaypointReference
+    from quad_cbf_ros.core.scenarios.scenario import load_scenario
+    from quad_cbf_ros.nodes import nominal_nodes
+    from quad_cbf_ros.orchestrator import node_parameters, write_parameter_files
+    sc = load_scenario('obstacles')
+    assert sc.nominal.path is not None
+    paths = write_parameter_files(node_parameters(sc), str(tmp_path))
+    context = rclpy.Context()
+    rclpy.init(context=context, args=['--ros-args', '--params-file', paths['pd_tracker']])
+    try:
+        node = nominal_nodes.make_pd_tracker(context=context)
+        try:
+            ref = node._controller.reference
+            assert isinstance(ref, WaypointReference)
+            assert ref == sc.nominal.path
+            assert list(node.get_parameter('path.waypoints_m').value) == \
+                list(sc.nominal.path.waypoints_m)
+            # the node's command is the core's controller's
+            x = sc.initial_state.to_array()
+            assert np.array_equal(node._controller(3.0, x),
+                                  sc.nominal.build(sc.vehicle)(3.0, x))
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_without_a_path_the_pd_tracker_flies_the_spiral(ctx):
+    from quad_cbf_ros.core.scenarios.controllers import SpiralReference
+    from quad_cbf_ros.nodes import nominal_nodes
+    node = nominal_nodes.make_pd_tracker(context=ctx)
+    try:
+        assert isinstance(node._controller.reference, SpiralReference)
+        assert list(node.get_parameter('path.waypoints_m').value) == []
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize('name, value, needle', [
+    ('path.waypoints_m', [0.0, 0.0, 3.0, 1.0], 'path.waypoints_m: expected a flat list'),
+    ('path.waypoints_m', [0.0, 0.0, math.inf], 'path.waypoints_m'),
+    ('path.speed_mps', 0.0, 'path.speed_mps: expected a value > 0'),
+    ('path.speed_mps', 'fast', 'path.speed_mps: expected a number'),
+    ('path.yaw_rad', [0.0], 'path.yaw_rad: expected a number'),
+])
+def test_a_bad_path_refuses_start(ctx, name, value, needle):
+    from quad_cbf_ros.nodes import nominal_nodes
+    overrides = [Parameter('path.waypoints_m', value=[0.0, 0.0, 3.0, 1.0, 0.0, 3.0]),
+                 Parameter(name, value=value)]
+    with pytest.raises(ParameterError) as err:
+        nominal_nodes.make_pd_tracker(context=ctx, parameter_overrides=overrides)
+    assert needle in str(err.value) and '\n' not in str(err.value)

@@ -337,3 +337,54 @@ def test_close_is_idempotent_and_final():
     with PyBulletQuadSim(IF750A, State()) as sim2:
         assert sim2.client_id is not None
     assert sim2.client_id is None
+
+
+# ---------------------------------------------------------------------------
+# Ground (the offline simulation's contact)
+# ---------------------------------------------------------------------------
+
+def test_a_vehicle_standing_on_the_ground_stays_there_without_thrust():
+    from quad_cbf_ros.core.scenarios.simulation import on_ground
+    start = State(position_m=(0.5, -0.5, 0.2))
+    with PyBulletQuadSim(IF750A, start, ground_z_m=0.2) as sim:
+        assert sim.ground_z_m == 0.2
+        for _ in range(20):                       # 20 control steps of 5 ms
+            x = sim.step([0.0, 0.0, 0.0, 0.0], 5)
+            assert x == pytest.approx(on_ground(start.to_array(), 0.2), abs=1e-12)
+        # thrust above the weight lifts it off again
+        x = sim.step([IF750A.hover_thrust_n * 1.5, 0.0, 0.0, 0.0], 100)
+        assert x[2] == pytest.approx(0.2 + 0.5 * 0.5 * 9.81 * 0.1 ** 2, abs=1e-3) and x[5] > 0.4
+
+
+def test_a_falling_vehicle_stops_on_the_ground_as_offline():
+    """Dropped from 1 m above the ground: PyBullet and RK4 with on_ground agree."""
+    from quad_cbf_ros.core.scenarios.simulation import on_ground
+    ground, sub = 0.3, 5
+    start = State.from_euler((0.0, 0.0, 1.3), velocity_mps=(0.4, 0.0, -1.0),
+                             rpy_rad=(0.1, 0.0, 0.3))
+    u = np.zeros(4)
+    x = start.to_array()
+    with PyBulletQuadSim(IF750A, start, ground_z_m=ground) as sim:
+        landed = None
+        for k in range(160):                      # 0.8 s: it lands at about 0.34 s
+            for _ in range(sub):
+                x = rk4_step(x, u, DT_S, IF750A)
+            if x[2] < ground:
+                x = on_ground(x, ground)
+            x_sim = sim.step(u, sub)
+            assert x_sim[2] >= ground
+            if landed is None and x_sim[2] == ground:
+                landed = k
+            e_pos, e_vel, e_att, _ = _errors(x, x_sim)
+            assert e_pos < 2e-3 and e_vel < 2e-2 and e_att < 1e-9
+        assert 60 <= landed <= 75
+        assert x_sim[2] == ground and np.all(x_sim[3:6] == 0.0)
+        assert x_sim[QUAT] == pytest.approx(x[QUAT], abs=1e-12)   # the attitude kept
+        assert x_sim[0] == pytest.approx(x[0], abs=2e-3)
+
+
+def test_a_start_below_the_ground_is_refused():
+    with pytest.raises(ValueError, match='below the ground'):
+        PyBulletQuadSim(IF750A, State(position_m=(0.0, 0.0, 0.1)), ground_z_m=0.2)
+    with pytest.raises(ValueError, match='ground_z_m'):
+        PyBulletQuadSim(IF750A, State(position_m=(0.0, 0.0, 0.1)), ground_z_m=math.nan)

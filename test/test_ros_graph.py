@@ -196,3 +196,96 @@ def test_a_disturbed_spiral_stays_inside_through_the_graph(tmp_path):
     assert d[0] == pytest.approx(2.0, abs=0.15)
     assert abs(d[1]) < 0.15
     assert d[2] == pytest.approx(-(0.15 * m_model * g), abs=0.3)
+
+
+def _short_scenario(tmp_path, name, **changes):
+    """Write config/<name>.yaml with ``changes`` to the scenario block; return its path."""
+    import yaml
+    with open(os.path.join(ROOT, 'config', f'{name}.yaml'), encoding='utf-8') as fh:
+        data = yaml.safe_load(fh)
+    data['scenario'].update(changes)
+    path = tmp_path / f'{name}_short.yaml'
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+def test_takeoff_and_landing_through_the_graph(tmp_path):
+    """
+    takeoff_land shortened (land at 8 s, 13 s): the ground, the floor, the land event.
+
+    The vehicle takes off from the simulator's ground, the floor holds from
+    its first step inside the fence, the orchestrator lands the filter at
+    exactly 8 s (its cbf_status says 'landing' from that tick on, never
+    before), it touches down slower than touchdown_speed_mps and stays on
+    the ground; it never leaves the fence's other faces, and the flight
+    agrees with the offline one.
+    """
+    from quad_cbf_ros.bag import read_bag
+    from quad_cbf_ros.nodes.common import stamp_to_ns
+    path = _short_scenario(tmp_path, 'takeoff_land', land_at_s=8.0, duration_s=13.0)
+    out = str(tmp_path / 'tl')
+    proc = run_cli('--config', path, '--out', out, '--no-plots', '--record', 'cbf_status')
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    m = load(out)
+    log = RunLog.read_csv(os.path.join(out, 'log.csv'))
+    sc = load_scenario(path)
+    safe = sc.safe_set()
+    fence = sc.filter_config.geofence
+    floor, ceiling = safe.z_range
+    assert len(log) == 13 * 200 and m['lockstep_misses'] == 0
+    # the land event: set at tick 1600, in force from that tick
+    (event,) = m['parameter_events']
+    assert event['tick'] == 1600 and event['t_s'] == pytest.approx(8.0)
+    assert event['parameters'] == {'geofence.land': True}
+    assert event['successful'] and event['simulator_resumed']
+    modes = {}
+    for _, _, msg in read_bag(os.path.join(out, 'bag'), ['/cbf_status']):
+        vals = {kv.key: kv.value for kv in msg.status[0].values}
+        modes[stamp_to_ns(msg.header.stamp)] = vals['fence_mode']
+    assert len(modes) == 2600
+    landing = [t for t, mode in modes.items() if mode == 'landing']
+    assert min(landing) == 8 * 10**9 and len(landing) == 1000
+    assert [mode for _, mode in m['fence_modes']] == ['takeoff', 'fenced', 'landing']
+    # it took off from the ground; the floor holds from the first step inside
+    z = log.state[:, 2]
+    assert z[0] == 0.2
+    entry = int(np.argmax(z >= floor))
+    assert 0 < entry < 1600
+    assert m['fence_modes'][1][0] == pytest.approx(log.t[entry], abs=0.011)
+    assert z[entry:1600].min() >= floor - 1e-3
+    assert m['max_fence_violation_m'] <= 1e-3
+    # touchdown slower than the filter's bound, then on the ground
+    assert m['touchdown_speed_mps'] is not None
+    assert 0.0 < m['touchdown_speed_mps'] <= fence.touchdown_speed_mps + 0.02
+    assert np.all(z[-100:] == fence.ground_z_m)
+    # never outside the other faces (the edges and the ceiling)
+    margins = np.array([safe.fence_margins(p) for p in log.state[:, 0:3]])
+    others = [i for i, name in enumerate(safe.face_names) if name != 'z_min']
+    assert margins[:, others].min() >= -1e-3
+    assert z.max() <= ceiling + 1e-3
+    # as offline: the same flight to millimetres, the same land and touchdown
+    off = run_offline(sc)
+    gap = np.linalg.norm(off.state[:, 0:3] - log.state[:, 0:3], axis=1)
+    assert gap.max() < 0.01
+    mo = compute_metrics(off, sc.filter_config.box, 0.005, safe_set=safe,
+                         ground_z_m=sc.plant.ground_z_m, land_at_s=sc.land_at_s)
+    assert m['floor_enforced_s'] == pytest.approx(mo['floor_enforced_s'], abs=0.011)
+    assert m['touchdown_speed_mps'] == pytest.approx(mo['touchdown_speed_mps'], abs=0.02)
+
+
+def test_the_obstacle_course_follows_its_waypoint_path_through_the_graph(tmp_path):
+    """Fly obstacles for 4 s: pd_tracker follows the scenario's path, as offline."""
+    out = str(tmp_path / 'obs')
+    proc = run_cli('--scenario', 'obstacles', '--duration', '4', '--out', out,
+                   '--no-plots', '--no-record')
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    m = load(out)
+    log = RunLog.read_csv(os.path.join(out, 'log.csv'))
+    sc = load_scenario('obstacles').with_overrides(duration_s=4.0)
+    off = run_offline(sc)
+    # the path heads from (-2.5, -1.5, 3) to (3, -0.5, 2.6) at 1 m/s: 2 m of x
+    # in 4 s less the tracker's lag (the spiral would stay within 0.1 m of x = 0)
+    assert log.state[-1, 0] - log.state[0, 0] > 1.0
+    assert np.linalg.norm(off.state[:, 0:3] - log.state[:, 0:3], axis=1).max() < 0.005
+    assert np.abs(off.u_nom - log.u_nom).max() < 0.05
+    assert m['max_violation_m'] == 0.0 and m['min_obstacle_clearance_m'] > 0.0
