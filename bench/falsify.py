@@ -78,6 +78,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from falsification.draws import draw_vehicle, trial_seed  # noqa: E402
 from falsification.engines import DaskCampaignError, run_campaign  # noqa: E402
+from falsification.fence import FENCE_KIND  # noqa: E402
 from falsification.nominals import NOMINAL_KINDS  # noqa: E402
 from falsification.report import (diagnose, print_record, print_summary,  # noqa: E402
                                   Progress, RECORD_TIMING_FIELDS, RUN_FIELDS,
@@ -132,9 +133,11 @@ def main(argv=None):
                     default='dense',
                     help="filter solver (default dense, the filter's default; "
                     'osqp uses the DAQP rescue)')
-    ap.add_argument('--kind', choices=NOMINAL_KINDS + ('hover',),
+    ap.add_argument('--kind', choices=NOMINAL_KINDS + ('hover', FENCE_KIND),
                     help='force this nominal kind on every trial (hover: a '
-                    'benign baseline); pass the same value to a replay')
+                    'benign baseline; fence: a convex prism fence with '
+                    'obstacles and a vehicle radius instead of the box, its '
+                    'own nominals); pass the same value to a replay')
     ap.add_argument('--vehicle', choices=VEHICLE_MODELS, default='rotors',
                     help='rotors (default): fly the four rotors with the '
                     "filter's default configuration; ideal: the paper's wrench "

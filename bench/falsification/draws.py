@@ -71,6 +71,17 @@ def _draw_state(rng, box):
         axis = int(rng.integers(3))
         depth = min(rng.uniform(0.0, 0.5), (hi[axis] - lo[axis]) / 2)
         pos[axis] = lo[axis] + depth if rng.random() < 0.5 else hi[axis] - depth
+    return np.concatenate((pos, draw_motion(rng)))
+
+
+def draw_motion(rng):
+    """
+    Return velocity, quaternion and body rates (10,) of an initial state.
+
+    Velocity up to 3 m/s; attitude near level, strongly tilted (up to
+    upside down) or uniform over SO(3), a third each; body rates up to
+    6 rad/s.
+    """
     vel = random_unit(rng) * rng.uniform(0.0, 3.0)
     mode = rng.random()
     if mode < 1.0 / 3.0:               # near level
@@ -92,7 +103,7 @@ def _draw_state(rng, box):
     else:                              # uniform over SO(3)
         quat = normalize_quaternion(rng.normal(size=4))
     rates = random_unit(rng) * rng.uniform(0.0, 6.0)
-    return np.concatenate((pos, vel, quat, rates))
+    return np.concatenate((vel, quat, rates))
 
 
 def _qmul(a, b):

@@ -147,3 +147,69 @@ def draw_nominal(rng, box, vehicle, duration_s, kind=None):
     else:
         raise ValueError(f'unknown nominal kind {kind!r}')
     return nominal, kind, info
+
+
+#: the nominals of a fence trial (:mod:`.fence`): the box kinds that do not
+#: depend on the box, and trackers aimed at the fence and the obstacles
+FENCE_NOMINALS = ('full_thrust', 'max_torque_axis', 'piecewise', 'bang_bang',
+                  'pd_beyond_face', 'pd_through_obstacle', 'pd_fast_line')
+
+
+def _pd_gains(rng):
+    """Return the trackers' PDGains, as :func:`draw_nominal` draws them."""
+    return PDGains(
+        kp_pos=tuple(np.array(PDGains().kp_pos) * rng.uniform(1.0, 4.0)),
+        kd_pos=tuple(np.array(PDGains().kd_pos) * rng.uniform(0.5, 2.0)),
+        att_freq_rps=tuple(np.array(PDGains().att_freq_rps)
+                           * rng.uniform(0.7, 2.0)))
+
+
+def draw_fence_nominal(rng, sset, vehicle, duration_s, x0):
+    """
+    Draw the adversarial nominal of a fence trial; return (callable, sub-kind, info).
+
+    One of :data:`FENCE_NOMINALS`: the box-independent kinds as
+    :func:`draw_nominal` draws them; 'pd_beyond_face': the PD tracker
+    chasing a point 0.5..5 m beyond a random face (edge, floor or
+    ceiling) of ``sset`` (a SafeSet); 'pd_through_obstacle': chasing a point
+    0.5..3 m behind a random obstacle as seen from the start ``x0`` (no
+    obstacle: 'pd_beyond_face'); 'pd_fast_line': a line at 2..10 m/s
+    through a point of the fence's bounding box.
+    """
+    sub = FENCE_NOMINALS[int(rng.integers(len(FENCE_NOMINALS)))]
+    box = sset.box
+    if sub in ('full_thrust', 'max_torque_axis', 'piecewise', 'bang_bang',
+               'pd_fast_line'):
+        nominal, _, info = draw_nominal(rng, box, vehicle, duration_s, sub)
+        return nominal, sub, info
+    info = {}
+    gains = _pd_gains(rng)
+    obstacles = list(sset.spheres) + [
+        (np.array([c[0], c[1], x0[2]]), rad) for c, rad in sset.cylinders]
+    if sub == 'pd_through_obstacle' and not obstacles:
+        sub = 'pd_beyond_face'
+    if sub == 'pd_beyond_face':
+        j = int(rng.integers(len(sset.faces)))
+        n, d = sset.faces[j]
+        n = np.asarray(n)
+        point = rng.uniform(box.min_m, box.max_m)
+        beyond = rng.uniform(0.5, 5.0)
+        point = point - n * (float(n @ point) - (d + beyond))
+        info.update(face=sset.face_names[j], beyond_m=beyond)
+    else:
+        j = int(rng.integers(len(obstacles)))
+        c, rad = obstacles[j]
+        u = c - np.asarray(x0[0:3], dtype=float)
+        if j >= len(sset.spheres):
+            u[2] = 0.0
+        norm = float(np.linalg.norm(u))
+        u = u / norm if norm > 1e-9 else random_unit(rng)
+        behind = rng.uniform(0.5, 3.0)
+        point = c + u * (rad + behind)
+        info.update(obstacle=sset.obstacle_names()[j], behind_m=behind)
+    info['target_m'] = point.tolist()
+    nominal = PDTracker(ConstantPoint(point), gains, vehicle)
+    info['pd_gains'] = {'kp_pos': list(gains.kp_pos),
+                        'kd_pos': list(gains.kd_pos),
+                        'att_freq_rps': list(gains.att_freq_rps)}
+    return nominal, sub, info

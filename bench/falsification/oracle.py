@@ -52,6 +52,8 @@ from quad_cbf_ros.core.model.actuator import make_actuator
 from quad_cbf_ros.core.model.dynamics import rk4_step_fast
 from quad_cbf_ros.core.scenarios.controllers import PDGains, PDTracker
 
+from .fence import SetMeter
+
 #: physics step of the re-simulation (s): the trial's (trial.py, 1 kHz)
 PHYSICS_DT_S = 1.0e-3
 #: control period of the tail's PD tracker (s): the trial's (200 Hz)
@@ -147,15 +149,19 @@ def _rigid_body(ca, x, wrench, p):
     return ca.vertcat(x[3:6], acc, q_dot, w_dot)
 
 
-def _build(intervals, substeps, lag, ideal, max_iter, max_wall_s):
+def _build(intervals, substeps, lag, ideal, max_iter, max_wall_s,
+           geometry=None):
     """
     Build (and cache) the NLP solver of one problem structure.
 
     The vehicle, the box and the interval length are parameters, so one
-    solver serves every trial of a campaign. Returns a dict: the solver and
-    the sizes to unpack its variables with.
+    solver serves every trial of a campaign. ``geometry`` (n_faces,
+    n_obstacles): the excursion is measured against that many faces
+    ``n . r <= d`` and obstacles ``|P (r - c)| >= R`` (parameters too,
+    :func:`_geometry_params`) instead of the box. Returns a dict: the
+    solver and the sizes to unpack its variables with.
     """
-    key = (intervals, substeps, lag, ideal, max_iter, max_wall_s)
+    key = (intervals, substeps, lag, ideal, max_iter, max_wall_s, geometry)
     if key in _SOLVERS:
         return _SOLVERS[key]
     import casadi as ca
@@ -204,6 +210,10 @@ def _build(intervals, substeps, lag, ideal, max_iter, max_wall_s):
     u_ref = ca.SX.sym('u_ref', 4)      # hover command, u_scale: its range
     u_scale = ca.SX.sym('u_scale', 4)
     pp = ca.vertcat(p, u_ref, u_scale)
+    if geometry is not None:
+        n_f, n_o = geometry
+        pg = ca.SX.sym('pg', 4 * n_f + 5 * n_o)
+        pp = ca.vertcat(pp, pg)
     g = []
     cost = s
     for k in range(n):
@@ -211,6 +221,9 @@ def _build(intervals, substeps, lag, ideal, max_iter, max_wall_s):
         g.append(x_next - xv[:, k + 1])
         for j in range(substeps):
             r = pos[3 * j:3 * j + 3]
+            if geometry is not None:
+                g.append(_set_rows(ca, r, pg, n_f, n_o) - s)   # <= 0
+                continue
             g.append(r - half - s)      # <= 0
             g.append(-half - r - s)     # <= 0
         cost = cost + reg / n * ca.sumsqr((uv[:, k] - u_ref) / u_scale)
@@ -223,9 +236,48 @@ def _build(intervals, substeps, lag, ideal, max_iter, max_wall_s):
                         'ipopt.max_iter': int(max_iter),
                         'ipopt.max_wall_time': float(max_wall_s),
                         'print_time': False, 'error_on_fail': False})
-    built = {'solver': solver, 'nx': nx, 'n': n, 'substeps': substeps}
+    built = {'solver': solver, 'nx': nx, 'n': n, 'substeps': substeps,
+             'rows': 6 if geometry is None else sum(geometry)}
     _SOLVERS[key] = built
     return built
+
+
+#: eps (m^2) of the smooth obstacle distance sqrt(|P (r - c)|^2 + eps)
+OBSTACLE_EPS_M2 = 1.0e-6
+
+
+def _set_rows(ca, r, pg, n_f, n_o):
+    """
+    Return the excursions (n_f + n_o,) of position r beyond every face and obstacle.
+
+    Face i: ``n_i . r - d_i`` (``pg[4i:4i+4]`` = n, d); obstacle j:
+    ``R_j - sqrt(|P_j (r - c_j)|^2 + eps)`` (``pg[4 n_f + 5j:...]`` = c, R,
+    p_z; ``P = diag(1, 1, p_z)``: 1 a sphere, 0 a pillar).
+    """
+    out = []
+    for i in range(n_f):
+        f = pg[4 * i:4 * i + 4]
+        out.append(f[0] * r[0] + f[1] * r[1] + f[2] * r[2] - f[3])
+    for j in range(n_o):
+        o = pg[4 * n_f + 5 * j:4 * n_f + 5 * j + 5]
+        e = r - o[0:3]
+        dist2 = e[0] * e[0] + e[1] * e[1] + o[4] * e[2] * e[2]
+        out.append(o[3] - ca.sqrt(dist2 + OBSTACLE_EPS_M2))
+    return ca.vertcat(*out)
+
+
+def _geometry_params(sset, centre):
+    """Return (n_faces, n_obstacles) and the parameters of a SafeSet, ``centre`` at the origin."""
+    vals = []
+    for n, d in sset.faces:
+        n = np.asarray(n, dtype=float)
+        vals += [*n, float(d) - float(n @ centre)]
+    for c, rad in sset.spheres:
+        vals += [*(np.asarray(c) - centre), rad, 1.0]
+    for c, rad in sset.cylinders:
+        vals += [c[0] - centre[0], c[1] - centre[1], 0.0, rad, 0.0]
+    return ((len(sset.faces), len(sset.spheres) + len(sset.cylinders)),
+            np.array(vals, dtype=float))
 
 
 # -- re-simulation ---------------------------------------------------------
@@ -312,7 +364,7 @@ def physical_limit(vehicle, box, x0, duration_s=None, horizon_s=4.0,
                    intervals=50, substeps=4, vehicle_model='rotors',
                    max_iter=300, max_wall_s=30.0, mismatch_tol_m=0.01,
                    inner_margin_m=0.01, regularization=1.0e-4,
-                   retries=RETRIES):
+                   retries=RETRIES, safe_set=None):
     """
     Return the least excursion (m) the trial's vehicle can achieve from x0.
 
@@ -350,6 +402,13 @@ def physical_limit(vehicle, box, x0, duration_s=None, horizon_s=4.0,
     retries : sequence of (intervals, max_iter)
         Solves tried in turn, finer, while the result is unknown (default
         :data:`RETRIES`); the first known one is returned, else the last.
+    safe_set : SafeSet, optional
+        Measure the excursion against this set (a fence trial's,
+        :func:`.fence.measure_set`) instead of ``box``: every face
+        ``n . r - d <= s`` (linear, like the box's) and every obstacle
+        ``R - sqrt(|P (r - c)|^2 + eps) <= s`` (smooth), and the re-flown
+        flight scored with :meth:`SafeSet.violation`. None (default): the
+        box, exactly as without it.
 
     Returns
     -------
@@ -360,7 +419,7 @@ def physical_limit(vehicle, box, x0, duration_s=None, horizon_s=4.0,
               'substeps': substeps, 'vehicle_model': vehicle_model,
               'max_wall_s': max_wall_s, 'mismatch_tol_m': mismatch_tol_m,
               'inner_margin_m': inner_margin_m,
-              'regularization': regularization}
+              'regularization': regularization, 'safe_set': safe_set}
     spent = 0.0
     tries = ((intervals, max_iter),) + tuple(retries)
     for attempt, (n, iters) in enumerate(tries, 1):
@@ -375,7 +434,7 @@ def physical_limit(vehicle, box, x0, duration_s=None, horizon_s=4.0,
 
 def _solve(vehicle, box, x0, duration_s, horizon_s, intervals, substeps,
            vehicle_model, max_iter, max_wall_s, mismatch_tol_m,
-           inner_margin_m, regularization):
+           inner_margin_m, regularization, safe_set=None):
     """Solve the NLP once and re-simulate its commands: :func:`physical_limit`'s work."""
     duration = horizon_s if duration_s is None else float(duration_s)
     total_steps = max(1, int(round(duration / PHYSICS_DT_S)))
@@ -388,8 +447,13 @@ def _solve(vehicle, box, x0, duration_s, horizon_s, intervals, substeps,
     tau_m = 0.0 if ideal else float(vehicle.motor_time_constant_s)
     lag = tau_m > 0.0
     x0 = np.asarray(x0, dtype=float)
+    if safe_set is not None:
+        box = safe_set.box
     centre = 0.5 * (np.asarray(box.min_m) + np.asarray(box.max_m))
     half = 0.5 * (np.asarray(box.max_m) - np.asarray(box.min_m))
+    geometry, geo_params = None, np.zeros(0)
+    if safe_set is not None:
+        geometry, geo_params = _geometry_params(safe_set, centre)
     if ideal:
         u_lo, u_hi = np.array(vehicle.u_min), np.array(vehicle.u_max)
         u_hover = np.clip([vehicle.hover_thrust_n, 0.0, 0.0, 0.0], u_lo, u_hi)
@@ -398,13 +462,14 @@ def _solve(vehicle, box, x0, duration_s, horizon_s, intervals, substeps,
         u_hi = np.full(4, vehicle.rotor_thrust_max_n)
         u_hover = np.clip(vehicle.allocation_inverse()
                           @ [vehicle.hover_thrust_n, 0.0, 0.0, 0.0], u_lo, u_hi)
-    built = _build(n, int(substeps), lag, ideal, int(max_iter), float(max_wall_s))
+    built = _build(n, int(substeps), lag, ideal, int(max_iter), float(max_wall_s),
+                   geometry)
     nx = built['nx']
     params = np.concatenate((
         [vehicle.mass_kg, vehicle.gravity_mps2], vehicle.inertia_kgm2,
         np.asarray(vehicle.allocation_matrix()).reshape(-1),
         [tau_m if lag else 1.0], half, [h, regularization],
-        u_hover, np.maximum(u_hi - u_lo, 1e-9)))
+        u_hover, np.maximum(u_hi - u_lo, 1e-9), geo_params))
     # start: x0 fixed (the box centred at the origin); guess: hover at rest
     # at the start's position (pulled into the box), level, the start's yaw
     start = x0.copy()
@@ -413,7 +478,10 @@ def _solve(vehicle, box, x0, duration_s, horizon_s, intervals, substeps,
         start = np.concatenate((start, u_hover))
     guess_x = np.empty((nx, n + 1))
     rest = np.zeros(nx)
-    rest[0:3] = np.clip(start[0:3], -half, half)
+    if safe_set is None:
+        rest[0:3] = np.clip(start[0:3], -half, half)
+    else:
+        rest[0:3] = safe_set.nearest_safe_point(x0[0:3]) - centre
     yaw = _yaw(x0[6:10])
     rest[6:10] = (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0))
     if lag:
@@ -429,9 +497,10 @@ def _solve(vehicle, box, x0, duration_s, horizon_s, intervals, substeps,
                           np.tile(u_hi, n), [inf]))
     lbx[0:nx] = start
     ubx[0:nx] = start
-    per = nx + 6 * int(substeps)
-    lbg = np.tile(np.concatenate((np.zeros(nx), np.full(6 * int(substeps), -inf))), n)
-    ubg = np.tile(np.concatenate((np.zeros(nx), np.zeros(6 * int(substeps)))), n)
+    rows = built['rows'] * int(substeps)
+    per = nx + rows
+    lbg = np.tile(np.concatenate((np.zeros(nx), np.full(rows, -inf))), n)
+    ubg = np.tile(np.concatenate((np.zeros(nx), np.zeros(rows))), n)
     assert len(lbg) == per * n
     term = np.zeros(8) if terminal else np.full(8, inf)
     lbg = np.concatenate((lbg, -term))
@@ -460,7 +529,10 @@ def _solve(vehicle, box, x0, duration_s, horizon_s, intervals, substeps,
                                   vehicle_model, hold_after=terminal)
     mismatch = float(np.linalg.norm(nodes - (xs[1:len(nodes) + 1, 0:3] + centre),
                                     axis=1).max(initial=0.0))
-    limit = box_violation(box, positions)
+    if safe_set is None:
+        limit = box_violation(box, positions)
+    else:
+        limit = SetMeter(safe_set).violation(positions)
     common.update(predicted_m=predicted, mismatch_m=mismatch, commands=commands)
     if not (mismatch <= mismatch_tol_m and math.isfinite(limit)):
         return LimitResult(None, 'unknown',
@@ -472,6 +544,7 @@ def _solve(vehicle, box, x0, duration_s, horizon_s, intervals, substeps,
 
 def trial_limit(trial, vehicle_model='rotors', **options):
     """Return :func:`physical_limit` of a trial's ingredients (:func:`.trial.build_trial`)."""
+    options.setdefault('safe_set', trial.get('safe_set'))
     return physical_limit(trial['vehicle'], trial['box'], trial['x0'],
                           duration_s=trial['duration_s'],
                           vehicle_model=vehicle_model, **options)

@@ -8,7 +8,8 @@ import time
 import numpy as np
 from quad_cbf_ros.core.filter.barriers import FACES
 
-from .nominals import NOMINAL_KINDS
+from .fence import FENCE_KIND, STARTUP_S
+from .nominals import FENCE_NOMINALS, NOMINAL_KINDS
 from .oracle import STATUSES as LIMIT_STATUSES
 from .trial import CONTROL_RATE_HZ, FEASIBLE_MARGIN_M, SUBSTEPS, VIOLATION_THRESHOLD_M
 
@@ -44,9 +45,13 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver,
     rejlp = sum(r['rejected_lp'] for r in records)
     draws = rej01 + rejlp + len(records)
     kinds = {}
-    for kind in NOMINAL_KINDS + ('hover',):
-        rs = [r for r in records if r['kind'] == kind]
-        if kind == 'hover' and not rs:
+    fence = [r for r in records if r['kind'] == FENCE_KIND]
+    groups = [(k, [r for r in records if r['kind'] == k])
+              for k in NOMINAL_KINDS + ('hover', FENCE_KIND)]
+    groups += [(f'{FENCE_KIND}.{k}', [r for r in fence if r['fence_nominal'] == k])
+               for k in FENCE_NOMINALS]
+    for kind, rs in groups:
+        if kind not in NOMINAL_KINDS and not rs:
             continue
         kinds[kind] = {
             'trials': len(rs),
@@ -59,7 +64,7 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver,
     known = [r for r in limits if r['limit_m'] is not None]
     avoidable = [r for r in known if r['limit_m'] <= VIOLATION_THRESHOLD_M]
     unknown = [r for r in limits if r['limit_m'] is None]
-    return {
+    out = {
         'trials': len(records),
         'seed': seed,
         'solver': solver,
@@ -110,6 +115,32 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver,
         'workers': workers,
         'engine': engine if engine is not None else {'kind': 'local'},
     }
+    if fence:
+        out['fence'] = _fence_stats(fence, viol)
+    return out
+
+
+def _fence_stats(fence, viol):
+    """Return the summary's 'fence' part: what only fence trials have."""
+    viol = [r for r in viol if r['kind'] == FENCE_KIND]
+    return {
+        'trials': len(fence),
+        'startup_relaxed_only_trials': sum(r['startup_relaxed_only'] for r in fence),
+        'relaxed_after_startup_trials': sum(r['relaxed_after_startup_steps'] > 0
+                                            for r in fence),
+        'outside_fence_trials': sum(r['fence_violation_m'] > VIOLATION_THRESHOLD_M
+                                    for r in fence),
+        'into_obstacle_trials': sum(
+            r['obstacle_penetration_m'] > VIOLATION_THRESHOLD_M for r in fence),
+        'max_fence_violation_m': max(r['fence_violation_m'] for r in fence),
+        'max_obstacle_penetration_m': max(r['obstacle_penetration_m']
+                                          for r in fence),
+        'violating_startup_relaxed_only': sum(r['startup_relaxed_only']
+                                              for r in viol),
+        'obstacles': sum(len(r['obstacles']['spheres_m']) // 4
+                         + len(r['obstacles']['cylinders_m']) // 3 for r in fence),
+        'max_radius_m': max(r['radius_m'] for r in fence),
+    }
 
 
 def _initial_stats(records):
@@ -156,6 +187,15 @@ def print_summary(summary, out=None):
         f" draws ({100 * smp['rejection_rate']:.1f} %: {smp['rejected_c0_c1']}"
         f" by v0/v1, {smp['rejected_lp']} by the LP)",
     ]
+    if s.get('fence'):
+        f = s['fence']
+        lines.append(
+            f"  fence trials: outside the fence {f['outside_fence_trials']} (max "
+            f"{f['max_fence_violation_m']:.3g} m), into an obstacle "
+            f"{f['into_obstacle_trials']} (max {f['max_obstacle_penetration_m']:.3g}"
+            f' m); relaxed only in the first {STARTUP_S:g} s: '
+            f"{f['startup_relaxed_only_trials']}, relaxed later: "
+            f"{f['relaxed_after_startup_trials']}")
     if s.get('limit_trials'):
         excess = s['max_excess_m']
         lines.append(
@@ -172,7 +212,7 @@ def print_summary(summary, out=None):
                      f"{ini['max_body_rate_rps']:.1f} rad/s "
                      f"({ini['body_rate_over_3_rps']} over 3 rad/s)")
     for kind, k in s['by_kind'].items():
-        lines.append(f"    {kind:17s} {k['trials']:5d} trials, "
+        lines.append(f"    {kind:25s} {k['trials']:5d} trials, "
                      f"{k['relaxed_trials']:4d} relaxed, "
                      f"{k['violating_trials']:4d} violating, max "
                      f"{k['max_violation_m']:.3g} m")

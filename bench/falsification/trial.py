@@ -9,6 +9,7 @@ after each of them. A trial that leaves its box (by more than
 achieved, and the filter's excess over it.
 """
 
+import dataclasses
 import math
 import time
 
@@ -19,7 +20,9 @@ from quad_cbf_ros.core.model.actuator import make_actuator
 from quad_cbf_ros.core.model.dynamics import rk4_step_fast
 
 from .draws import draw_box, draw_gains, draw_initial_state, draw_vehicle
-from .nominals import draw_nominal
+from .fence import (draw_fence_setup, draw_fence_state, FENCE_KIND, measure_set,
+                    probe_filter, SetMeter, STARTUP_S)
+from .nominals import draw_fence_nominal, draw_nominal
 from .oracle import trial_limit
 from .safe_set import safe_set_margin
 
@@ -43,7 +46,11 @@ def build_trial(seed, duration_s=None, kind=None, vehicle_model='rotors'):
 
     Independent generators (spawned from the seed) draw the set-up, the
     nominal and the initial state, so the parts do not shift each other.
+    ``kind`` :data:`.fence.FENCE_KIND` draws a fence trial instead
+    (:func:`build_fence_trial`).
     """
+    if kind == FENCE_KIND:
+        return build_fence_trial(seed, duration_s, vehicle_model)
     ss = np.random.SeedSequence(int(seed))
     r_setup, r_nominal, r_state = (np.random.default_rng(s)
                                    for s in ss.spawn(3))
@@ -62,6 +69,42 @@ def build_trial(seed, duration_s=None, kind=None, vehicle_model='rotors'):
             'lp_margin_m': margin, 'rejected_c01': rej_01,
             'rejected_lp': rej_lp, 'nominal': nominal, 'kind': kind,
             'nominal_info': info}
+
+
+def build_fence_trial(seed, duration_s=None, vehicle_model='rotors'):
+    """
+    Draw fence trial ``seed`` (:mod:`.fence`); return its ingredients.
+
+    As :func:`build_trial`'s, and: 'geofence', 'obstacles', 'radius_m'
+    (the vehicle's), 'safe_set' (what the trial is scored on:
+    :func:`.fence.measure_set`), 'fence_nominal' (the nominal's sub-kind,
+    :data:`.nominals.FENCE_NOMINALS`); 'box' is the bounding box of that
+    set, 'model' the barrier model of its floor and ceiling, 'lp_margin_m'
+    None (the initial state is checked by a probe filter, not the LP) and
+    'rejected_lp' the draws the probe found no command for.
+    """
+    ss = np.random.SeedSequence(int(seed))
+    r_setup, r_nominal, r_state = (np.random.default_rng(s)
+                                   for s in ss.spawn(3))
+    gains = draw_gains(r_setup)
+    vehicle = draw_vehicle(r_setup)
+    drawn_duration = float(r_setup.uniform(5.0, 10.0))
+    duration = drawn_duration if duration_s is None else float(duration_s)
+    geofence, obstacles, radius = draw_fence_setup(r_setup, vehicle)
+    vehicle = dataclasses.replace(vehicle, radius_m=radius)
+    probe = probe_filter(gains, vehicle, geofence, obstacles, vehicle_model)
+    sset = measure_set(geofence, obstacles, radius)
+    x0, rej_01, rej_rows = draw_fence_state(r_state, probe.safe_set, probe,
+                                            vehicle)
+    nominal, sub, info = draw_fence_nominal(r_nominal, sset, vehicle,
+                                            duration, x0)
+    return {'box': sset.box, 'gains': gains, 'vehicle': vehicle,
+            'duration_s': duration, 'model': probe.model, 'x0': x0,
+            'lp_margin_m': None, 'rejected_c01': rej_01,
+            'rejected_lp': rej_rows, 'nominal': nominal, 'kind': FENCE_KIND,
+            'nominal_info': info, 'geofence': geofence,
+            'obstacles': obstacles, 'radius_m': radius, 'safe_set': sset,
+            'fence_nominal': sub}
 
 
 def _violation(r, lo, hi):
@@ -100,14 +143,34 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
     that stayed inside has 'limit_m' and 'excess_m' None and 'limit_status'
     :data:`LIMIT_INSIDE` (nothing to compare), :data:`LIMIT_OFF` without
     ``limit``.
+
+    A fence trial (``kind`` :data:`.fence.FENCE_KIND`) flies its prism and
+    obstacles and is scored with :meth:`SafeSet.violation` of its set
+    (:func:`.fence.measure_set`): 'max_violation_m', 'final_violation_m'
+    and the limit are that; 'min_face_margin_m' is the smallest signed
+    distance to a face or an obstacle's surface; 'min_barrier_m' is
+    ``FilterResult.min_barrier`` (row units, every face and obstacle); the
+    LP check of steps without the guarantee is the box's and is skipped
+    ('lost_but_feasible_t_s' empty). Its record adds 'geofence',
+    'obstacles', 'radius_m', 'fence_nominal', 'fence_violation_m' and
+    'obstacle_penetration_m' (their peaks over the run),
+    'relaxed_after_startup_steps' (relaxed steps from
+    :data:`.fence.STARTUP_S` on) and 'startup_relaxed_only'.
     """
     wall0 = time.perf_counter()
     tr = build_trial(seed, duration_s, kind, vehicle_model)
     box, vehicle, model = tr['box'], tr['vehicle'], tr['model']
     ideal = vehicle_model == 'ideal'
+    fence = tr['kind'] == FENCE_KIND
+    where = ({'geofence': tr['geofence'], 'obstacles': tr['obstacles']}
+             if fence else {'box': box})
     filt = SafetyFilter(FilterConfig(
-        box=box, gains=tr['gains'], vehicle=vehicle, solver=solver,
-        input_model='box' if ideal else 'rotors', **dict(filter_options)))
+        gains=tr['gains'], vehicle=vehicle, solver=solver,
+        input_model='box' if ideal else 'rotors', **where,
+        **dict(filter_options)))
+    meter = SetMeter(tr['safe_set']) if fence else None
+    max_fence = max_pen = 0.0
+    late_relaxed = 0
     nominal = tr['nominal']
     # Q_k of every (face, order): barriers / q_fo are in metres
     q_fo = np.repeat(model.q, 2, axis=0)
@@ -119,7 +182,10 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
     x = tr['x0'].copy()
     counts = {s.value: 0 for s in FilterStatus}
     max_viol, max_viol_t = 0.0, 0.0
-    min_margin = _violation(x[0:3].tolist(), lo, hi)[1]
+    if fence:
+        min_margin = meter.measure(x[0:3])[3]
+    else:
+        min_margin = _violation(x[0:3].tolist(), lo, hi)[1]
     min_barrier = math.inf
     max_slack = 0.0
     max_tilt = 0.0
@@ -144,11 +210,13 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
             guarantee_all = False
         if res.status is FilterStatus.RELAXED and first_relaxed_t is None:
             first_relaxed_t = t
+        if res.status is FilterStatus.RELAXED and t >= STARTUP_S:
+            late_relaxed += 1
         if res.status is FilterStatus.FALLBACK and first_fallback_t is None:
             first_fallback_t = t
         if not res.guarantee and first_lost_t is None:
             first_lost_t = t
-        if not res.guarantee and lp_checks < MAX_LP_CHECKS:
+        if not res.guarantee and lp_checks < MAX_LP_CHECKS and not fence:
             # was some admissible command able to meet every row here?
             lp_checks += 1
             m = safe_set_margin(x, model, vehicle, vehicle_model, res)
@@ -157,7 +225,10 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
             if m > FEASIBLE_MARGIN_M:
                 unneeded.append(round(t, 6))
         max_slack = max(max_slack, res.slack_m)
-        min_barrier = min(min_barrier, float((res.barriers / q_fo).min()))
+        if fence:
+            min_barrier = min(min_barrier, res.min_barrier)
+        else:
+            min_barrier = min(min_barrier, float((res.barriers / q_fo).min()))
         cmd = res.command
         if trace:
             trace_rows.append((t, t, k, res.status.value, res.slack_m,
@@ -165,8 +236,11 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
                                cmd.copy(), u0))
         for j, wrench in enumerate(actuator.wrenches(cmd, SUBSTEPS)):
             x = rk4_step_fast(x, wrench, dt_p, vehicle)
-            r = x[0:3].tolist()
-            viol, margin = _violation(r, lo, hi)
+            if fence:
+                viol, f_viol, pen, margin = meter.measure(x[0:3])
+                max_fence, max_pen = max(max_fence, f_viol), max(max_pen, pen)
+            else:
+                viol, margin = _violation(x[0:3].tolist(), lo, hi)
             min_margin = min(min_margin, margin)
             if viol > max_viol:
                 max_viol, max_viol_t = viol, t + (j + 1) * dt_p
@@ -178,7 +252,10 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
                                    res.slack_m,
                                    model.barrier_values(x, cmd) / q_fo,
                                    x.copy(), cmd.copy(), u0))
-    final_viol = _violation(x[0:3].tolist(), lo, hi)[0]
+    if fence:
+        final_viol = meter.measure(x[0:3])[0]
+    else:
+        final_viol = _violation(x[0:3].tolist(), lo, hi)[0]
     veh = vehicle
     record = {
         'seed': int(seed),
@@ -221,10 +298,30 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
         'max_step_time_s': max_solve,
         'wall_s': time.perf_counter() - wall0,
     }
+    if fence:
+        record.update(_fence_fields(tr, max_fence, max_pen, counts['relaxed'],
+                                    late_relaxed))
     record.update(_limit_fields(tr, vehicle_model, max_viol, limit))
     if trace:
         record['trace'] = trace_rows
     return record
+
+
+def _fence_fields(tr, max_fence, max_pen, relaxed_steps, late_relaxed):
+    """Return the fields a fence trial's record adds (see :func:`run_trial`)."""
+    geo, obs = tr['geofence'], tr['obstacles']
+    return {
+        'geofence': {'polygon_xy_m': list(geo.polygon_xy_m),
+                     'z_min_m': geo.z_min_m, 'z_max_m': geo.z_max_m},
+        'obstacles': {'spheres_m': list(obs.spheres_m),
+                      'cylinders_m': list(obs.cylinders_m)},
+        'radius_m': tr['radius_m'],
+        'fence_nominal': tr['fence_nominal'],
+        'fence_violation_m': max_fence,
+        'obstacle_penetration_m': max_pen,
+        'relaxed_after_startup_steps': late_relaxed,
+        'startup_relaxed_only': relaxed_steps > 0 and late_relaxed == 0,
+    }
 
 
 def _limit_fields(tr, vehicle_model, max_viol, limit):
