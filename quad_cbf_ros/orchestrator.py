@@ -599,6 +599,21 @@ class _ParameterEvents:
             notes.append(text)
         return notes
 
+    def overrides(self, name):
+        """
+        Return ``-p`` arguments that start ``name`` with the changes made so far.
+
+        A restarted node starts from its parameter file: without these, a
+        filter restarted after the land event would fly the fence floor again.
+        """
+        args = []
+        for record in self.done:
+            if record['node'] == name and record['successful']:
+                for key, value in record['parameters'].items():
+                    text = str(value).lower() if isinstance(value, bool) else repr(value)
+                    args += ['-p', f'{key}:={text}']
+        return args
+
     def close(self):
         """Release the clients' node."""
         if getattr(self, 'node', None) is not None:
@@ -827,7 +842,8 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                     # new filter answers only once both have matched it
                     # (else the bag and the log miss its first answers; at
                     # the first start the simulator starts after the filter)
-                    argv = argvs[c.name] + FILTER_HANDSHAKE['restart']
+                    argv = (argvs[c.name] + FILTER_HANDSHAKE['restart']
+                            + events.overrides(c.name))
                     children.append(Child(c.name, argv, env,
                                           c.log_path + f'.restart{restarts}',
                                           c.stats_path + f'.restart{restarts}'))
@@ -891,6 +907,9 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
             published.update(st.get('published', {}))
             if c.name == 'quad_sim':
                 extra['lockstep_misses'] = st['counts'].get('misses')
+                if st['counts'].get('pauses'):
+                    # a pause that timed out: its change came later than its tick
+                    extra['pause_timeouts'] = st['counts'].get('pause_timeouts')
             if c.name == 'cbf_filter':
                 extra['filter_counts'] = st['counts']
     extra['published_counts'] = published
@@ -912,7 +931,12 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         extra['parameter_events_missed'] = [
             {'tick': k, 'node': name, 'parameters': values}
             for k, name, values in events.events]
-    if failure is None and failures:
+    failed_events = [e for e in events.done if not (e['successful'] and e['simulator_resumed'])]
+    if failed_events or events.events:
+        # the scenario was not flown as given: its change was not made (in time)
+        notes.append(f'{len(failed_events) + len(events.events)} timed parameter change(s) '
+                     'failed or were not made (parameter_events)')
+    if failure is None and (failures or failed_events or events.events):
         failure = RunDegraded('; '.join(notes))
     if failure is not None:
         failure.log = log

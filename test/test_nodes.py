@@ -713,3 +713,45 @@ def test_a_bad_path_refuses_start(ctx, name, value, needle):
     with pytest.raises(ParameterError) as err:
         nominal_nodes.make_pd_tracker(context=ctx, parameter_overrides=overrides)
     assert needle in str(err.value) and '\n' not in str(err.value)
+
+
+def test_the_orchestrator_gives_the_simulator_the_ground_and_the_land_pause():
+    """takeoff_land: ground at 0.2 m, a pause before tick 4000, the filter not landing yet."""
+    from dataclasses import replace
+    from quad_cbf_ros.core.scenarios.scenario import load_scenario
+    from quad_cbf_ros.nodes import quad_sim_node
+    from quad_cbf_ros.orchestrator import land_tick, node_parameters, timed_parameter_events
+    sc = load_scenario('takeoff_land')
+    assert land_tick(sc) == 4000                  # 20 s at 200 Hz, offline's first k
+    assert timed_parameter_events(sc) == [(4000, 'cbf_filter', {'geofence.land': True})]
+    params = node_parameters(sc)
+    sim = params['quad_sim']
+    assert sim['ground_contact'] is True and sim['ground_z_m'] == 0.2
+    assert sim['pause_at_s'] == [pytest.approx(19.9975)]
+    assert params['cbf_filter']['geofence.land'] is False
+    values = {k: v for k, (v, _) in quad_sim_node.PARAMETERS.items()}
+    values.update(sim)
+    s = quad_sim_node.settings_from_parameters(values)
+    assert s['ground_z_m'] == 0.2 and s['state'].position_m[2] == 0.2
+    # landing from the first step: in the file, no pause; after the end: never
+    now = node_parameters(replace(sc, land_at_s=0.0))
+    assert now['cbf_filter']['geofence.land'] is True and now['quad_sim']['pause_at_s'] == []
+    assert land_tick(replace(sc, land_at_s=sc.duration_s)) is None
+    # no ground in the box scenarios
+    spiral = node_parameters(load_scenario('spiral'))['quad_sim']
+    assert spiral['ground_contact'] is False and spiral['pause_at_s'] == []
+
+
+@pytest.mark.parametrize('name, value, needle', [
+    ('initial_state.position_m', [0.0, 0.0, 0.1], 'on or above the ground'),
+    ('pause_at_s', [2.0, 1.0], 'pause_at_s: expected ascending times'),
+    ('pause_timeout_s', 0.0, 'pause_timeout_s: expected a value > 0'),
+    ('ground_z_m', 'low', 'ground_z_m: expected a number'),
+])
+def test_bad_ground_and_pause_parameters_are_refused(name, value, needle):
+    from quad_cbf_ros.nodes import quad_sim_node
+    values = {k: v for k, (v, _) in quad_sim_node.PARAMETERS.items()}
+    values.update({'ground_contact': True, 'ground_z_m': 0.2,
+                   'initial_state.position_m': [0.0, 0.0, 0.2], name: value})
+    with pytest.raises(ParameterError, match=needle):
+        quad_sim_node.settings_from_parameters(values)

@@ -232,7 +232,7 @@ def test_takeoff_and_landing_through_the_graph(tmp_path):
     safe = sc.safe_set()
     fence = sc.filter_config.geofence
     floor, ceiling = safe.z_range
-    assert len(log) == 13 * 200 and m['lockstep_misses'] == 0
+    assert len(log) == 13 * 200 and m['lockstep_misses'] == 0 and m['pause_timeouts'] == 0
     # the land event: set at tick 1600, in force from that tick
     (event,) = m['parameter_events']
     assert event['tick'] == 1600 and event['t_s'] == pytest.approx(8.0)
