@@ -107,9 +107,17 @@ class BackupController:
     def __init__(self, vehicle, box, kp=2.0, kv=6.0, inset_m=0.3,
                  max_tilt_rad=math.radians(45.0), authority_floor=0.5,
                  att_gain_rps=7.5, rate_gain_rps=18.0, authority_margin=0.5,
-                 tilt_ramp=0.25):
-        """Keep the gains (1/s^2, 1/s), the box and the vehicle."""
+                 tilt_ramp=0.25, reference=None):
+        """
+        Keep the gains (1/s^2, 1/s), the box and the vehicle.
+
+        ``reference``: optional callable ``position (3,) -> p_ref (3,)``
+        replacing the box's closest point (a polygon fence, obstacles:
+        :meth:`.safe_set.SafeSet.nearest_safe_point` of the set shrunk by
+        the inset).
+        """
         self.vehicle = vehicle
+        self._reference = reference
         lo = np.asarray(box.min_m, dtype=float)
         hi = np.asarray(box.max_m, dtype=float)
         inset = np.minimum(inset_m, 0.25 * (hi - lo))
@@ -169,9 +177,15 @@ class BackupController:
             float(c) for c in x[0:13])
         lo, hi = self._lo, self._hi
         kp, kv = self.kp, self.kv
-        ax = kp * (min(max(px, lo[0]), hi[0]) - px) - kv * vx
-        ay = kp * (min(max(py, lo[1]), hi[1]) - py) - kv * vy
-        az = kp * (min(max(pz, lo[2]), hi[2]) - pz) - kv * vz
+        if self._reference is not None:
+            rx, ry, rz = (float(c) for c in self._reference(x[0:3]))
+        else:
+            rx = min(max(px, lo[0]), hi[0])
+            ry = min(max(py, lo[1]), hi[1])
+            rz = min(max(pz, lo[2]), hi[2])
+        ax = kp * (rx - px) - kv * vx
+        ay = kp * (ry - py) - kv * vy
+        az = kp * (rz - pz) - kv * vz
         if force_n is not None:
             ax -= float(force_n[0]) / m
             ay -= float(force_n[1]) / m

@@ -748,7 +748,8 @@ class SafetyFilter:
         self._est = None
         self._backup = None
         if cfg.recovery == 'backup':
-            self._backup = BackupController(veh, self.box)
+            self._backup = BackupController(veh, self.box,
+                                            reference=self._backup_reference())
         #: in recovery: from a relaxed step with a large slack until a step
         #: meets the rows again
         self._recovering = False
@@ -817,6 +818,28 @@ class SafetyFilter:
         self._hi_id = np.array([a + 1 for a in axis] + out_id)
         self._near = -(self.config.buffer_m * self.row_scale
                        + 10.0 * self.config.row_tolerance)
+
+    #: how far inside the set the backup's reference lies, m
+    _BACKUP_INSET_M = 0.3
+
+    def _backup_reference(self):
+        """
+        Return the backup's reference ``position -> point``, or None (the box).
+
+        With a polygon fence or obstacles: the nearest point of the safe set
+        shrunk by _BACKUP_INSET_M (if that leaves room; else of the set).
+        """
+        sset = self.safe_set
+        if not (sset.is_polygon or sset.obstacle_names()):
+            return None
+        cfg = self.config
+        try:
+            inset = SafeSet(cfg.box, cfg.geofence, cfg.obstacles,
+                            cfg.vehicle.radius_m + self._BACKUP_INSET_M,
+                            cfg.margin_m)
+        except ValueError:
+            inset = sset
+        return inset.nearest_safe_point
 
     def _setup_kernel(self):
         """
