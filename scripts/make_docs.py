@@ -9,7 +9,11 @@ IF750A (four rotors in [0, 9.75] N with a 30 ms lag, the rotor input set,
 the disturbance observer). Copies the ROS runs' figures into
 docs/figures/<scenario>/, renders the barrel roll's animation from its log
 (docs/figures/barrel_roll/barrel_roll.gif) and writes the comparison with
-the paper, ideal and rotor-level side by side.
+the paper, ideal and rotor-level side by side. Then the fences beyond the
+box (issue 17), ``obstacles`` (a pentagon prism, a sphere and a pillar, a
+waypoint path) and ``takeoff_land`` (from the ground into the fence and
+landed at ``land_at_s``), on both backends, with their figures (the top
+view too) and a table of fence, obstacle and landing metrics.
 Run from the repository root (it takes a few minutes)::
 
     python scripts/make_docs.py [--out out/docs_runs]
@@ -31,8 +35,12 @@ from quad_cbf_ros.core.scenarios.runlog import RunLog  # noqa: E402
 from quad_cbf_ros.core.scenarios.scenario import load_scenario  # noqa: E402
 
 SCENARIOS = ('spiral_paper', 'barrel_roll_paper', 'spiral', 'barrel_roll')
+#: issue 17: a polygon fence with obstacles, and takeoff and landing
+FENCE_SCENARIOS = ('obstacles', 'takeoff_land')
 FIGURES = ('trajectory_3d.png', 'positions.png', 'inputs.png', 'euler.png',
            'attitude_strip.png')
+#: the fence scenarios' figures: the top view too
+FENCE_FIGURES = FIGURES[:1] + ('top_view.png',) + FIGURES[1:]
 #: scenario -> animated GIF written beside its attitude strip (from the ROS run)
 ANIMATIONS = {'barrel_roll': 'barrel_roll.gif'}
 
@@ -166,7 +174,92 @@ def _rows(m, reg, use, paper_rolls, spiral, barrel):
     ]
 
 
-def write_results(m, reg, use, path):
+def backend_gap(runs_dir, name):
+    """Return the largest distance (m) between the ROS and the offline positions."""
+    a = RunLog.read_csv(os.path.join(runs_dir, f'{name}_ros', 'log.csv'))
+    b = RunLog.read_csv(os.path.join(runs_dir, f'{name}_offline', 'log.csv'))
+    n = min(len(a), len(b))
+    return float(np.linalg.norm(a.state[:n, 0:3] - b.state[:n, 0:3], axis=1).max())
+
+
+def _land_event(mm):
+    """Return when the ROS run set geofence.land (s), from its parameter_events."""
+    for ev in mm.get('parameter_events') or ():
+        if ev.get('parameters', {}).get('geofence.land') and ev.get('successful'):
+            return ev['t_s']
+    return None
+
+
+def _fence_rows(m, use, gaps):
+    """Table rows of the two fence scenarios, ROS then offline."""
+    rows = []
+
+    def mm(v, digits=1):
+        return 'n/a' if v is None else fmt(v * 1e3, ' mm', digits)
+
+    def rotors(u):
+        return f'{u[0]} ({fmt(u[1], " N")}..{fmt(u[2], " N")})'
+    for name in FENCE_SCENARIOS:
+        r, o = m[('ros', name)], m[('offline', name)]
+        sc = load_scenario(name)
+        rows += [
+            f"| {name}: outside the fence, largest | {mm(r['max_fence_violation_m'], 3)} | "
+            f"{mm(o['max_fence_violation_m'], 3)} |",
+            f'| {name}: smallest margin (fence and obstacles, centre) | '
+            f"{mm(r['min_margin_m'])} | {mm(o['min_margin_m'])} |",
+        ]
+        if sc.safe_set().obstacle_names():
+            rows.append(f'| {name}: smallest obstacle clearance (centre to grown '
+                        f"obstacle) | {mm(r['min_obstacle_clearance_m'])} | "
+                        f"{mm(o['min_obstacle_clearance_m'])} |")
+        if sc.plant.ground_z_m is not None:
+            fe, feo = r['floor_enforced_s'], o['floor_enforced_s']
+            rows += [
+                f'| {name}: floor enforced (first step inside .. last before landing) | '
+                f'{fmt(fe[0], " s")} .. {fmt(fe[1], " s")} | '
+                f'{fmt(feo[0], " s")} .. {fmt(feo[1], " s")} |',
+                f'| {name}: filter told to land (land_at_s {fmt(sc.land_at_s, " s")}) | '
+                f'{fmt(_land_event(r), " s")} (SetParameters, simulator paused) | '
+                f'{fmt(sc.land_at_s, " s")} |',
+                f'| {name}: touchdown speed (bound '
+                f"{fmt(sc.filter_config.geofence.touchdown_speed_mps, ' m/s')}) | "
+                f"{fmt(r['touchdown_speed_mps'], ' m/s', 3)} | "
+                f"{fmt(o['touchdown_speed_mps'], ' m/s', 3)} |",
+            ]
+        rows += [
+            f"| {name}: relaxed / fallback steps (of {r['steps']}) | "
+            f"{r['relaxed_steps']} / {r['fallback_steps']} | "
+            f"{o['relaxed_steps']} / {o['fallback_steps']} |",
+            f"| {name}: largest tilt | {fmt(r['max_tilt_deg'], ' deg', 1)} | "
+            f"{fmt(o['max_tilt_deg'], ' deg', 1)} |",
+            f'| {name}: commands the rotors cannot make (rotor thrust range used) | '
+            f"{rotors(use[('ros', name)])} | {rotors(use[('offline', name)])} |",
+            f'| {name}: largest distance between the two flights | '
+            f'{mm(gaps[name], 2)} | |',
+        ]
+    return rows
+
+
+FENCE_TEXT = (
+    '`obstacles`: the rotor-level IF750A (radius 0.5 m: arms and propellers) '
+    "follows a waypoint path with the cascaded PD tracker (the `pd_tracker` node's "
+    '`path.*` parameters) through a pentagon prism (floor 1 m, ceiling 5.5 m), '
+    'past a pillar and a sphere in its way, to a last waypoint outside the fence. '
+    '`takeoff_land`: the same vehicle stands on the ground (its centre at 0.2 m, '
+    "`quad_sim`'s `ground_contact`, the offline contact) below the fence's floor "
+    '(1.5 m); the floor is enforced from its first step inside (fence mode `takeoff`, '
+    "then `fenced`); the path's first leg asks for more height than the ceiling "
+    '(4 m) allows; at `land_at_s` the orchestrator pauses the simulator before that '
+    "tick, sets the filter's `geofence.land` through its SetParameters service and "
+    'lets the simulator go on, so landing is in force from exactly that tick, as '
+    'offline (`parameter_events` and `fence_modes` in metrics.json); the tracker '
+    'then asks to descend fast, below the ground. Margins and clearances are of the '
+    "vehicle's centre to the fence shrunk and the obstacles grown by the radius; "
+    'while taking off and after landing the floor is not counted (the ground is '
+    "not the filter's).")
+
+
+def write_results(m, reg, use, path, gaps=None):
     """Write docs/results.md from the metrics."""
     head = ['| | paper | ROS (PyBullet) | offline (RK4) |', '| --- | --- | --- | --- |']
     lines = [
@@ -200,11 +293,15 @@ def write_results(m, reg, use, path):
         'The barrel roll adds the recoverability barriers of docs/barrel_roll.md.',
         '',
     ] + head + _rows(m, reg, use, '(several)', 'spiral', 'barrel_roll')
+    if gaps is not None:
+        lines += ['', '## Fences beyond the box: obstacles, takeoff and landing', '',
+                  FENCE_TEXT, '', '| | ROS (PyBullet) | offline (RK4) |',
+                  '| --- | --- | --- |'] + _fence_rows(m, use, gaps)
     lines += ['', '## Where we disagree with the paper, and why', '', DISAGREE.strip(),
               '', '## Figures (ROS backend)', '']
-    for name in SCENARIOS:
+    for name in SCENARIOS + (FENCE_SCENARIOS if gaps is not None else ()):
         lines += [f'### {name}', '']
-        for fig in FIGURES:
+        for fig in (FENCE_FIGURES if name in FENCE_SCENARIOS else FIGURES):
             lines.append(f'![{name} {fig}](figures/{name}/{fig})')
             if fig == 'attitude_strip.png' and name in ANIMATIONS:
                 lines.append(f'![{name} animation](figures/{name}/{ANIMATIONS[name]})')
@@ -212,7 +309,7 @@ def write_results(m, reg, use, path):
     lines += ['## Run facts', '', '| run | steps | real-time factor | lockstep misses | '
               'bag complete | filter step in the node: median / p99 |',
               '| --- | --- | --- | --- | --- | --- |']
-    for name in SCENARIOS:
+    for name in SCENARIOS + (FENCE_SCENARIOS if gaps is not None else ()):
         mm = m[('ros', name)]
         lines.append(f"| {name} (ROS) | {mm['steps']} | {fmt(mm['real_time_factor'])} "
                      f"(loop {fmt(mm.get('loop_real_time_factor'))}) | "
@@ -244,7 +341,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     metrics, reg, use = {}, {}, {}
     for backend in ('ros', 'offline'):
-        for name in SCENARIOS:
+        for name in SCENARIOS + FENCE_SCENARIOS:
             out = os.path.join(args.out, f'{name}_{backend}')
             done = os.path.join(out, 'metrics.json')
             if args.reuse and os.path.exists(done):
@@ -257,16 +354,17 @@ def main(argv=None):
             if name.startswith('spiral'):
                 reg[(backend, name)] = thrust_regulation(out)
     docs = os.path.join(ROOT, 'docs')
-    for name in SCENARIOS:
+    for name in SCENARIOS + FENCE_SCENARIOS:
         dst = os.path.join(docs, 'figures', name)
         os.makedirs(dst, exist_ok=True)
-        for fig in FIGURES:
+        for fig in (FENCE_FIGURES if name in FENCE_SCENARIOS else FIGURES):
             shutil.copy2(os.path.join(args.out, f'{name}_ros', fig), os.path.join(dst, fig))
     write_animations(args.out, docs)
     with open(os.path.join(docs, 'metrics.json'), 'w', encoding='utf-8') as fh:
         json.dump({f'{b}/{n}': v for (b, n), v in metrics.items()}, fh, indent=2,
                   sort_keys=True)
-    write_results(metrics, reg, use, os.path.join(docs, 'results.md'))
+    gaps = {name: backend_gap(args.out, name) for name in FENCE_SCENARIOS}
+    write_results(metrics, reg, use, os.path.join(docs, 'results.md'), gaps)
     print(f'wrote {docs}/results.md')
     return 0
 

@@ -3,8 +3,12 @@
 # two simulations through the ROS 2 graph (PyBullet, lockstep), on the
 # rotor-level IF750A (spiral, barrel_roll) and as published on ideal
 # actuators (spiral_paper, barrel_roll_paper), writing log.csv,
-# metrics.json, figures and a rosbag2 bag into out/<scenario>/.
-# Extra arguments go to every quad_cbf_run call (e.g. --backend offline).
+# metrics.json, figures and a rosbag2 bag into out/<scenario>/; then the
+# fences beyond the box (issue 17), obstacles and takeoff_land, on both
+# backends: through the graph into out/<scenario>/, offline (RK4) into
+# out/<scenario>_offline/.
+# Extra arguments go to every quad_cbf_run call (e.g. --backend offline;
+# the second run of obstacles and takeoff_land is offline whatever they say).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -21,5 +25,9 @@ export PATH="$venv/bin:$PATH"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 for scenario in spiral barrel_roll spiral_paper barrel_roll_paper; do
   quad_cbf_run --scenario "$scenario" --out "out/$scenario" "$@"
+done
+for scenario in obstacles takeoff_land; do
+  quad_cbf_run --scenario "$scenario" --out "out/$scenario" "$@"
+  quad_cbf_run --scenario "$scenario" "$@" --backend offline --out "out/${scenario}_offline"
 done
 echo "results in $root/out/"
