@@ -200,7 +200,7 @@ class Geofence:
 
     @property
     def is_polygon(self):
-        """True when a polygon is given (it, not safe_box, is the fence)."""
+        """Tell whether a polygon is given (then it, not safe_box, is the fence)."""
         return bool(self.polygon_xy_m)
 
 
@@ -362,7 +362,7 @@ class SafeSet:
 
     @property
     def is_polygon(self):
-        """True when the fence is a polygon (not the box)."""
+        """Tell whether the fence is a polygon (not the box)."""
         return self.geofence.is_polygon
 
     def obstacle_names(self):
