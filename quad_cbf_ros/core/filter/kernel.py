@@ -73,9 +73,7 @@ O_TIGHT = 19       # largest tightening, m
 O_BEYOND = 20      # 1.0: the estimate is beyond the thrust
 O_EXTRA = 21       # largest violation of the rate and gate rows (>= 0)
 O_RESCUED = 22     # 1.0: the rescue backend supplied the command
-O_NOMINAL = 23     # 1.0: the rows without the observer's bound hold, the
-#                    robust ones could not (see filter_step)
-O_ROWS = 24
+O_ROWS = 23
 #: then, for NR rows (:func:`out_offsets`): the rows at the command, their
 #: lower and upper bounds of this step, the lifted rows' constant part
 #: (shifted by the estimate) and their coefficients (NR x A_WIDTH, see
@@ -1168,37 +1166,6 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
                 has, ver, conv, msg, res, cmd, g, alt, cmd1, g1, lo, hi)
             if took:
                 sin[S_WITHOUT] = 1.0
-        out[O_NOMINAL] = 0.0
-        if use_obs and not (has and ver):
-            # The rows tightened by the observer's bound cannot be met: the
-            # rows of the estimate alone (what the filter without the
-            # observer enforces, shifted by the estimate) may still be. A
-            # still-air vehicle then keeps the observer-off filter's rows
-            # instead of the least relaxation of the robust ones.
-            lo_n = np.empty(nr)
-            hi_n = np.empty(nr)
-            for i in range(nr):
-                lo_n[i] = cst[ext + nr + i]
-                hi_n[i] = cst[ext + 2 * nr + i]
-            if floor_set:
-                for i in range(6, 9):
-                    lo_n[i] = sin[S_FLOOR + i - 6]
-            a_n = a.copy()
-            a_sn = a_s.copy()
-            for i in range(9, nr):
-                for j in range(4, A_WIDTH):
-                    a_n[i, j] = 0.0
-                    a_sn[i, j] = 0.0
-            cmd2 = np.empty(4)
-            g2 = np.empty(nr)
-            alt = _solve_rows(cst, sin, ws, c, a_n, a_sn, u0, lo_n, hi_n,
-                              cmd2, g2)
-            iters += alt[3]
-            if alt[0] and alt[1]:
-                cmd[:] = cmd2
-                rows_at(c, a, cmd, g)       # the robust rows, to report
-                has, ver, conv, msg, res = True, False, alt[2], alt[4], alt[5]
-                out[O_NOMINAL] = 1.0
         if not has:
             kind = 2.0
         out[O_VERIFIED] = 1.0 if ver else 0.0

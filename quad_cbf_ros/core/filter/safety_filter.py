@@ -1088,13 +1088,7 @@ class SafetyFilter:
         converged = out[fk.O_CONVERGED] == 1.0
         c = out[o_c:o_c + nr]
         a = out[o_a:o_a + fk.A_WIDTH * nr].reshape(nr, fk.A_WIDTH)
-        if cmd is not None and out[fk.O_NOMINAL] == 1.0:
-            # the robust rows cannot be met, the estimate's own rows are
-            status = FilterStatus.RELAXED
-            self._recovering = False
-            message = (f"{message}; the observer's bound cannot be met: "
-                       'the rows of its estimate hold')
-        elif cmd is not None and verified:
+        if cmd is not None and verified:
             status = FilterStatus.RELAXED      # the box holds, a helper not
         elif cmd is not None and converged:
             status = FilterStatus.RELAXED      # the least relaxation
