@@ -29,13 +29,27 @@ import numpy as np
 
 
 def load_bag(bag_dir, namespace=''):
-    """Return {odom, nominal, safe}: lists of (stamp_ns, value) in bag order."""
+    """
+    Return {odom, nominal, safe}: lists of (stamp_ns, value) in bag order.
+
+    And ``fence_mode``: {stamp_ns: the fence mode the recorded cbf_status
+    reports for that step} (empty when the bag has no cbf_status).
+    """
     from .bag import read_bag
     prefix = '/' + namespace.strip('/') + '/' if namespace.strip('/') else '/'
     want = {prefix + 'odom': 'odom', prefix + 'wrench_nominal': 'nominal',
             prefix + 'wrench_safe': 'safe'}
     out = {v: [] for v in want.values()}
-    for topic, _, msg in read_bag(bag_dir, list(want)):
+    out['fence_mode'] = {}
+    status_topic = prefix + 'cbf_status'
+    for topic, _, msg in read_bag(bag_dir, list(want) + [status_topic]):
+        if topic == status_topic:          # a DiagnosticArray, the step's stamp
+            st = msg.header.stamp
+            mode = next((kv.value for s in msg.status[:1] for kv in s.values
+                         if kv.key == 'fence_mode'), None)
+            if mode:
+                out['fence_mode'][st.sec * 1_000_000_000 + st.nanosec] = mode
+            continue
         st = msg.header.stamp
         stamp = st.sec * 1_000_000_000 + st.nanosec
         if want[topic] == 'odom':
@@ -103,8 +117,13 @@ def replay_core(rec, params_path):
     cfg, _ = settings_from_parameters(values)
     filt = SafetyFilter(cfg)
     out = {}
+    modes = rec.get('fence_mode', {})
     for stamp, (raw, _, _), (u0, _) in _ticks(rec):
         x = odometry_fields_to_state(tuple(float(v) for v in raw))
+        # a landing the run commanded (geofence.land), as recorded
+        landing = modes.get(stamp) == 'landing'
+        if landing != (filt.fence_mode == 'landing'):
+            filt.set_landing(landing)
         # as the node does: the odometry's stamp feeds the observer
         out[stamp] = filt.step(x, u0, t_s=stamp * 1e-9).command
     return out

@@ -224,7 +224,8 @@ def test_takeoff_and_landing_through_the_graph(tmp_path):
     from quad_cbf_ros.nodes.common import stamp_to_ns
     path = _short_scenario(tmp_path, 'takeoff_land', land_at_s=8.0, duration_s=13.0)
     out = str(tmp_path / 'tl')
-    proc = run_cli('--config', path, '--out', out, '--no-plots', '--record', 'cbf_status')
+    proc = run_cli('--config', path, '--out', out, '--no-plots', '--record', 'cbf_status',
+                   'odom', 'wrench_nominal', 'wrench_safe')
     assert proc.returncode == 0, proc.stdout + proc.stderr
     m = load(out)
     log = RunLog.read_csv(os.path.join(out, 'log.csv'))
@@ -271,6 +272,16 @@ def test_takeoff_and_landing_through_the_graph(tmp_path):
                          ground_z_m=sc.plant.ground_z_m, land_at_s=sc.land_at_s)
     assert m['floor_enforced_s'] == pytest.approx(mo['floor_enforced_s'], abs=0.011)
     assert m['touchdown_speed_mps'] == pytest.approx(mo['touchdown_speed_mps'], abs=0.02)
+    # the bag replays exactly into the core, the landing taken from the
+    # recorded fence modes
+    from quad_cbf_ros.replay import compare, default_params, load_bag, replay_core
+    rec = load_bag(os.path.join(out, 'bag'))
+    assert sum(mode == 'landing' for mode in rec['fence_mode'].values()) == 1000
+    bag = os.path.join(out, 'bag')
+    report = compare([(t, u) for t, (u, _) in rec['safe']],
+                     replay_core(rec, default_params(bag)))
+    assert report['messages'] == 2600 and report['missing'] == 0
+    assert report['max_difference'] == 0.0
 
 
 def test_the_obstacle_course_follows_its_waypoint_path_through_the_graph(tmp_path):
