@@ -104,11 +104,11 @@ def test_command_line_runs_fence_trials_with_the_box_keys(tmp_path):
                                              rec['obstacle_penetration_m'])
 
 
-#: a fence trial that leaves its set (seed 1 of the 200-trial campaign)
-LOSING_SEED = None
+#: a fence trial that leaves its set (of `bench/falsify.py --trials 200 --seed 1
+#: --kind fence`: 0.626 m out, piecewise nominal)
+LOSING_SEED = 7635753072424172
 
 
-@pytest.mark.skipif(LOSING_SEED is None, reason='no losing seed recorded')
 def test_trial_violation_is_the_safe_set_violation_of_its_worst_state():
     rec = trial.run_trial(LOSING_SEED, kind='fence', trace=True, limit=False)
     sset = fence.measure_set(Geofence(**rec['geofence']),
