@@ -37,7 +37,7 @@ from quad_cbf_ros.core.filter.recovery import BackupController
 from quad_cbf_ros.core.filter.rotor_set import RotorInputSet
 from quad_cbf_ros.core.model.plant import Plant
 from quad_cbf_ros.core.model.rotation import quaternion_from_rotvec, quaternion_multiply
-from quad_cbf_ros.core.model.vehicle import IF750A, quad_layout, VehicleParams
+from quad_cbf_ros.core.model.vehicle import IF750A, perturbed_vehicle
 
 N_VEHICLES = 250
 LAGS_S = (0.0, 0.03)
@@ -66,24 +66,8 @@ JUMP_FRACTION = 0.2
 
 
 def draw_vehicle(rng, lag_s):
-    """
-    Return VehicleParams as the campaign draws them, with a motor lag (s).
-
-    The same distribution as bench/falsification/draws.py's draw_vehicle
-    (IF750A mass, inertias and limits +-30 %, '+' frame; a test does not
-    import bench/).
-    """
-    mass = IF750A.mass_kg * rng.uniform(0.7, 1.3)
-    inertia = np.array(IF750A.inertia_kgm2) * rng.uniform(0.7, 1.3, 3)
-    f_max = max(IF750A.u_max[0] * rng.uniform(0.7, 1.3),
-                1.3 * mass * IF750A.gravity_mps2)
-    tau = np.array(IF750A.u_max[1:]) * rng.uniform(0.7, 1.3, 3)
-    return VehicleParams(
-        mass_kg=mass, inertia_kgm2=tuple(inertia),
-        u_min=(0.0, *(-tau)), u_max=(f_max, *tau),
-        rotor_positions_m=quad_layout('+', tau[0] / (f_max / 4.0))[0],
-        rotor_thrust_max_n=f_max / 4.0, km_over_kf_m=tau[2] / (f_max / 2.0),
-        motor_time_constant_s=lag_s)
+    """Return VehicleParams as the campaign draws them, with a motor lag (s)."""
+    return perturbed_vehicle(rng, 0.3, lag_s)
 
 
 def _unit(rng):

@@ -10,7 +10,7 @@ import math
 import numpy as np
 from quad_cbf_ros.core.filter.barriers import BarrierGains, SafeBox
 from quad_cbf_ros.core.model.rotation import normalize_quaternion, quaternion_from_rotvec
-from quad_cbf_ros.core.model.vehicle import IF750A, quad_layout, VehicleParams
+from quad_cbf_ros.core.model.vehicle import perturbed_vehicle
 
 from .safe_set import LP_MARGIN_MIN, safe_set_margin
 
@@ -46,16 +46,7 @@ def draw_gains(rng):
 
 def draw_vehicle(rng):
     """Return VehicleParams: IF750A mass, inertias and limits +-30 %."""
-    mass = IF750A.mass_kg * rng.uniform(0.7, 1.3)
-    inertia = np.array(IF750A.inertia_kgm2) * rng.uniform(0.7, 1.3, 3)
-    f_max = max(IF750A.u_max[0] * rng.uniform(0.7, 1.3),
-                1.3 * mass * IF750A.gravity_mps2)
-    tau = np.array(IF750A.u_max[1:]) * rng.uniform(0.7, 1.3, 3)
-    return VehicleParams(
-        mass_kg=mass, inertia_kgm2=tuple(inertia),
-        u_min=(0.0, *(-tau)), u_max=(f_max, *tau),
-        rotor_positions_m=quad_layout('+', tau[0] / (f_max / 4.0))[0],
-        rotor_thrust_max_n=f_max / 4.0, km_over_kf_m=tau[2] / (f_max / 2.0))
+    return perturbed_vehicle(rng, 0.3)
 
 
 def random_unit(rng):

@@ -362,3 +362,28 @@ def rotor_speeds_squared(u, vehicle=IF750A):
 def wrench_from_rotor_speeds_squared(omega_sq, vehicle=IF750A):
     """Return the thrust and body torques u (4,) of squared rotor speeds."""
     return vehicle.mixer_matrix() @ np.asarray(omega_sq, dtype=float)
+
+
+def perturbed_vehicle(rng, spread=0.3, motor_time_constant_s=0.0):
+    """
+    Return an IF750A with mass, inertias and limits drawn within +-spread.
+
+    What the falsification campaign (and the recovery's stability test)
+    flies: each of mass, the three inertias, the thrust range (at least
+    1.3 times the weight) and the three torque limits scaled by a uniform
+    factor in ``[1 - spread, 1 + spread]`` from ``rng`` (a numpy
+    Generator), the '+' frame sized to make those torques, the rotors'
+    thrust range a quarter of the total, the given motor lag (s).
+    """
+    lo, hi = 1.0 - spread, 1.0 + spread
+    mass = IF750A.mass_kg * rng.uniform(lo, hi)
+    inertia = np.array(IF750A.inertia_kgm2) * rng.uniform(lo, hi, 3)
+    f_max = max(IF750A.u_max[0] * rng.uniform(lo, hi),
+                1.3 * mass * IF750A.gravity_mps2)
+    tau = np.array(IF750A.u_max[1:]) * rng.uniform(lo, hi, 3)
+    return VehicleParams(
+        mass_kg=mass, inertia_kgm2=tuple(inertia),
+        u_min=(0.0, *(-tau)), u_max=(f_max, *tau),
+        rotor_positions_m=quad_layout('+', tau[0] / (f_max / 4.0))[0],
+        rotor_thrust_max_n=f_max / 4.0, km_over_kf_m=tau[2] / (f_max / 2.0),
+        motor_time_constant_s=motor_time_constant_s)
