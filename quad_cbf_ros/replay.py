@@ -35,14 +35,15 @@ def load_bag(bag_dir, namespace=''):
     And ``fence_mode``: {stamp_ns: the fence mode the recorded cbf_status
     reports for that step} (empty when the bag has no cbf_status).
     """
-    from .bag import read_bag
+    from .bag import read_bag, topic_counts
     prefix = '/' + namespace.strip('/') + '/' if namespace.strip('/') else '/'
     want = {prefix + 'odom': 'odom', prefix + 'wrench_nominal': 'nominal',
             prefix + 'wrench_safe': 'safe'}
     out = {v: [] for v in want.values()}
     out['fence_mode'] = {}
     status_topic = prefix + 'cbf_status'
-    for topic, _, msg in read_bag(bag_dir, list(want) + [status_topic]):
+    status = [status_topic] if status_topic in topic_counts(bag_dir) else []
+    for topic, _, msg in read_bag(bag_dir, list(want) + status):
         if topic == status_topic:          # a DiagnosticArray, the step's stamp
             st = msg.header.stamp
             mode = next((kv.value for s in msg.status[:1] for kv in s.values
