@@ -297,7 +297,7 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path):
 
 
 def test_a_worker_with_other_code_or_versions_is_refused():
-    job = (0, falsify.trial_seed(SEED, 0), 0.05, 'osqp', None, 'rotors', ())
+    job = (0, falsify.trial_seed(SEED, 0), 0.05, 'osqp', None, 'rotors', (), False)
     index, rec = engines._run_on_worker(job, engines.fingerprint())
     assert index == 0 and rec['seed'] == job[1] and rec['control_steps'] == 10
     other = dict(engines.fingerprint(), numpy='0.0.0')

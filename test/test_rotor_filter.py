@@ -10,7 +10,7 @@ as for the input box.
 
 from dataclasses import replace
 
-from hypothesis import given, HealthCheck, settings, strategies as st
+from hypothesis import example, given, HealthCheck, settings, strategies as st
 import numpy as np
 import pytest
 from quad_cbf_ros.core.filter.barriers import BarrierGains, BarrierModel, SafeBox
@@ -118,6 +118,10 @@ def _filter(name, solver):
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(sorted(GEOMETRIES)), x=state_strategy,
        u0=input_strategy)
+# found on a fresh clone: relaxed where the 48-segment LP bound was +0.85 mm
+@example(name='plus', x=np.array([0.0, 0.0, 4.0, 0.0, 0.35351562, 1.0, 0.0, 0.0,
+                                  0.9701425, 0.24253563, 3.828125, 0.0, 3.875]),
+         u0=np.zeros(4))
 def test_every_command_is_realizable(solver, name, x, u0):
     veh = GEOMETRIES[name]
     f = _filter(name, solver)
@@ -135,8 +139,15 @@ def test_every_command_is_realizable(solver, name, x, u0):
     else:
         assert res.status is FilterStatus.RELAXED
         assert res.slack_m > 0.0
-        # relaxed only when no realizable command meets the rows
-        assert row_margin(x, BarrierModel(BOX, GAINS, veh), veh) < 1e-6
+        # relaxed only when no realizable command meets the rows. The LP
+        # is an outer bound, the finer its thrust segments the tighter: 48
+        # segments first, 1000 when those leave a margin (a case hypothesis
+        # found on a fresh clone: +0.85 mm at 48, -2.7 mm at 1000)
+        model = BarrierModel(BOX, GAINS, veh)
+        margin = row_margin(x, model, veh)
+        if margin >= 1e-6:
+            margin = row_margin(x, model, veh, segments=1000)
+        assert margin < 1e-6
     if in_box(u0, veh) and veh.rotor_violation(u0) == 0.0 and \
             true_residual(x, u0, veh) == 0.0:
         assert res.status is FilterStatus.PASS_THROUGH
