@@ -48,7 +48,7 @@ C_NOUT = 289       # outputs beyond the box axes: fence edges, obstacles
 C_NVAR = 290       # QP variables n: 6, or 7 with outputs (their slack)
 C_I_EXT = 291      # first QP row of the outputs' order-4 rows
 C_EXT = 292        # where the rows' tables start (see below)
-C_FLOOR_Q = 293    # 3: Q_k of the z rows (the floor's bound is Q_k z_floor)
+#: 293-295 free (the floor's bounds of a mode come in ``sin``, S_FLOOR)
 C_OBS_G = 296      # 15: an obstacle's Gamma_k,j (k = 2..4, j = 0..4)
 C_QP = 311         # m x n template of A, then m of l, m of u, n of p, n of q
 C_SIZE_FIXED = 311
@@ -461,7 +461,6 @@ def fill_qp(cst, sin, a_snap, u0, f_ref, tx, ty, region_lo, region_hi,
     nout = int(cst[C_NOUT])
     if nout > 0:
         # the outputs' order-4 rows; an obstacle's f^2 by its tangent at t
-        # (below f^2 everywhere: sufficient)
         # (below f^2 everywhere: sufficient), the robust term by its secant
         # over the thrust range this QP allows (above it there: sufficient)
         if cst[C_ROTORS] != 0.0:
@@ -1254,7 +1253,6 @@ def constants(filt):
     cst[C_NVAR] = n
     cst[C_I_EXT] = filt._i_ext
     cst[C_EXT] = ext
-    cst[C_FLOOR_Q:C_FLOOR_Q + 3] = model.q[2, 2:5]
     cst[C_OBS_G:C_OBS_G + 15] = model.gamma[0, 2:5, :].reshape(15)
     cst[ext:ext + nr] = filt._inv_scale
     cst[ext + nr:ext + 2 * nr] = filt._rows_lower

@@ -609,13 +609,13 @@ class FilterResult:
         x = self.state
         r, v = x[0:3], x[3:6]
         box = filt.model.state_barriers(x)
-        keep = list(range(4, 6)) if filt.safe_set.is_polygon else list(range(6))
-        out = [box[i] for i in keep if not (i == 4 and self.fence_mode
-                                            == FenceMode.TAKEOFF)]
+        keep = range(4, 6) if filt.safe_set.is_polygon else range(6)
+        # the box's floor (face 4) only while it is the floor in force
+        out = [box[i] for i in keep
+               if i != 4 or self.fence_mode == FenceMode.FENCED]
         if self.fence_mode == FenceMode.LANDING:
-            z_g = filt._sin[fk.S_FLOOR] / filt.model.q[2, 2]
+            z_g = filt._landing_floor_m
             p1 = filt.config.gains.p_z[0]
-            out = [b for b, i in zip(out, keep) if i != 4]
             out.append(np.array([r[2] - z_g, v[2] + p1 * (r[2] - z_g)]))
         p1 = filt.config.gains.p_xy[0]
         for kind, a, b, c, d in filt._outputs:
@@ -1160,6 +1160,8 @@ class SafetyFilter:
             raise ValueError(f'geofence.ground_z_m: expected a ground below '
                              f'the floor ({floor!r} m), got {geo.ground_z_m!r}')
         z_g = geo.ground_z_m - geo.touchdown_speed_mps / self.config.gains.p_z[0]
+        #: the floor while landing, m
+        self._landing_floor_m = z_g
         self._fence_mode = FenceMode.LANDING
         sin[fk.S_FLOOR_SET] = 1.0
         sin[fk.S_FLOOR:fk.S_FLOOR + 3] = self.model.q[2, 2:5] * z_g
