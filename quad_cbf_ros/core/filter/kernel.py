@@ -15,6 +15,8 @@ import numpy as np
 
 from .barriers import C_MINV, lifted_rows, MODEL_SIZE
 from .dense_qp import INFEASIBLE, INVALID, MAX_ITER, qp_solve, SOLVED
+from .neighbors import (NB_ACC, NB_ACTIVE, NB_GROW, NB_JERK, NB_POS, NB_QUAD,
+                        NB_R, NB_SHARE, NB_SIZE, NB_SNAP, NB_VEL)
 from .observer import observer_update
 from ..jit import objmode
 
@@ -104,6 +106,7 @@ S_WITHOUT = 21     # written: 1.0 when the answer is the one without them
 S_FLOOR_SET = 22   # 1.0: the floor rows' lower bounds below, not the table's
 S_FLOOR = 23       # 3: those bounds (takeoff: -INF; landing: the ground's)
 S_SIZE = 26
+#: then, per neighbour, its NB_SIZE numbers of this step (.neighbors.pack)
 #: workspace (``ws``): the last active set of the dense QP, as a hint, and
 #: the solvers the step is handed
 W_NHINT = 0
@@ -156,7 +159,7 @@ def violation(g, lo, hi):
     return out
 
 
-def output_rows(x, t, est, use_obs, cst, c, a, lo, hi):
+def output_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi):
     """
     Write the rows of the outputs beyond the box axes (rows 9..NR-1).
 
@@ -186,6 +189,14 @@ def output_rows(x, t, est, use_obs, cst, c, a, lo, hi):
       each absolute value, is a[:, 4:10] (``b_i s_i = a[4 + i] + f a[7 +
       i]``); the QP bounds it above by its secant over the thrust range it
       allows (sufficient), the check takes it exactly.
+    * A neighbour (:mod:`.neighbors`), ``h = |e|^2 - R^2`` with ``e = r -
+      r_j``, ``w = v - v_j``: the obstacle's terms with the relative state
+      and ``A0 - alpha_j`` for A0, less ``2 e.J_j`` (order 3) and ``8 w.J_j
+      + 2 e.S_j`` (order 4) of the neighbour's assumed motion; the part
+      ``Gamma_k0 h + Gamma_k1 h' + Gamma_k2 2 w.w`` (with a growing ball's
+      ``- 2 R R'`` and ``- 2 R'^2``) times its share; the f^2 term and
+      ``6 |A0 - alpha_j|^2`` only with ``NB_QUAD`` (share 1; dropped, >= 0,
+      when shared). An unknown neighbour's rows are open.
     """
     nout = int(cst[C_NOUT])
     nr = 9 + 3 * nout
@@ -223,6 +234,10 @@ def output_rows(x, t, est, use_obs, cst, c, a, lo, hi):
                 hi[i] = cst[ext + 2 * nr + i] - (
                     abs(nx) * abs(cst[C_FGAIN + k]) * b0
                     + abs(ny) * abs(cst[C_FGAIN + 3 + k]) * b1)
+            continue
+        if kind == 3.0:
+            _neighbor_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi,
+                           S_SIZE + NB_SIZE * int(cst[base + 1]), i0)
             continue
         pz = 1.0 if kind == 1.0 else 0.0
         e0 = x[0] - cst[base + 1]
@@ -276,6 +291,95 @@ def output_rows(x, t, est, use_obs, cst, c, a, lo, hi):
             a[i, 9] = b2 * k4 * a12
             lo[i] = cst[ext + nr + i]
             hi[i] = cst[ext + 2 * nr + i]
+
+
+def _neighbor_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi, nb, i0):
+    """Write a neighbour's three rows (from row i0), its data at sin[nb:]."""
+    if sin[nb + NB_ACTIVE] == 0.0:
+        for k in range(3):
+            i = i0 + k
+            c[i] = 0.0
+            for col in range(A_WIDTH):
+                a[i, col] = 0.0
+            lo[i] = -INF
+            hi[i] = INF
+        return
+    m_inv = cst[C_MINV]
+    grav = cst[C_HOVER] * m_inv
+    b0 = 0.0
+    b1 = 0.0
+    b2 = 0.0
+    d0 = 0.0
+    d1 = 0.0
+    d2 = 0.0
+    if use_obs:
+        d0 = est[0] * m_inv
+        d1 = est[1] * m_inv
+        d2 = est[2] * m_inv
+        b0 = est[3]
+        b1 = est[4]
+        b2 = est[5]
+    e0 = x[0] - sin[nb + NB_POS]
+    e1 = x[1] - sin[nb + NB_POS + 1]
+    e2 = x[2] - sin[nb + NB_POS + 2]
+    v0 = x[3] - sin[nb + NB_VEL]
+    v1 = x[4] - sin[nb + NB_VEL + 1]
+    v2 = x[5] - sin[nb + NB_VEL + 2]
+    # own acceleration at zero thrust (gravity, estimate) less the neighbour's
+    a00 = d0 - sin[nb + NB_ACC]
+    a01 = d1 - sin[nb + NB_ACC + 1]
+    a02 = d2 - grav - sin[nb + NB_ACC + 2]
+    j0 = sin[nb + NB_JERK]
+    j1 = sin[nb + NB_JERK + 1]
+    j2 = sin[nb + NB_JERK + 2]
+    a10 = t[0]
+    a11 = t[1]
+    a12 = t[2]
+    rad = sin[nb + NB_R]
+    grow = sin[nb + NB_GROW]
+    share = sin[nb + NB_SHARE]
+    quad = sin[nb + NB_QUAD]
+    # the relative state's part of h, h', h'' (shared), then the rest
+    p = (e0 * e0 + e1 * e1 + e2 * e2 - rad * rad,
+         2.0 * (e0 * v0 + e1 * v1 + e2 * v2) - 2.0 * rad * grow,
+         2.0 * (v0 * v0 + v1 * v1 + v2 * v2) - 2.0 * grow * grow)
+    h2 = 2.0 * (e0 * a00 + e1 * a01 + e2 * a02)
+    h3 = 6.0 * (v0 * a00 + v1 * a01 + v2 * a02) - 2.0 * (
+        e0 * j0 + e1 * j1 + e2 * j2)
+    h4 = (quad * 6.0 * (a00 * a00 + a01 * a01 + a02 * a02)
+          - 8.0 * (v0 * j0 + v1 * j1 + v2 * j2)
+          - 2.0 * (e0 * sin[nb + NB_SNAP] + e1 * sin[nb + NB_SNAP + 1]
+                   + e2 * sin[nb + NB_SNAP + 2]))
+    hf2 = 2.0 * (e0 * a10 + e1 * a11 + e2 * a12)
+    hf3 = 6.0 * (v0 * a10 + v1 * a11 + v2 * a12) + 2.0 * (
+        e0 * t[3] + e1 * t[4] + e2 * t[5])
+    hf4 = (quad * 12.0 * (a00 * a10 + a01 * a11 + a02 * a12)
+           + 8.0 * (v0 * t[3] + v1 * t[4] + v2 * t[5])
+           + 2.0 * (e0 * t[6] + e1 * t[7] + e2 * t[8]))
+    hq4 = quad * 6.0 * (a10 * a10 + a11 * a11 + a12 * a12)
+    hx4 = 2.0 * (e0 * t[9] + e1 * t[11] + e2 * t[13])
+    hy4 = 2.0 * (e0 * t[10] + e1 * t[12] + e2 * t[14])
+    for k in range(3):
+        i = i0 + k
+        gk = C_OBS_G + 5 * k
+        g2 = cst[gk + 2]
+        g3 = cst[gk + 3]
+        g4 = cst[gk + 4]
+        c[i] = (share * (cst[gk] * p[0] + cst[gk + 1] * p[1] + g2 * p[2])
+                + g2 * h2 + g3 * h3 + g4 * h4)
+        a[i, 0] = g2 * hf2 + g3 * hf3 + g4 * hf4
+        a[i, 1] = g4 * hx4
+        a[i, 2] = g4 * hy4
+        a[i, 3] = g4 * hq4
+        k4 = quad * 12.0 * g4 * m_inv
+        a[i, 4] = b0 * ((2.0 * g2 * e0 + 6.0 * g3 * v0) * m_inv + k4 * a00)
+        a[i, 5] = b1 * ((2.0 * g2 * e1 + 6.0 * g3 * v1) * m_inv + k4 * a01)
+        a[i, 6] = b2 * ((2.0 * g2 * e2 + 6.0 * g3 * v2) * m_inv + k4 * a02)
+        a[i, 7] = b0 * k4 * a10
+        a[i, 8] = b1 * k4 * a11
+        a[i, 9] = b2 * k4 * a12
+        lo[i] = 0.0
+        hi[i] = INF
 
 
 def rotor_violation(u, cst):
@@ -1112,7 +1216,7 @@ def filter_step(x, u0, t_s, use_obs, last, cst, sin, oprm, ost, ws, out):
                 lo[i] = sin[S_FLOOR + i - 6]
         tight_max = 0.0
     if nr > 9:
-        output_rows(x, t, est, use_obs, cst, c, a, lo, hi)
+        output_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi)
         if use_obs:
             for i in range(9, nr):
                 if hi[i] < INF:             # an edge
@@ -1205,7 +1309,7 @@ def summarise(cmd, g, lo, hi, est, cst, out):
 KERNELS = ('rows_at', 'violation', 'rotor_violation', 'saturate',
            'realizable', 'yaw_interval', '_row_violation_sum',
            'thrust_interval', 'fill_qp', 'recover', '_qp', '_backend_qp',
-           'output_rows', 'out_offsets',
+           'output_rows', '_neighbor_rows', 'out_offsets',
            '_cost', '_solve_box', '_rotor_try', '_solve_rotors', '_attempt',
            '_solve', '_better', '_solve_rows', 'filter_step', 'summarise',
            'fill_gate_row', 'gate_interval', 'gate_torque', 'extra_residual')

@@ -137,6 +137,17 @@ observer's first bound) the step is relaxed and reported like any other,
 and the recovery applies. Without a polygon and obstacles the QP, its rows
 and every result are exactly the box filter's.
 
+Other vehicles (``neighbors``, :mod:`.neighbors`): each neighbour adds
+the rows of orders 2-4 of ``h = |r - r_j|^2 - D^2`` with its state given
+to :meth:`SafetyFilter.step`, built like an obstacle's from the relative
+position and velocity; with the default ``share = 0.5`` the filter takes
+its half of the relative-state part and leaves the other half and the
+neighbour's own motion to the neighbour's filter (the two halves add up
+to the barrier's condition less ``6 |alpha_i - alpha_j|^2 >= 0``:
+sufficient). The guarantee of the pair holds while both filters' commands
+meet their rows; ``neighbor_status`` reports stale and unknown
+neighbours, whose rows are a growing ball and open.
+
 The floor has three modes (:class:`.safe_set.FenceMode`, reported as
 ``FilterResult.fence_mode``): with ``geofence.floor_auto_enable`` a
 vehicle that starts below the floor takes off with every face but the
@@ -184,8 +195,10 @@ import weakref
 import numpy as np
 
 from . import kernel as fk
+from . import neighbors as nb
 from .barriers import BarrierGains, BarrierModel, FACES, SafeBox
 from .extra_barriers import BodyRateBarrier, FlipGate
+from .neighbors import Neighbors
 from .observer import DisturbanceObserver, OP_SIZE, OS_SIZE
 from .qp import available_backends, INF, make_backend
 from .recovery import attitude_torque, BackupController
@@ -323,6 +336,10 @@ class FilterConfig:
     obstacles : Obstacles
         Keep-out spheres and vertical cylinders; each adds rows of orders
         2-4 like a face (see the module docstring).
+    neighbors : Neighbors
+        Other vehicles to keep ``separation_m`` from (:mod:`.neighbors`);
+        each adds rows of orders 2-4 like an obstacle, their states given
+        to :meth:`SafetyFilter.step` on every step.
     recovery : str
         What a relaxed step returns when no command meets the rows:
         'backup' (default): near the rows (least relaxation's slack up to
@@ -368,12 +385,13 @@ class FilterConfig:
     recovery: str = 'backup'
     geofence: Geofence = field(default_factory=Geofence)
     obstacles: Obstacles = field(default_factory=Obstacles)
+    neighbors: Neighbors = field(default_factory=Neighbors)
 
     def __post_init__(self):
         """Validate every field; raise ValueError naming the first bad one."""
         for name, cls in (('box', SafeBox), ('gains', BarrierGains),
                           ('vehicle', VehicleParams), ('geofence', Geofence),
-                          ('obstacles', Obstacles)):
+                          ('obstacles', Obstacles), ('neighbors', Neighbors)):
             if not isinstance(getattr(self, name), cls):
                 raise ValueError(f'{name}: expected a {cls.__name__}, got '
                                  f'{type(getattr(self, name)).__name__}')
@@ -449,10 +467,11 @@ class FilterConfig:
                              f'{list(fg)!r}')
         object.__setattr__(self, 'flip_gains', fg)
         if self.flip_guard_tilt_deg is not None and (
-                self.geofence.is_polygon or len(self.obstacles)):
+                self.geofence.is_polygon or len(self.obstacles)
+                or len(self.neighbors)):
             raise ValueError('flip_guard_tilt_deg: the flip gate works on the '
                              'box fence alone; expected null with a polygon '
-                             'geofence or obstacles')
+                             'geofence, obstacles or neighbors')
         if self.flip_guard_tilt_deg is None or self.rate_limit_rps is None:
             return
         if self.flip_commit_rate_rps >= self.rate_limit_rps:
@@ -544,6 +563,10 @@ class FilterResult:
     fence_mode : str
         Which floor was in force (:class:`.safe_set.FenceMode`: 'takeoff',
         'fenced', 'landing').
+    neighbor_status : tuple of str
+        Per neighbour: 'fresh', 'stale' (older than ``timeout_s``: a
+        growing ball) or 'unknown' (no state: its rows were open, the
+        separation from it not enforced); () without neighbours.
     state : ndarray (13,)
         The state the command was computed for.
 
@@ -567,10 +590,12 @@ class FilterResult:
     tightening_m: float
     disturbance_beyond_authority: bool
     fence_mode: str
+    neighbor_status: tuple
     state: np.ndarray
     _rows: np.ndarray = field(repr=False)
     _filter: object = field(repr=False)
     _bounds: tuple = field(repr=False)
+    _neighbors: object = field(repr=False)
 
     @cached_property
     def barriers(self):
@@ -603,7 +628,8 @@ class FilterResult:
         The box faces (with a polygon: floor and ceiling only; in takeoff
         without the floor, landing with the floor at the ground), then each
         edge and each obstacle (``h = |P (r - c)|^2 - R^2``, m^2), in
-        ``row_names`` order of the outputs.
+        ``row_names`` order of the outputs, then each neighbour whose
+        state was known (``|r - r_j|^2 - R^2`` with the step's ball).
         """
         filt = self._filter
         x = self.state
@@ -619,6 +645,17 @@ class FilterResult:
             out.append(np.array([r[2] - z_g, v[2] + p1 * (r[2] - z_g)]))
         p1 = filt.config.gains.p_xy[0]
         for kind, a, b, c, d in filt._outputs:
+            if kind == nb.NEIGHBOR:
+                row = self._neighbors[int(a)]
+                if row[nb.NB_ACTIVE] == 0.0:
+                    continue
+                e = r - row[nb.NB_POS:nb.NB_POS + 3]
+                w = v - row[nb.NB_VEL:nb.NB_VEL + 3]
+                rad, grow = row[nb.NB_R], row[nb.NB_GROW]
+                h = float(e @ e) - rad * rad
+                out.append(np.array([h, 2.0 * float(e @ w)
+                                     - 2.0 * rad * grow + p1 * h]))
+                continue
             if kind == EDGE:
                 h = c - (a * r[0] + b * r[1])
                 out.append(np.array([h, -(a * v[0] + b * v[1]) + p1 * h]))
@@ -648,7 +685,7 @@ class FilterResult:
 
         The box's faces by FACES name (with a polygon, the floor and
         ceiling only), then the outputs': 'edge_i', 'sphere_i',
-        'cylinder_i'.
+        'cylinder_i', 'neighbor_i'.
 
         "At its bound" means within ``buffer_m`` (scaled to row units) plus
         10 * row_tolerance of it.
@@ -764,7 +801,8 @@ class SafetyFilter:
         Lay out the barrier rows: the box axes', then 3 per output.
 
         Outputs: a polygon's edges (then the box's x and y rows are open),
-        then the spheres and the cylinders. Sets ``_outputs`` (kind and 4
+        then the spheres, the cylinders and the neighbours (a neighbour's
+        scale: Q_k 2 D). Sets ``_outputs`` (kind and 4
         parameters each), the rows' bounds and ``row_scale`` (per row: Q_k;
         an obstacle's Q_k 2 R, so that every row / scale is in metres near
         its boundary), ``row_names``.
@@ -796,6 +834,13 @@ class SafetyFilter:
             lower += [0.0] * 3
             upper += [fk.INF] * 3
             names += [name] * 3
+        sep = self.config.neighbors.separation_m
+        for j in range(self.config.neighbors.count):
+            outs.append((float(nb.NEIGHBOR), float(j), 0.0, 0.0, 0.0))
+            scale += list(q_xy * 2.0 * sep)
+            lower += [0.0] * 3
+            upper += [fk.INF] * 3
+            names += [f'neighbor_{j}'] * 3
         self._outputs = tuple(outs)
         #: rows: the 9 box axes' (3 axes x orders 2, 3, 4), then 3 per
         #: output (orders 2, 3, 4)
@@ -859,7 +904,7 @@ class SafetyFilter:
         ws[fk.W_RESCUE] = self._register(self._rescue)
         ws[fk.W_RESCUE_UNVERIFIED] = self.config.solver == 'osqp'
         self._ws = ws
-        sin = np.zeros(fk.S_SIZE)
+        sin = np.zeros(fk.S_SIZE + nb.NB_SIZE * self.config.neighbors.count)
         sin[fk.S_TLO:fk.S_TLO + 4] = self._limits[0]
         sin[fk.S_THI:fk.S_THI + 4] = self._limits[1]
         sin[fk.S_HAS_RATE] = self._rate is not None
@@ -875,6 +920,7 @@ class SafetyFilter:
         x[2] = 0.5 * (self.box.min_m[2] + self.box.max_m[2])
         x[9] = 1.0
         prm, ost = self._obs_arrays
+        self._nb_status = (nb.UNKNOWN,) * self.config.neighbors.count
         self._kernel.filter_step(x, self.hover_command(), 0.0,
                                  obs is not None, self._last_command.copy(),
                                  self._cst, sin.copy(), prm.copy(),
@@ -993,7 +1039,7 @@ class SafetyFilter:
         return u
 
     # -- the step --------------------------------------------------------
-    def step(self, x, u_nominal, t_s=None):
+    def step(self, x, u_nominal, t_s=None, neighbors=None):
         """
         Filter one nominal command.
 
@@ -1009,6 +1055,12 @@ class SafetyFilter:
             observer (if configured) takes x and the last returned command,
             and the rows use its estimate and bound; without it the filter
             works on its own model alone.
+        neighbors : sequence of NeighborState or None, or None
+            With ``config.neighbors.count`` > 0: the other vehicles' states
+            at this step (:class:`.neighbors.NeighborState`, their ages
+            measured to x's time), in order; an entry None (or None for
+            all) is a neighbour not known, whose rows are left open and
+            reported 'unknown' in ``neighbor_status``.
 
         Returns
         -------
@@ -1017,9 +1069,9 @@ class SafetyFilter:
         Raises
         ------
         ValueError
-            If x or u_nominal has the wrong shape or a non-finite entry:
-            input validation belongs to the caller, and garbage is refused
-            rather than filtered.
+            If x or u_nominal has the wrong shape or a non-finite entry, or
+            ``neighbors`` has the wrong length: input validation belongs to
+            the caller, and garbage is refused rather than filtered.
 
         """
         t0 = time.perf_counter()
@@ -1035,6 +1087,13 @@ class SafetyFilter:
         sin = self._sin
         if self._fence_mode is not FenceMode.FENCED:
             self._update_fence_mode(float(x[2]))
+        n_nb = self.config.neighbors.count
+        if n_nb:
+            self._nb_status = nb.pack(self.config.neighbors, neighbors,
+                                      sin[fk.S_SIZE:])
+        elif neighbors:
+            raise ValueError(f'filter: no neighbours configured, got '
+                             f'{len(neighbors)} neighbour states')
         extra = self._rate is not None or self._gate is not None
         if extra:
             if not math.isfinite(float(x.sum()) + float(u0.sum())):
@@ -1341,8 +1400,16 @@ class SafetyFilter:
         return _new_result(cmd, status, guarantee, slack, max_res,
                            time.perf_counter() - t0, iters, message,
                            bool(rescued), rotor, dist, bound,
-                           tight, beyond, self.fence_mode, x, g, self,
-                           (self._row_lo, self._row_hi))
+                           tight, beyond, self.fence_mode, self._nb_status,
+                           x, g, self, (self._row_lo, self._row_hi),
+                           self._neighbor_data())
+
+    def _neighbor_data(self):
+        """Return a copy of this step's neighbour data (count, NB_SIZE), or None."""
+        n_nb = self.config.neighbors.count
+        if not n_nb:
+            return None
+        return self._sin[fk.S_SIZE:].reshape(n_nb, nb.NB_SIZE).copy()
 
 
 _RESULT_FIELDS = tuple(f.name for f in fields(FilterResult))
