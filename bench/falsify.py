@@ -80,6 +80,7 @@ from falsification.draws import draw_vehicle, trial_seed  # noqa: E402
 from falsification.engines import DaskCampaignError, run_campaign  # noqa: E402
 from falsification.fence import FENCE_KIND  # noqa: E402
 from falsification.nominals import NOMINAL_KINDS  # noqa: E402
+from falsification.pair import PAIR_KIND  # noqa: E402
 from falsification.report import (diagnose, print_record, print_summary,  # noqa: E402
                                   Progress, RECORD_TIMING_FIELDS, RUN_FIELDS,
                                   write_json)
@@ -133,11 +134,13 @@ def main(argv=None):
                     default='dense',
                     help="filter solver (default dense, the filter's default; "
                     'osqp uses the DAQP rescue)')
-    ap.add_argument('--kind', choices=NOMINAL_KINDS + ('hover', FENCE_KIND),
+    ap.add_argument('--kind', choices=NOMINAL_KINDS + ('hover', FENCE_KIND, PAIR_KIND),
                     help='force this nominal kind on every trial (hover: a '
                     'benign baseline; fence: a convex prism fence with '
                     'obstacles and a vehicle radius instead of the box, its '
-                    'own nominals); pass the same value to a replay')
+                    'own nominals; pair: two filtered vehicles in one box, '
+                    'both adversarial, scored on the separation too); pass '
+                    'the same value to a replay')
     ap.add_argument('--vehicle', choices=VEHICLE_MODELS, default='rotors',
                     help='rotors (default): fly the four rotors with the '
                     "filter's default configuration; ideal: the paper's wrench "
@@ -169,7 +172,8 @@ def main(argv=None):
                         kind=args.kind, vehicle_model=args.vehicle,
                         filter_options=options, limit=not args.no_limit)
         print_record(rec)
-        diagnose(rec)
+        if args.kind != PAIR_KIND:         # a pair trial has no trace
+            diagnose(rec)
         return 0
 
     try:

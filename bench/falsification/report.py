@@ -11,6 +11,7 @@ from quad_cbf_ros.core.filter.barriers import FACES
 from .fence import FENCE_KIND, STARTUP_S
 from .nominals import FENCE_NOMINALS, NOMINAL_KINDS
 from .oracle import STATUSES as LIMIT_STATUSES
+from .pair import PAIR_KIND
 from .trial import CONTROL_RATE_HZ, FEASIBLE_MARGIN_M, SUBSTEPS, VIOLATION_THRESHOLD_M
 
 #: summary fields that say where and how fast a campaign ran, not what it
@@ -47,7 +48,7 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver,
     kinds = {}
     fence = [r for r in records if r['kind'] == FENCE_KIND]
     groups = [(k, [r for r in records if r['kind'] == k])
-              for k in NOMINAL_KINDS + ('hover', FENCE_KIND)]
+              for k in NOMINAL_KINDS + ('hover', FENCE_KIND, PAIR_KIND)]
     groups += [(f'{FENCE_KIND}.{k}', [r for r in fence if r['fence_nominal'] == k])
                for k in FENCE_NOMINALS]
     for kind, rs in groups:
@@ -117,7 +118,25 @@ def summarize(records, seed, workers, elapsed_s, duration_s, solver,
     }
     if fence:
         out['fence'] = _fence_stats(fence, viol)
+    pairs = [r for r in records if r['kind'] == PAIR_KIND]
+    if pairs:
+        out['pair'] = _pair_stats(pairs)
     return out
+
+
+def _pair_stats(pairs):
+    """Return the summary's 'pair' part: the separation of two-vehicle trials."""
+    close = [r for r in pairs if r['separation_violation_m'] > VIOLATION_THRESHOLD_M]
+    close_nr = [r for r in close if not r['relaxed']]
+    return {
+        'trials': len(pairs),
+        'separation_violating_trials': len(close),
+        'separation_violating_seeds': [r['seed'] for r in close],
+        'separation_violating_without_relaxation': len(close_nr),
+        'separation_violating_without_relaxation_seeds': [r['seed'] for r in close_nr],
+        'max_separation_violation_m': max(r['separation_violation_m'] for r in pairs),
+        'chase_nominals': sum(n['kind'] == 'chase' for r in pairs for n in r['nominal']),
+    }
 
 
 def _fence_stats(fence, viol):
@@ -196,6 +215,14 @@ def print_summary(summary, out=None):
             f' m); relaxed only in the first {STARTUP_S:g} s: '
             f"{f['startup_relaxed_only_trials']}, relaxed later: "
             f"{f['relaxed_after_startup_trials']}")
+    if s.get('pair'):
+        p = s['pair']
+        lines.append(
+            '  pair trials: closer than the separation by > '
+            f"{s['violation_threshold_m'] * 1e3:g} mm: {p['separation_violating_trials']}"
+            f" (max {p['max_separation_violation_m']:.3g} m), of which never relaxed: "
+            f"{p['separation_violating_without_relaxation']}; chasing nominals "
+            f"{p['chase_nominals']} of {2 * p['trials']}")
     if s.get('limit_trials'):
         excess = s['max_excess_m']
         lines.append(

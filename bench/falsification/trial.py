@@ -24,6 +24,7 @@ from .fence import (draw_fence_setup, draw_fence_state, FENCE_KIND, measure_set,
                     probe_filter, SetMeter, STARTUP_S)
 from .nominals import draw_fence_nominal, draw_nominal
 from .oracle import trial_limit
+from .pair import PAIR_KIND, run_pair_trial
 from .safe_set import safe_set_margin
 
 CONTROL_RATE_HZ = 200.0
@@ -157,6 +158,8 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
     'relaxed_after_startup_steps' (relaxed steps from
     :data:`.fence.STARTUP_S` on) and 'startup_relaxed_only'.
     """
+    if kind == PAIR_KIND:
+        return run_pair_trial(seed, duration_s, solver, vehicle_model, filter_options)
     wall0 = time.perf_counter()
     tr = build_trial(seed, duration_s, kind, vehicle_model)
     box, vehicle, model = tr['box'], tr['vehicle'], tr['model']
