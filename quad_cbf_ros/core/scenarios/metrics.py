@@ -135,3 +135,88 @@ def compute_metrics(log, box, dt_s, wall_time_s=None, safe_set=None,
                                            -min(worst_clear.min(), 0.0)))
         out['min_margin_m'] = float(np.minimum(edge, worst_clear).min())
     return out
+
+
+def separations(logs):
+    """
+    Return ``(t, pairs, d)``: the centre distance of every pair per tick.
+
+    ``logs``: {name: RunLog}. The ticks are those every log has (rows
+    matched by time to the nanosecond: the ROS logs of a run may miss a
+    row at the start or the end); ``pairs`` the (name, name) of d's
+    columns, ``d`` (T, pairs) in m.
+    """
+    names = list(logs)
+    keys = [np.round(np.asarray(logs[k].t) * 1e9).astype(np.int64) for k in names]
+    common = keys[0]
+    for kk in keys[1:]:
+        common = np.intersect1d(common, kk)
+    rows = [np.searchsorted(kk, common) for kk in keys]
+    pos = [logs[k].state[r, 0:3] for k, r in zip(names, rows)]
+    pairs, cols = [], []
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            pairs.append((names[i], names[j]))
+            cols.append(np.linalg.norm(pos[i] - pos[j], axis=1))
+    d = np.stack(cols, axis=1) if cols else np.zeros((len(common), 0))
+    return common * 1e-9, pairs, d
+
+
+def separation_metrics(logs, separation_m):
+    """
+    Separation of the vehicles of a run: a JSON-ready dict.
+
+    ``logs``: {name: RunLog}; ``separation_m``: D. ``min_separation_m``
+    is the least centre distance of any pair over every tick they share,
+    ``separation_violation_m`` ``max(0, D - min_separation_m)``,
+    ``closest_approach_s`` its time and ``closest_pair`` the two names.
+    """
+    t, pairs, d = separations(logs)
+    if not len(t) or not pairs:
+        return {'separation_m': float(separation_m), 'min_separation_m': None,
+                'separation_violation_m': None, 'closest_approach_s': None,
+                'closest_pair': None, 'separation_ticks': int(len(t))}
+    k, p = np.unravel_index(int(np.argmin(d)), d.shape)
+    least = float(d[k, p])
+    return {'separation_m': float(separation_m),
+            'min_separation_m': least,
+            'separation_violation_m': max(0.0, float(separation_m) - least),
+            'closest_approach_s': float(t[k]),
+            'closest_pair': list(pairs[p]),
+            'separation_ticks': int(len(t))}
+
+
+#: the per-vehicle metrics a fleet's summary adds up (counts) or takes the
+#: worst of (the rest)
+FLEET_SUMS = ('relaxed_steps', 'fallback_steps', 'steps')
+FLEET_MAX = ('max_violation_m', 'max_fence_violation_m', 'max_slack_m',
+             'max_tilt_deg', 'rolls')
+FLEET_MIN = ('min_margin_m', 'min_obstacle_clearance_m')
+
+
+def fleet_metrics(per_vehicle, logs, separation_m, dt_s, wall_time_s=None):
+    """
+    Metrics of a multi-vehicle run: each vehicle's, the fleet's, separation.
+
+    ``per_vehicle``: {name: :func:`compute_metrics` dict}. The top level
+    has the worst (or total) of each per-vehicle key of FLEET_SUMS,
+    FLEET_MAX, FLEET_MIN, ``first_active_s`` (the earliest), the run's
+    simulated and wall time, :func:`separation_metrics`, and ``vehicles``:
+    the per-vehicle dicts.
+    """
+    out = {'vehicles': per_vehicle}
+    vals = list(per_vehicle.values())
+    for key in FLEET_SUMS:
+        out[key] = int(sum(v[key] for v in vals))
+    for key, pick in [(k, max) for k in FLEET_MAX] + [(k, min) for k in FLEET_MIN]:
+        got = [v[key] for v in vals if v.get(key) is not None]
+        out[key] = pick(got) if got else None
+    firsts = [v['first_active_s'] for v in vals if v['first_active_s'] is not None]
+    out['first_active_s'] = min(firsts) if firsts else None
+    n = max((len(lg) for lg in logs.values()), default=0)
+    sim = float(max(lg.t[-1] for lg in logs.values() if len(lg)) + dt_s) if n else 0.0
+    out['sim_time_s'] = sim
+    out['wall_time_s'] = None if wall_time_s is None else float(wall_time_s)
+    out['real_time_factor'] = sim / wall_time_s if wall_time_s else None
+    out.update(separation_metrics(logs, separation_m))
+    return out

@@ -23,6 +23,18 @@ source of defaults). Unknown keys are errors, named with their path::
       nominal: {type: pd_tracker, reference: {...}, gains: {...}}
              | {type: constant, command: [19.67, 0.0, -5.13, 0.0]}
 
+Several vehicles in one fence (``config/two_vehicles.yaml``): a list
+``vehicles`` replaces ``initial_state`` and ``nominal``; each entry has a
+``name`` (its ROS namespace), an ``initial_state`` and a ``nominal``; every
+vehicle is the same ``vehicle`` with the same ``filter``, whose
+``neighbors`` block (``separation_m``, ``timeout_s``, ``share``; ``count``
+is the number of other vehicles) keeps their centres apart::
+
+      vehicles:
+        - {name: quad1, initial_state: {...}, nominal: {...}}
+        - {name: quad2, initial_state: {...}, nominal: {...}}
+      filter: {neighbors: {separation_m: 1.0}, ...}
+
 The paper's two simulations, as published (ideal wrench actuation, the
 input box of Table I), are ``config/spiral_paper.yaml`` and
 ``config/barrel_roll_paper.yaml``; ``config/spiral.yaml`` and
@@ -48,7 +60,8 @@ from ..model.vehicle import _one_of, _scalar, _set_scalar, _vec, VehicleParams
 
 PACKAGE = 'quad_cbf_ros'
 BUILTIN_SCENARIOS = ('spiral', 'barrel_roll', 'spiral_paper',
-                     'barrel_roll_paper', 'obstacles', 'takeoff_land')
+                     'barrel_roll_paper', 'obstacles', 'takeoff_land',
+                     'two_vehicles')
 
 
 def config_dir():
@@ -134,6 +147,20 @@ class NominalSpec:
 
 
 @dataclass(frozen=True)
+class VehicleRun:
+    """
+    One vehicle of a multi-vehicle scenario.
+
+    ``name`` is its ROS namespace (``/<name>/odom``, ...) and its key in
+    the outputs; ``initial_state`` its start; ``nominal`` its controller.
+    """
+
+    name: str
+    initial_state: State
+    nominal: NominalSpec
+
+
+@dataclass(frozen=True)
 class Plant:
     """
     How the simulated vehicle differs from the model everyone else uses.
@@ -202,10 +229,36 @@ class Scenario:
     #: the time (s) the filter is told to land (``SafetyFilter.set_landing``);
     #: None: never
     land_at_s: object = None
+    #: several vehicles (VehicleRun, at least two) in one fence; () for one.
+    #: With them ``initial_state`` and ``nominal`` are the first vehicle's
+    vehicles: tuple = ()
 
     def __post_init__(self):
-        """Validate the timing fields and the actuator."""
+        """Validate the timing fields, the actuator and the vehicles."""
         _one_of('actuator', self.actuator, ACTUATORS)
+        object.__setattr__(self, 'vehicles', tuple(self.vehicles))
+        if self.vehicles:
+            names = [v.name for v in self.vehicles]
+            if len(names) < 2:
+                raise ValueError('vehicles: expected at least two, got '
+                                 f'{len(names)} (one vehicle: give '
+                                 'initial_state and nominal instead)')
+            for name in names:
+                if not isinstance(name, str) or not name.isidentifier():
+                    raise ValueError('vehicles.name: expected a ROS name '
+                                     '(letters, digits, underscores), got '
+                                     f'{name!r}')
+            if len(set(names)) != len(names):
+                raise ValueError(f'vehicles.name: expected distinct names, got '
+                                 f'{names!r}')
+            count = neighbor_count(self.filter_config)
+            if count not in (0, len(names) - 1):
+                raise ValueError(
+                    f'filter.neighbors.count: expected {len(names) - 1} (the '
+                    f'other vehicles; 0: no neighbour rows), got {count!r}')
+            if self.land_at_s is not None:
+                raise ValueError('land_at_s: not supported with several '
+                                 'vehicles')
         if self.land_at_s is not None:
             object.__setattr__(self, 'land_at_s',
                                _scalar('land_at_s', self.land_at_s))
@@ -229,6 +282,48 @@ class Scenario:
         cfg = self.filter_config
         return SafeSet(cfg.box, cfg.geofence, cfg.obstacles,
                        cfg.vehicle.radius_m)
+
+    @property
+    def is_fleet(self):
+        """Tell whether the scenario flies several vehicles."""
+        return bool(self.vehicles)
+
+    @property
+    def separation_m(self):
+        """Return D, the least centre distance of the vehicles (m), or None."""
+        nb = getattr(self.filter_config, 'neighbors', None)
+        if not self.vehicles or nb is None:
+            return None
+        return float(nb.separation_m)
+
+    def single(self, i):
+        """
+        Return the scenario of vehicle i alone (``vehicles`` empty).
+
+        Its filter keeps the fleet's neighbour rows (the node side feeds
+        them), its start and nominal are vehicle i's, its name
+        ``<name>/<vehicle name>``.
+        """
+        from dataclasses import replace
+        v = self.vehicles[i]
+        return replace(self, vehicles=(), initial_state=v.initial_state,
+                       nominal=v.nominal, name=f'{self.name}/{v.name}')
+
+    def without_neighbors(self):
+        """
+        Copy whose filters have no neighbour rows (a control experiment).
+
+        The vehicles, their paths and :attr:`separation_m` stay: the same
+        nominal flights, scored against the same D, with nothing keeping
+        them apart.
+        """
+        from dataclasses import replace
+        from ..filter.neighbors import Neighbors
+        nb = self.filter_config.neighbors
+        cfg = replace(self.filter_config, neighbors=Neighbors(
+            count=0, separation_m=nb.separation_m, timeout_s=nb.timeout_s,
+            share=nb.share))
+        return replace(self, filter_config=cfg)
 
     @property
     def substeps(self):
@@ -262,6 +357,12 @@ class Scenario:
         return replace(self, **kw) if kw else self
 
 
+def neighbor_count(cfg):
+    """Return the number of neighbours a FilterConfig has rows for."""
+    nb = getattr(cfg, 'neighbors', None)
+    return 0 if nb is None else int(nb.count)
+
+
 def _state_from(path, data):
     data = {} if data is None else data
     _check_keys(path, data, {'position_m', 'velocity_mps', 'rpy_rad',
@@ -286,8 +387,13 @@ FILTER_KEYS = ('safe_box', 'gains') + tuple(
     if f.init and f.name not in ('box', 'gains', 'vehicle'))
 
 
-def filter_config_from_dict(data, vehicle, path='filter'):
-    """Build a FilterConfig from a mapping (keys of FILTER_KEYS) and a vehicle."""
+def filter_config_from_dict(data, vehicle, path='filter', neighbors=0):
+    """
+    Build a FilterConfig from a mapping (keys of FILTER_KEYS) and a vehicle.
+
+    ``neighbors``: the number of other vehicles, the default ``count`` of
+    a ``neighbors`` block.
+    """
     data = {} if data is None else dict(data)
     _check_keys(path, data, FILTER_KEYS)
     box = data.pop('safe_box', None)
@@ -302,10 +408,56 @@ def filter_config_from_dict(data, vehicle, path='filter'):
     if 'obstacles' in data:
         data['obstacles'] = _build(Obstacles, path, data['obstacles'],
                                    label='obstacles')
+    if 'neighbors' in data:
+        from ..filter.neighbors import Neighbors
+        nb = {} if data['neighbors'] is None else dict(data['neighbors'])
+        nb.setdefault('count', neighbors)
+        data['neighbors'] = _build(Neighbors, path, nb, label='neighbors')
     try:
         return FilterConfig(box=box, gains=gains, vehicle=vehicle, **data)
     except ValueError as exc:
         raise ValueError(f'{path}.{exc}') from None
+
+
+def _nominal_from(path, nom, vehicle):
+    nom = dict(nom or {})
+    _check_keys(path, nom, {'type', 'reference', 'gains', 'command', 'path'})
+    kind = nom.get('type', 'pd_tracker')
+    if kind not in ('pd_tracker', 'constant'):
+        raise ValueError(f"{path}.type: expected 'pd_tracker' or "
+                         f"'constant', got {kind!r}")
+    spec = NominalSpec(
+        kind=kind,
+        reference=_build(SpiralReference, f'{path}.reference',
+                         nom.get('reference')),
+        gains=_build(PDGains, f'{path}.gains', nom.get('gains')),
+        command=tuple(nom.get('command', NominalSpec.command)),
+        path=(None if nom.get('path') is None else
+              _build(WaypointReference, f'{path}.path', nom['path'])))
+    try:
+        spec.build(vehicle)
+    except ValueError as exc:
+        raise ValueError(f'{path}.{exc}') from None
+    return spec
+
+
+def _vehicles_from(data, vehicle):
+    """Return the VehicleRun tuple of a ``vehicles:`` list."""
+    if not isinstance(data, list):
+        raise ValueError(f'scenario.vehicles: expected a list, got {data!r}')
+    out = []
+    for i, item in enumerate(data):
+        path = f'scenario.vehicles[{i}]'
+        _check_keys(path, item, {'name', 'initial_state', 'nominal'})
+        if 'name' not in item:
+            raise ValueError(f'{path}.name: missing (the ROS namespace)')
+        out.append(VehicleRun(
+            name=item['name'],
+            initial_state=_state_from(f'{path}.initial_state',
+                                      item.get('initial_state')),
+            nominal=_nominal_from(f'{path}.nominal', item.get('nominal'),
+                                  vehicle)))
+    return tuple(out)
 
 
 def scenario_from_dict(data, source='<dict>'):
@@ -315,30 +467,22 @@ def scenario_from_dict(data, source='<dict>'):
     _check_keys('scenario', sc, {'name', 'duration_s', 'control_rate_hz',
                                  'physics_rate_hz', 'actuator', 'plant', 'vehicle',
                                  'initial_state', 'filter', 'nominal',
-                                 'land_at_s'})
+                                 'land_at_s', 'vehicles'})
     vehicle = _build(VehicleParams, 'scenario.vehicle', sc.get('vehicle'))
-    state = _state_from('scenario.initial_state', sc.get('initial_state'))
+    vehicles = ()
+    if 'vehicles' in sc:
+        both = [k for k in ('initial_state', 'nominal') if k in sc]
+        if both:
+            raise ValueError(f'scenario: give {both[0]} in each of vehicles, '
+                             'not beside them')
+        vehicles = _vehicles_from(sc['vehicles'], vehicle)
+        state, spec = vehicles[0].initial_state, vehicles[0].nominal
+    else:
+        state = _state_from('scenario.initial_state', sc.get('initial_state'))
+        spec = _nominal_from('scenario.nominal', sc.get('nominal'), vehicle)
     fcfg = filter_config_from_dict(sc.get('filter'), vehicle,
-                                   'scenario.filter')
-    nom = dict(sc.get('nominal') or {})
-    _check_keys('scenario.nominal', nom, {'type', 'reference', 'gains',
-                                          'command', 'path'})
-    kind = nom.get('type', 'pd_tracker')
-    if kind not in ('pd_tracker', 'constant'):
-        raise ValueError("scenario.nominal.type: expected 'pd_tracker' or "
-                         f"'constant', got {kind!r}")
-    spec = NominalSpec(
-        kind=kind,
-        reference=_build(SpiralReference, 'scenario.nominal.reference',
-                         nom.get('reference')),
-        gains=_build(PDGains, 'scenario.nominal.gains', nom.get('gains')),
-        command=tuple(nom.get('command', NominalSpec.command)),
-        path=(None if nom.get('path') is None else
-              _build(WaypointReference, 'scenario.nominal.path', nom['path'])))
-    try:
-        spec.build(vehicle)
-    except ValueError as exc:
-        raise ValueError(f'scenario.nominal.{exc}') from None
+                                   'scenario.filter',
+                                   neighbors=max(0, len(vehicles) - 1))
     kw = {k: sc[k] for k in ('name', 'duration_s', 'control_rate_hz',
                              'physics_rate_hz', 'actuator', 'land_at_s')
           if k in sc}
@@ -346,7 +490,7 @@ def scenario_from_dict(data, source='<dict>'):
         return Scenario(vehicle=vehicle, initial_state=state,
                         filter_config=fcfg, nominal=spec,
                         plant=_build(Plant, 'scenario.plant', sc.get('plant')),
-                        **kw)
+                        vehicles=vehicles, **kw)
     except ValueError as exc:
         raise ValueError(f'scenario.{exc}') from None
 
