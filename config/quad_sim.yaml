@@ -29,13 +29,15 @@
     actuator: 'rotors'
     # A constant force on the vehicle (wind), world frame, N [x, y, z].
     external_force_n: [0.0, 0.0, 0.0]
-    # Initial position, m, world.
+    # One vehicle per name, on the topics <name>/odom and <name>/wrench_safe ('': odom and wrench_safe), each stepped with the same /clock.
+    bodies: ['']
+    # Initial position, m, world (3 values per body).
     initial_state.position_m: [0.0, 0.0, 3.0]
-    # Initial velocity, m/s, world.
+    # Initial velocity, m/s, world (3 per body).
     initial_state.velocity_mps: [0.0, 0.0, 0.0]
-    # Initial Z-Y-X roll, pitch, yaw, rad.
+    # Initial Z-Y-X roll, pitch, yaw, rad (3 per body).
     initial_state.rpy_rad: [0.0, 0.0, 0.0]
-    # Initial body rates, rad/s.
+    # Initial body rates, rad/s (3 per body).
     initial_state.body_rates_rps: [0.0, 0.0, 0.0]
     # Physics step rate, Hz (a multiple of control_rate_hz).
     physics_rate_hz: 1000.0

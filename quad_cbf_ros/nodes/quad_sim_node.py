@@ -40,6 +40,16 @@ Pauses (lockstep)
     effect at exactly that tick. On a timeout it warns, counts a
     ``pause_timeouts`` and goes on.
 
+Several bodies
+    ``bodies: [quad1, quad2]`` flies one vehicle per name in one process
+    (each in a PyBullet world of its own: the bodies do not touch), on the
+    topics ``<name>/odom`` and ``<name>/wrench_safe``; the
+    ``initial_state.*`` lists hold three values per body, in that order.
+    One ``/clock`` drives them all: in lockstep each tick publishes
+    ``/clock``, then every body's odometry, and waits for every body's
+    command of that tick before stepping them all. The default ``['']`` is
+    one body on ``odom`` and ``wrench_safe``.
+
 With ``duration_s`` > 0 the node stops after that much simulated time and
 exits with code 0, once every subscriber has acknowledged its last odometry
 and ``/clock`` (at most ``ACK_TIMEOUT_S``).
@@ -74,10 +84,17 @@ PARAMETERS = {
                            'at the centre of mass (the paper).'),
     'external_force_n': ([0.0, 0.0, 0.0], 'A constant force on the vehicle (wind), '
                                           'world frame, N [x, y, z].'),
-    'initial_state.position_m': ([0.0, 0.0, 3.0], 'Initial position, m, world.'),
-    'initial_state.velocity_mps': ([0.0, 0.0, 0.0], 'Initial velocity, m/s, world.'),
-    'initial_state.rpy_rad': ([0.0, 0.0, 0.0], 'Initial Z-Y-X roll, pitch, yaw, rad.'),
-    'initial_state.body_rates_rps': ([0.0, 0.0, 0.0], 'Initial body rates, rad/s.'),
+    'bodies': ([''], 'One vehicle per name, on the topics <name>/odom and '
+                     "<name>/wrench_safe ('': odom and wrench_safe), each "
+                     'stepped with the same /clock.'),
+    'initial_state.position_m': ([0.0, 0.0, 3.0], 'Initial position, m, world '
+                                                  '(3 values per body).'),
+    'initial_state.velocity_mps': ([0.0, 0.0, 0.0], 'Initial velocity, m/s, world '
+                                                    '(3 per body).'),
+    'initial_state.rpy_rad': ([0.0, 0.0, 0.0], 'Initial Z-Y-X roll, pitch, yaw, rad '
+                                               '(3 per body).'),
+    'initial_state.body_rates_rps': ([0.0, 0.0, 0.0], 'Initial body rates, rad/s '
+                                                      '(3 per body).'),
     'physics_rate_hz': (1000.0, 'Physics step rate, Hz (a multiple of control_rate_hz).'),
     'control_rate_hz': (200.0, 'Odometry / control rate, Hz.'),
     'lockstep': (True, 'Wait for the command of each tick before stepping.'),
@@ -105,19 +122,22 @@ DOUBLE_ARRAYS = ('pause_at_s',)
 
 def settings_from_parameters(v):
     """Validate the simulator's parameters; return a settings dict."""
+    bodies = _bodies(v['bodies'])
+    n = len(bodies)
     try:
         vehicle = vehicle_from_parameters(v)
-        state = State.from_euler(
-            as_floats('initial_state.position_m', v['initial_state.position_m'], 3),
-            as_floats('initial_state.velocity_mps', v['initial_state.velocity_mps'], 3),
-            as_floats('initial_state.rpy_rad', v['initial_state.rpy_rad'], 3),
-            as_floats('initial_state.body_rates_rps',
-                      v['initial_state.body_rates_rps'], 3))
+        lists = {name: as_floats(name, v[name], 3 * n)
+                 for name in ('initial_state.position_m', 'initial_state.velocity_mps',
+                              'initial_state.rpy_rad', 'initial_state.body_rates_rps')}
+        states = [State.from_euler(*(lists[name][3 * i:3 * i + 3] for name in (
+            'initial_state.position_m', 'initial_state.velocity_mps',
+            'initial_state.rpy_rad', 'initial_state.body_rates_rps')))
+            for i in range(n)]
     except ParameterError:
         raise
     except ValueError as exc:
         raise ParameterError(f'parameter {exc}') from None
-    s = {'vehicle': vehicle, 'state': state}
+    s = {'vehicle': vehicle, 'state': states[0], 'states': states, 'bodies': bodies}
     for name in ('physics_rate_hz', 'control_rate_hz', 'lockstep_timeout_s',
                  'real_time_factor', 'startup_timeout_s'):
         s[name] = as_float(name, v[name])
@@ -152,10 +172,11 @@ def settings_from_parameters(v):
     s['body_frame'] = as_str('body_frame', v['body_frame'])
     ground = as_float('ground_z_m', v['ground_z_m'])
     s['ground_z_m'] = ground if as_bool('ground_contact', v['ground_contact']) else None
-    if s['ground_z_m'] is not None and state.position_m[2] < ground:
-        raise ParameterError(
-            'parameter initial_state.position_m: expected a start on or above the '
-            f'ground (ground_z_m {ground!r}), got z = {state.position_m[2]!r}')
+    for state in states:
+        if s['ground_z_m'] is not None and state.position_m[2] < ground:
+            raise ParameterError(
+                'parameter initial_state.position_m: expected a start on or above the '
+                f'ground (ground_z_m {ground!r}), got z = {state.position_m[2]!r}')
     pauses = as_double_array('pause_at_s', v['pause_at_s'])
     if any(not (t >= 0.0 and t < float('inf')) for t in pauses) or pauses != sorted(pauses):
         raise ParameterError('parameter pause_at_s: expected ascending times >= 0, '
@@ -167,6 +188,26 @@ def settings_from_parameters(v):
                              f"{s['pause_timeout_s']!r}")
     s['resume_count'] = as_int('resume_count', v['resume_count'])
     return s
+
+
+def _bodies(value):
+    """Check ``bodies``: distinct names, or the one unnamed body ['']."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, '__len__') or not len(value) \
+            or not all(isinstance(b, str) for b in value):
+        raise ParameterError("parameter bodies: expected a list of names (or ['']), got "
+                             f'{value!r}')
+    names = list(value)
+    if names == ['']:
+        return names
+    if len(set(names)) != len(names) or not all(
+            b and all(part.isidentifier() for part in b.split('/')) for b in names):
+        raise ParameterError('parameter bodies: expected distinct ROS names (letters, '
+                             f"digits, underscores; or ['']), got {names!r}")
+    return names
+
+
+def _topic(body, name):
+    return f'{body}/{name}' if body else name
 
 
 def make_node(**node_kwargs):
@@ -187,28 +228,40 @@ def make_node(**node_kwargs):
             super().__init__(NODE_NAME, **node_kwargs)
             values = declare_all(self, PARAMETERS, DOUBLE_ARRAYS)
             s = self._s = settings_from_parameters(values)
-            self._sim = PyBulletQuadSim(s['vehicle'], s['state'],
-                                        physics_rate_hz=s['physics_rate_hz'],
-                                        actuator=s['actuator'],
-                                        external_force_n=s['external_force_n'],
-                                        ground_z_m=s['ground_z_m'])
+            self._sims = []
+            try:
+                for state in s['states']:
+                    self._sims.append(PyBulletQuadSim(
+                        s['vehicle'], state, physics_rate_hz=s['physics_rate_hz'],
+                        actuator=s['actuator'], external_force_n=s['external_force_n'],
+                        ground_z_m=s['ground_z_m']))
+            except BaseException:
+                for sim in self._sims:
+                    sim.close()
+                raise
+            self._sim = self._sims[0]
             self._resume_count = s['resume_count']
             self._pauses = list(s['pause_at_s'])    # still ahead
             self._paused = 0                        # pauses reached
             self.add_on_set_parameters_callback(self._on_set_parameters)
-            self._x = self._sim.state()         # the state odometry reports next
-            self._odom_pub = self.create_publisher(Odometry, 'odom', ODOM_QOS)
+            # per body: the state odometry reports next, the publisher
+            self._xs = [sim.state() for sim in self._sims]
+            # the command held, the newest command (stamp_ns, u)
+            self._us = [np.array(s['initial_command']) for _ in self._sims]
+            self._latests = [None for _ in self._sims]
+            self._odom_pubs = [self.create_publisher(Odometry, _topic(b, 'odom'), ODOM_QOS)
+                               for b in s['bodies']]
+            self._odom_pub = self._odom_pubs[0]
             self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
-            self.create_subscription(WrenchStamped, 'wrench_safe', self._on_cmd,
-                                     COMMAND_QOS, raw=True)
+            for i, b in enumerate(s['bodies']):
+                self.create_subscription(WrenchStamped, _topic(b, 'wrench_safe'),
+                                         self._cmd_callback(i), COMMAND_QOS, raw=True)
             # messages are laid out once: only stamps and numbers change per tick
             self._odom_writer = OdometryWriter(s['world_frame'], s['body_frame'])
             self._clock_writer = ClockWriter()
             self._np = np
             self._rclpy = rclpy
             self._k = 0
-            self._u = np.array(s['initial_command'])
-            self._latest = None                 # (stamp_ns, u) newest command
             self.counts = {'odom': 0, 'clock': 0, 'commands': 0, 'misses': 0,
                            'rejected_command': 0, 'clipped': 0, 'pauses': 0,
                            'pause_timeouts': 0}
@@ -219,7 +272,8 @@ def make_node(**node_kwargs):
             self.get_logger().info(
                 f"{'lockstep' if s['lockstep'] else 'free-running'} at "
                 f"{s['control_rate_hz']:g} Hz control, {s['physics_rate_hz']:g} Hz "
-                f"physics, mass {s['vehicle'].mass_kg} kg")
+                f"physics, mass {s['vehicle'].mass_kg} kg"
+                + (f", bodies {s['bodies']}" if s['bodies'] != [''] else ''))
 
         def _on_set_parameters(self, params):
             from rcl_interfaces.msg import SetParametersResult
@@ -251,17 +305,21 @@ def make_node(**node_kwargs):
                     return
                 executor.spin_once(timeout_sec=min(left, 0.05))
 
-        def _on_cmd(self, data):
-            stamp_ns, _, _, vals = parse_wrench(data)
-            try:
-                u = wrench_fields_to_command(vals)
-            except InputRejected as exc:
-                self.counts['rejected_command'] += 1
-                self.get_logger().warning(f'rejected command: {exc}',
-                                          throttle_duration_sec=1.0)
-                return
-            self.counts['commands'] += 1
-            self._latest = (stamp_ns, u)
+        def _cmd_callback(self, i):
+            latests = self._latests
+
+            def on_cmd(data):
+                stamp_ns, _, _, vals = parse_wrench(data)
+                try:
+                    u = wrench_fields_to_command(vals)
+                except InputRejected as exc:
+                    self.counts['rejected_command'] += 1
+                    self.get_logger().warning(f'rejected command: {exc}',
+                                              throttle_duration_sec=1.0)
+                    return
+                self.counts['commands'] += 1
+                latests[i] = (stamp_ns, u)
+            return on_cmd
 
         def _publish(self, t_ns):
             # /clock first: every message of the tick (its odometry and all
@@ -270,32 +328,34 @@ def make_node(**node_kwargs):
             sec, nanosec = divmod(t_ns, 1_000_000_000)
             self._clock_pub.publish(self._clock_writer.pack(sec, nanosec))
             self.counts['clock'] += 1
-            pose7, twist6 = state_to_odometry_fields(self._x)
-            self._odom_pub.publish(self._odom_writer.pack(sec, nanosec, pose7, twist6))
-            self.counts['odom'] += 1
+            for pub, x in zip(self._odom_pubs, self._xs):
+                pose7, twist6 = state_to_odometry_fields(x)
+                pub.publish(self._odom_writer.pack(sec, nanosec, pose7, twist6))
+                self.counts['odom'] += 1
 
-        def _apply(self, u):
+        def _apply(self, i, u):
             veh = self._s['vehicle']
             if self._s['actuator'] == 'rotors':
                 # the rotors saturate (in the actuator); count it
                 if not veh.is_realizable(u):
                     self.counts['clipped'] += 1
-                self._u = u
+                self._us[i] = u
             else:
                 clipped = veh.clip(u)
                 if not self._np.array_equal(clipped, u):
                     self.counts['clipped'] += 1
-                self._u = clipped
-            self._x = self._sim.step(self._u, self._s['substeps'])
+                self._us[i] = clipped
+            self._xs[i] = self._sims[i].step(self._us[i], self._s['substeps'])
 
         def _wait_for_graph(self, executor):
             need = self._s['start_after_subscribers']
             if need <= 0:
                 return True
             deadline = time.monotonic() + self._s['startup_timeout_s']
+            commands = [_topic(b, 'wrench_safe') for b in self._s['bodies']]
             while self._rclpy.ok(context=self.context) and time.monotonic() < deadline:
-                subs = self.count_subscribers(self._odom_pub.topic_name)
-                pubs = self.count_publishers('wrench_safe')
+                subs = min(self.count_subscribers(p.topic_name) for p in self._odom_pubs)
+                pubs = min(self.count_publishers(c) for c in commands)
                 if subs >= need and (pubs >= 1 or not self._s['lockstep']):
                     # let the matched endpoints finish discovery both ways
                     end = time.monotonic() + 0.5
@@ -305,7 +365,7 @@ def make_node(**node_kwargs):
                 executor.spin_once(timeout_sec=0.05)
             self.get_logger().error(
                 f'gave up after {self._s["startup_timeout_s"]} s waiting for {need} '
-                f'subscriber(s) on {self._odom_pub.topic_name}')
+                f"subscriber(s) on {', '.join(p.topic_name for p in self._odom_pubs)}")
             return False
 
         def spin(self, executor):
@@ -331,26 +391,27 @@ def make_node(**node_kwargs):
                 self._pause_if_due(executor)
                 self._publish(t_ns)
                 deadline = time.monotonic() + timeout
-                got = None
+                latests = self._latests
                 while True:
-                    if self._latest is not None and self._latest[0] == t_ns:
-                        got = self._latest[1]
+                    if all(c is not None and c[0] == t_ns for c in latests):
                         break
                     left = deadline - time.monotonic()
                     if left <= 0.0 or not self._rclpy.ok(context=self.context):
                         break
                     executor.spin_once(timeout_sec=min(left, 0.1))
-                if got is None:
+                for i, c in enumerate(latests):
+                    if c is not None and c[0] == t_ns:
+                        self._apply(i, c[1])
+                        continue
                     self.counts['misses'] += 1
                     now = time.monotonic()
                     if now - self._last_warn > 1.0:
                         self._last_warn = now
                         self.get_logger().warning(
-                            f'lockstep: no wrench_safe stamped {t_ns * 1e-9:.3f} s '
-                            f'within {timeout} s; holding the last command '
-                            f"({self.counts['misses']} misses)")
-                    got = self._u
-                self._apply(got)
+                            f"lockstep: no {_topic(self._s['bodies'][i], 'wrench_safe')} "
+                            f'stamped {t_ns * 1e-9:.3f} s within {timeout} s; holding the '
+                            f"last command ({self.counts['misses']} misses)")
+                    self._apply(i, self._us[i])
                 self._k += 1
 
         def _spin_free(self, executor):
@@ -365,18 +426,19 @@ def make_node(**node_kwargs):
                     if left <= 0.0:
                         break
                     executor.spin_once(timeout_sec=left)
-                if self._latest is not None:
-                    self._apply(self._latest[1])
-                else:
-                    self._apply(self._u)
+                for i, c in enumerate(self._latests):
+                    self._apply(i, self._us[i] if c is None else c[1])
                 self._k += 1
 
         def close(self):
             """Deliver the last ticks, release PyBullet, write the publish counts."""
             self._wait_for_acks()
-            write_stats(self, {self._odom_pub.topic_name: self.counts['odom'],
-                               self._clock_pub.topic_name: self.counts['clock']})
-            self._sim.close()
+            published = {p.topic_name: self.counts['odom'] // len(self._odom_pubs)
+                         for p in self._odom_pubs}
+            published[self._clock_pub.topic_name] = self.counts['clock']
+            write_stats(self, published)
+            for sim in self._sims:
+                sim.close()
 
         def _wait_for_acks(self, timeout_s=ACK_TIMEOUT_S):
             """
@@ -394,7 +456,7 @@ def make_node(**node_kwargs):
                 return
             from rclpy.duration import Duration
             end = time.monotonic() + timeout_s
-            for pub in (self._odom_pub, self._clock_pub):
+            for pub in self._odom_pubs + [self._clock_pub]:
                 left = max(0.0, end - time.monotonic())
                 if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
                     self.get_logger().warning(
