@@ -30,6 +30,16 @@
     obstacles.spheres_m: []
     # Keep-out vertical pillars, infinite in z, m, world frame: [cx, cy, r, ...] (r > 0); [] (default): none.
     obstacles.cylinders_m: []
+    # Other vehicles' odometry topics (nav_msgs/Odometry, header.frame_id this vehicle's world frame), e.g. ['/quad2/odom']; the filter keeps neighbors.separation_m from each; [] (default): none. Read at start.
+    neighbors.odom_topics: []
+    # Optional: [] or, in the same order, each neighbour's filtered command (wrench_safe, geometry_msgs/WrenchStamped), for its acceleration (used with neighbors.share 1; same airframe assumed). Read at start.
+    neighbors.wrench_topics: []
+    # Least distance between the vehicles' centres, m (> 0); covers both sizes.
+    neighbors.separation_m: 1.0
+    # A neighbour state older than this (odometry stamps, s) is stale: kept clear of as a ball growing at its last speed (> 0).
+    neighbors.timeout_s: 0.5
+    # Share of the separation this filter takes, in (0, 1]: 0.5 when every neighbour runs this filter too, 1.0 when none does.
+    neighbors.share: 0.5
     # ECBF gains p1..p4 of the x and y axes (> 0).
     gains.p_xy: [1.0, 4.0, 5.0, 5.0]
     # ECBF gains p1..p4 of the z axis (> 0).

@@ -33,9 +33,46 @@ The per-command topics (``odom``, ``wrench_nominal`` in; ``wrench_safe``,
 ``cbf_status`` out) are taken and published as CDR bytes
 (:mod:`quad_cbf_ros.nodes.cdr`): the same messages, without building rclpy
 message objects for every command.
+
+Other vehicles (``neighbors.*``, docs/ros_interface.md#other-vehicles): the
+node subscribes each of ``neighbors.odom_topics`` (nav_msgs/Odometry, as
+CDR bytes, converted like its own odometry) and, when given, the
+neighbours' filtered commands ``neighbors.wrench_topics`` (in the same
+order). It keeps each neighbour's last valid state with its header stamp
+and hands the core one :class:`~quad_cbf_ros.core.filter.neighbors.NeighborState`
+per neighbour on every step, aged ``own state's stamp - its stamp`` (at
+least 0): the core keeps ``neighbors.separation_m`` between the centres.
+With ``neighbors.share`` 1 a recent command (no older than
+``neighbors.timeout_s``) gives the neighbour's acceleration, jerk and snap
+(this vehicle's airframe assumed); otherwise constant velocity. The topics
+are read at start (a runtime change is refused: restart); the distance,
+timeout and share may change at runtime (the filter is rebuilt). A
+neighbour lost is never dropped silently:
+
+* odometry with NaN/Inf (or a non-unit quaternion), in another frame than
+  this vehicle's world frame (``world_frame``; with ``''`` the frame of
+  this vehicle's own odometry), or stamped backwards: rejected, counted
+  per neighbour and kind, a throttled WARN naming the topic; the last
+  valid state is kept (it ages, then goes stale);
+* stale (older than ``neighbors.timeout_s``): the core keeps clear of a
+  ball around its last position growing at its last speed; a WARN
+  (at once, then throttled) and /diagnostics WARN with topic and age;
+* never heard from: passed as None, its rows open (reported 'unknown'):
+  /diagnostics ERROR ``no odometry from <topic>: separation not enforced``
+  and a throttled ERROR log;
+* its command missing or stale (with a wrench topic): the state without
+  acceleration, noted in /diagnostics (``neighbor_<j>_wrench``; WARN with
+  share 1, where it is used).
+
+``cbf_status`` then has a key ``neighbors`` (``fresh,stale``: one status per
+neighbour, in order); /diagnostics per neighbour ``neighbor_<j>_topic``,
+``_status``, ``_age_s``, ``_distance_m`` (to its last measured centre),
+``_min_distance_m`` (over the period), ``_wrench``, ``_rejected_<kind>``.
 """
 
 from collections import deque
+import copy
+import dataclasses
 import math
 import time
 
@@ -43,11 +80,13 @@ import numpy as np
 
 from .cdr import parse_odometry, parse_wrench, StepStatusWriter, WrenchWriters
 from .common import (as_bool, as_double_array, as_float, as_floats, as_int, as_list, as_str,
-                     COMMAND_QOS, declare_all, double_array_coercion, InputRejected, ns_to_stamp,
-                     ODOM_QOS, odometry_fields_to_state, ParameterError, run_node,
+                     as_string_array, COMMAND_QOS, declare_all, double_array_coercion,
+                     InputRejected, ns_to_stamp, ODOM_QOS, odometry_fields_to_state,
+                     ParameterError, run_node, string_array_coercion,
                      unmatched_parameter_files, VEHICLE_FILTER, vehicle_from_parameters,
                      vehicle_parameters, wrench_fields_to_command, write_stats)
 from ..core.filter.barriers import BarrierGains, SafeBox
+from ..core.filter.neighbors import FRESH, neighbor_state, Neighbors, STALE, UNKNOWN
 from ..core.filter.safe_set import FenceMode, Geofence, Obstacles
 from ..core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
 from ..core.scenarios.controllers import HoverController, open_loop_hover
@@ -55,6 +94,7 @@ from ..core.scenarios.controllers import HoverController, open_loop_hover
 NODE_NAME = 'cbf_filter'
 _F = FilterConfig()
 _G = _F.geofence
+_N = Neighbors()
 
 #: name -> (default, description); the one list of this node's parameters
 PARAMETERS = {
@@ -82,6 +122,23 @@ PARAMETERS = {
                                 '(r > 0); [] (default): none.'),
     'obstacles.cylinders_m': ([], 'Keep-out vertical pillars, infinite in z, m, world '
                                   'frame: [cx, cy, r, ...] (r > 0); [] (default): none.'),
+    'neighbors.odom_topics': ([], "Other vehicles' odometry topics (nav_msgs/Odometry, "
+                                  "header.frame_id this vehicle's world frame), e.g. "
+                                  "['/quad2/odom']; the filter keeps neighbors.separation_m "
+                                  'from each; [] (default): none. Read at start.'),
+    'neighbors.wrench_topics': ([], "Optional: [] or, in the same order, each neighbour's "
+                                    'filtered command (wrench_safe, '
+                                    'geometry_msgs/WrenchStamped), for its acceleration '
+                                    '(used with neighbors.share 1; same airframe '
+                                    'assumed). Read at start.'),
+    'neighbors.separation_m': (_N.separation_m, "Least distance between the vehicles' "
+                                                'centres, m (> 0); covers both sizes.'),
+    'neighbors.timeout_s': (_N.timeout_s, 'A neighbour state older than this (odometry '
+                                          'stamps, s) is stale: kept clear of as a ball '
+                                          'growing at its last speed (> 0).'),
+    'neighbors.share': (_N.share, 'Share of the separation this filter takes, in (0, 1]: '
+                                  '0.5 when every neighbour runs this filter too, 1.0 '
+                                  'when none does.'),
     'gains.p_xy': (as_list(_F.gains.p_xy), 'ECBF gains p1..p4 of the x and y axes (> 0).'),
     'gains.p_z': (as_list(_F.gains.p_z), 'ECBF gains p1..p4 of the z axis (> 0).'),
     **vehicle_parameters(VEHICLE_FILTER),
@@ -160,8 +217,14 @@ PARAMETERS = {
 }
 
 STALE_FALLBACKS = ('level_hover', 'zero_thrust', 'hold_last')
+#: the fields of this core's FilterConfig (``neighbors`` since issue 18)
+_CONFIG_FIELDS = {f.name for f in dataclasses.fields(FilterConfig)}
 #: lists that may be empty: declared as double arrays (see common.declare_all)
 DOUBLE_ARRAYS = ('geofence.polygon_xy_m', 'obstacles.spheres_m', 'obstacles.cylinders_m')
+#: ... and as string arrays
+STRING_ARRAYS = ('neighbors.odom_topics', 'neighbors.wrench_topics')
+#: read at start only (the subscriptions are made then): a runtime change is refused
+READ_AT_START = STRING_ARRAYS
 #: the parameters that make a fence: both box corners, or a polygon
 BOX_PARAMETERS = ('safe_box.min', 'safe_box.max')
 
@@ -219,6 +282,85 @@ def _zero_off(name, value):
     return None if out == 0.0 else out
 
 
+def _topic_list(name, value):
+    """Check a parameter holds a list of valid topic names, each once; return a tuple."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_topic_name import validate_topic_name
+    topics = as_string_array(name, value)
+    for i, topic in enumerate(topics):
+        try:
+            validate_topic_name(topic)
+        except InvalidTopicNameException as exc:
+            why = str(exc).split(':\n')[0].replace('Invalid topic name: ', '')
+            raise ParameterError(f'parameter {name}[{i}]: expected a topic name '
+                                 f'({why}), got {topic!r}') from None
+        if topic in topics[:i]:
+            raise ParameterError(f'parameter {name}: expected each topic once, got '
+                                 f'{topic!r} twice in {topics!r}')
+    return tuple(topics)
+
+
+def neighbors_from_parameters(v):
+    """
+    Validate the neighbors.* parameters; return (Neighbors, odom topics, wrench topics).
+
+    The topics as given (names, not yet resolved by a node: see
+    :func:`check_neighbor_topics`).
+    """
+    odom = _topic_list('neighbors.odom_topics', v['neighbors.odom_topics'])
+    wrench = _topic_list('neighbors.wrench_topics', v['neighbors.wrench_topics'])
+    if wrench and len(wrench) != len(odom):
+        raise ParameterError(f'parameter neighbors.wrench_topics: expected [] or '
+                             f'{len(odom)} topics (one per neighbors.odom_topics, in '
+                             f'order), got {len(wrench)}: {list(wrench)!r}')
+    both = sorted(set(odom) & set(wrench))
+    if both:
+        raise ParameterError(f'parameter neighbors.wrench_topics: expected wrench '
+                             f'topics, not odometry topics, got {both[0]!r} in both '
+                             f'neighbors.odom_topics and neighbors.wrench_topics')
+    kw = {name: as_float(f'neighbors.{name}', v[f'neighbors.{name}'])
+          for name in ('separation_m', 'timeout_s', 'share')}
+    try:
+        cfg = Neighbors(count=len(odom), **kw)
+    except ValueError as exc:
+        text = str(exc)
+        if not text.startswith('neighbors.'):
+            text = 'neighbors.' + text
+        raise ParameterError(f'parameter {text}') from None
+    return cfg, odom, wrench
+
+
+def check_neighbor_topics(odom, wrench, resolve, own):
+    """
+    Resolve the neighbours' topics; refuse duplicates and this node's own topics.
+
+    ``resolve``: a node's ``resolve_topic_name`` (expands and remaps);
+    ``own``: {resolved name: what it is} of this node's own topics.
+    Returns (odom, wrench) resolved. Raises ParameterError naming the
+    parameter.
+    """
+    seen = dict(own)
+    out = []
+    for name, topics in (('neighbors.odom_topics', odom),
+                         ('neighbors.wrench_topics', wrench)):
+        resolved = []
+        for i, topic in enumerate(topics):
+            try:
+                full = resolve(topic)
+            except Exception as exc:  # noqa: BLE001 - rclpy's validation errors
+                why = ' '.join(str(exc).split())
+                raise ParameterError(f'parameter {name}[{i}]: expected a topic name, '
+                                     f'got {topic!r} ({why})') from None
+            if full in seen:
+                raise ParameterError(f"parameter {name}[{i}]: expected another vehicle's "
+                                     f'topic, got {topic!r}, which is {seen[full]} '
+                                     f'({full})')
+            seen[full] = f'{name}[{i}]'
+            resolved.append(full)
+        out.append(tuple(resolved))
+    return tuple(out)
+
+
 def settings_from_parameters(values):
     """
     Validate parameter values; return (FilterConfig, node settings dict).
@@ -250,7 +392,17 @@ def settings_from_parameters(values):
             spheres_m=tuple(as_double_array('obstacles.spheres_m', v['obstacles.spheres_m'])),
             cylinders_m=tuple(as_double_array('obstacles.cylinders_m',
                                               v['obstacles.cylinders_m'])))
+        neighbors, odom_topics, wrench_topics = neighbors_from_parameters(v)
+        if 'neighbors' in _CONFIG_FIELDS:
+            extra = {'neighbors': neighbors}
+        elif neighbors.count:
+            raise ParameterError('parameter neighbors.odom_topics: expected [], got '
+                                 f'{list(odom_topics)!r}: this filter core has no '
+                                 'neighbours (no FilterConfig.neighbors)')
+        else:
+            extra = {}
         cfg = FilterConfig(
+            **extra,
             box=box, gains=gains, vehicle=vehicle, geofence=geofence, obstacles=obstacles,
             input_model=as_str('limits.input_model', v['limits.input_model']),
             weights=as_floats('weights', v['weights'], 4),
@@ -313,6 +465,8 @@ def settings_from_parameters(values):
         'on_command_timeout': as_str('on_command_timeout', v['on_command_timeout']),
         'startup_subscribers': as_int('startup_subscribers', v['startup_subscribers']),
         'land': as_bool('geofence.land', v['geofence.land']),
+        'neighbor_odom_topics': odom_topics,
+        'neighbor_wrench_topics': wrench_topics,
     }
     if node['land'] and not hasattr(SafetyFilter, 'set_landing'):
         raise ParameterError('parameter geofence.land: expected false, got True: this '
@@ -372,6 +526,150 @@ def describe_fence(cfg):
     return f'{fence}, {n_s} spheres, {n_c} cylinders'
 
 
+#: the kinds of a neighbour's rejected messages (``neighbor_<j>_rejected_<kind>``)
+NEIGHBOR_REJECTS = ('invalid', 'frame', 'stamp', 'wrench')
+
+
+class NeighborTrack:
+    """
+    What the node knows of one neighbour: its last valid state and command.
+
+    ``x`` (13,) and ``stamp`` (ns, its odometry's header) of the last valid
+    odometry; with a wrench topic ``u`` (4,) and ``u_stamp`` of its last
+    valid filtered command. ``status`` ('fresh', 'stale', 'unknown'),
+    ``age_s``, ``distance_m`` (from this vehicle's centre to the neighbour's
+    last measured one) and ``wrench`` ('fresh', 'stale', 'missing'; 'none'
+    without a wrench topic) are as of the last filter step.
+    """
+
+    def __init__(self, index, topic, wrench_topic=None):
+        """Start knowing nothing of neighbour ``index`` on ``topic``."""
+        self.index = index
+        self.topic = topic
+        self.wrench_topic = wrench_topic
+        self.x = None
+        self.stamp = None
+        self.u = None
+        self.u_stamp = None
+        self.rejected = dict.fromkeys(NEIGHBOR_REJECTS, 0)
+        self.window_rejected = 0            # since the last /diagnostics
+        self.last_rejection = ''
+        self.status = UNKNOWN
+        self.age_s = math.nan
+        self.ahead_s = 0.0
+        self.distance_m = math.nan
+        self.min_distance_m = math.inf      # since the last /diagnostics
+        self.wrench = 'none' if wrench_topic is None else 'missing'
+        # (stamp, u_stamp, vehicle, NeighborState at age 0) of the last step
+        self._cache = (None, None, None, None)
+
+    def reject(self, kind, reason):
+        """Count a rejected message of ``kind`` (NEIGHBOR_REJECTS)."""
+        self.rejected[kind] += 1
+        self.window_rejected += 1
+        self.last_rejection = reason
+
+    def state(self, x_stamp, timeout_s, vehicle, use_command):
+        """
+        Return the NeighborState at this vehicle's state stamp ``x_stamp`` (ns).
+
+        None when never heard from. Its age is ``x_stamp`` less its
+        odometry's stamp, at least 0. With ``use_command`` and a command
+        no older than ``timeout_s``, its acceleration, jerk and snap at that
+        command (``vehicle``: this vehicle's parameters, the same airframe
+        assumed); else none (constant velocity).
+        """
+        if self.x is None:
+            self.age_s = math.nan
+            return None
+        lag = (x_stamp - self.stamp) * 1e-9
+        self.age_s = max(0.0, lag)
+        self.ahead_s = max(0.0, -lag)
+        u = None
+        if self.wrench_topic is not None:
+            if self.u is None:
+                self.wrench = 'missing'
+            elif (x_stamp - self.u_stamp) * 1e-9 > timeout_s:
+                self.wrench = 'stale'
+            else:
+                self.wrench = 'fresh'
+                u = self.u
+        if not use_command:
+            u = None
+        u_stamp = None if u is None else self.u_stamp
+        c = self._cache
+        if c[0] != self.stamp or c[1] != u_stamp or (u is not None and c[2] is not vehicle):
+            # built (and validated by the core) once per message
+            c = self._cache = (self.stamp, u_stamp, vehicle,
+                               neighbor_state(self.x, u, vehicle if u is not None else None))
+        # the same state with this step's age (finite, >= 0): a copy, as
+        # NeighborState's own check of every field costs 4x the copy
+        out = copy.copy(c[3])
+        object.__setattr__(out, 'age_s', self.age_s)
+        return out
+
+    def classify(self, timeout_s, age_s=None):
+        """Return 'unknown', 'stale' or 'fresh' by the core's rule (age > timeout: stale)."""
+        if self.x is None:
+            return UNKNOWN
+        age = self.age_s if age_s is None else age_s
+        return STALE if age > timeout_s else FRESH
+
+    def stepped(self, status, position_m):
+        """Record a step's status and the distance from ``position_m`` (3,)."""
+        self.status = status
+        if self.x is not None:
+            d = float(np.linalg.norm(np.asarray(position_m) - self.x[0:3]))
+            self.distance_m = d
+            self.min_distance_m = min(self.min_distance_m, d)
+
+
+def neighbor_diagnostic(nb, cfg, status, age_s):
+    """
+    Return (level, problems, key/values) of one neighbour for /diagnostics.
+
+    ``cfg``: the filter's Neighbors; ``status`` and ``age_s`` as of the
+    last step (or as the next would see them). ERROR: never heard from
+    (its rows are open); WARN: stale, messages rejected since the last
+    /diagnostics, or (with ``share`` 1, when its command is used) its
+    command missing or stale.
+    """
+    level, problems = 0, []
+    if status == UNKNOWN:
+        level = 2
+        problems.append(f'no odometry from {nb.topic}: separation not enforced')
+    elif status == STALE:
+        level = 1
+        problems.append(f'odometry from {nb.topic} is {age_s:.2f} s old (> neighbors.timeout_s '
+                        f'{cfg.timeout_s:g} s): kept clear of a ball growing at its last '
+                        'speed')
+    if nb.window_rejected:
+        level = max(level, 1)
+        problems.append(f'rejected {nb.window_rejected} messages from {nb.topic} '
+                        f'({nb.last_rejection})')
+    if (status == FRESH and nb.wrench in ('missing', 'stale') and cfg.share >= 1.0):
+        level = max(level, 1)
+        problems.append(f'no recent command on {nb.wrench_topic} ({nb.wrench}): '
+                        f'{nb.topic} assumed at constant velocity')
+    p = f'neighbor_{nb.index}_'
+    kv = [(p + 'topic', nb.topic), (p + 'status', status),
+          (p + 'age_s', f'{age_s:.3f}'), (p + 'distance_m', f'{nb.distance_m:.3f}'),
+          (p + 'min_distance_m', f'{nb.min_distance_m:.3f}'
+           if math.isfinite(nb.min_distance_m) else 'nan'),
+          (p + 'wrench_topic', nb.wrench_topic or ''), (p + 'wrench', nb.wrench)]
+    kv += [(p + f'rejected_{k}', str(n)) for k, n in nb.rejected.items()]
+    return level, problems, kv
+
+
+def describe_neighbors(cfg):
+    """Return a short text of a FilterConfig's neighbours ('' without)."""
+    nbs = getattr(cfg, 'neighbors', None)
+    if nbs is None or not nbs.count:
+        return ''
+    return (f'{nbs.count} neighbours at >= {nbs.separation_m:g} m (share {nbs.share:g}, '
+            f'timeout {nbs.timeout_s:g} s)')
+
+
 def make_node(**node_kwargs):
     """Build the cbf_filter node (rclpy must be initialised)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -386,8 +684,9 @@ def make_node(**node_kwargs):
 
         def __init__(self):
             super().__init__(NODE_NAME, **node_kwargs)
-            self._values = declare_all(self, PARAMETERS, DOUBLE_ARRAYS)
+            self._values = declare_all(self, PARAMETERS, DOUBLE_ARRAYS, STRING_ARRAYS)
             cfg, self._settings = settings_from_parameters(self._values)
+            self._neighbors = self._make_neighbors()
             #: the fence parameters given explicitly (file, command line, runtime)
             self._given = {n for n in BOX_PARAMETERS
                            if n in (getattr(self, '_parameter_overrides', None) or {})}
@@ -403,12 +702,17 @@ def make_node(**node_kwargs):
                           KeyValue)
             # per-step messages are laid out once; only their fields change
             self._wrench_out = WrenchWriters()
+            # with neighbours, their statuses too ('fresh,stale'): without,
+            # the same message as before them
             self._status_out = StepStatusWriter(
                 f'{self.get_fully_qualified_name()}: step',
                 ('slack_m', 'solve_time_us', 'disturbance_n', 'disturbance_bound_n',
-                 'tightening_m', 'fence_mode', 'active_faces'))
+                 'tightening_m', 'fence_mode', 'active_faces')
+                + (('neighbors',) if self._neighbors else ()))
             self._odom_buf = deque(maxlen=32)        # (stamp_ns, x, t_recv)
             self._last_odom_stamp = None
+            self._own_frame = None                   # frame_id of the last valid odom
+            self._nb_stepped = False                 # a step since the last /diagnostics
             self._last_cmd_stamp = None
             self._pending = None                     # (msg, wall time)
             self._last_safe = self._filter.hover_command()
@@ -429,7 +733,10 @@ def make_node(**node_kwargs):
             self._last = None                        # last FilterResult
             self._warned = {}
             self._coerce = double_array_coercion(DOUBLE_ARRAYS)
-            self.add_pre_set_parameters_callback(self._coerce)
+            self._coerce_str = string_array_coercion(STRING_ARRAYS)
+            # one pre-set callback (rclpy concatenates the lists of several)
+            self.add_pre_set_parameters_callback(
+                lambda params: self._coerce_str(self._coerce(params)))
             self.add_on_set_parameters_callback(self._on_set_parameters)
             self._pub = self.create_publisher(WrenchStamped, 'wrench_safe',
                                               COMMAND_QOS)
@@ -442,6 +749,7 @@ def make_node(**node_kwargs):
                                      raw=True)
             self.create_subscription(WrenchStamped, 'wrench_nominal',
                                      self._on_nominal, COMMAND_QOS, raw=True)
+            self._subscribe_neighbors(Odometry, WrenchStamped)
             wall = Clock(clock_type=ClockType.STEADY_TIME)
             self._diag_timer = self.create_timer(
                 self._settings['diagnostics_period_s'], self._publish_diagnostics,
@@ -451,6 +759,143 @@ def make_node(**node_kwargs):
             self.get_logger().info(
                 f'filtering with {describe_fence(cfg)}, fence mode {self.fence_mode}, '
                 f'solver {cfg.solver}, enabled {self._settings["enabled"]}')
+            if self._neighbors:
+                self.get_logger().info(
+                    f'keeping clear of {describe_neighbors(cfg)}: odometry from '
+                    + ', '.join(nb.topic for nb in self._neighbors)
+                    + ('; commands from ' + ', '.join(nb.wrench_topic for nb in self._neighbors)
+                       if self._neighbors[0].wrench_topic else '; no command topics'))
+
+        # -- neighbours -------------------------------------------------
+        def _make_neighbors(self):
+            """Resolve and check the neighbours' topics; one NeighborTrack each."""
+            s = self._settings
+            own = {self.resolve_topic_name(t): f"this node's own {t}"
+                   for t in ('odom', 'wrench_nominal', 'wrench_safe', 'cbf_status')}
+            odom, wrench = check_neighbor_topics(
+                s['neighbor_odom_topics'], s['neighbor_wrench_topics'],
+                self.resolve_topic_name, own)
+            return [NeighborTrack(j, t, wrench[j] if wrench else None)
+                    for j, t in enumerate(odom)]
+
+        def _subscribe_neighbors(self, Odometry, WrenchStamped):
+            s = self._settings
+            for nb, topic in zip(self._neighbors, s['neighbor_odom_topics']):
+                self.create_subscription(
+                    Odometry, topic, lambda data, nb=nb: self._on_neighbor_odom(nb, data),
+                    ODOM_QOS, raw=True)
+            for nb, topic in zip(self._neighbors, s['neighbor_wrench_topics']):
+                self.create_subscription(
+                    WrenchStamped, topic,
+                    lambda data, nb=nb: self._on_neighbor_wrench(nb, data),
+                    COMMAND_QOS, raw=True)
+
+        def _on_neighbor_odom(self, nb, data):
+            """Keep a neighbour's valid state; reject (count, warn) anything else."""
+            stamp, _, frame_id, _, vals = parse_odometry(data)
+            # its pose must be in this vehicle's world frame (the fence's)
+            expected = self._settings['world_frame'] or self._own_frame
+            kind = 'frame'
+            try:
+                self._check_frame(frame_id, expected, 'header.frame_id')
+                kind = 'stamp'
+                self._check_stamp(stamp, nb.stamp, 'odometry')
+                kind = 'invalid'
+                x = odometry_fields_to_state(vals)
+            except InputRejected as exc:
+                nb.reject(kind, str(exc))
+                self._warn(f'nb_rejected_{nb.index}',
+                           f'rejected odometry from neighbour {nb.topic}: {exc}; keeping '
+                           'its last valid state (it goes stale after '
+                           'neighbors.timeout_s)')
+                return
+            nb.x = x
+            nb.stamp = stamp
+
+        def _on_neighbor_wrench(self, nb, data):
+            """Keep a neighbour's valid command; reject (count, warn) anything else."""
+            stamp, _, _, vals = parse_wrench(data)
+            try:
+                self._check_stamp(stamp, nb.u_stamp, 'command')
+                u = wrench_fields_to_command(vals)
+            except InputRejected as exc:
+                nb.reject('wrench', str(exc))
+                self._warn(f'nb_rejected_wrench_{nb.index}',
+                           f'rejected command from neighbour {nb.wrench_topic}: {exc}; '
+                           'keeping its last valid command')
+                return
+            nb.u = u
+            nb.u_stamp = stamp
+
+        def _neighbor_kw(self, x_stamp):
+            """Return step()'s ``neighbors`` argument for a state stamped ``x_stamp`` (ns)."""
+            if not self._neighbors:
+                return {}
+            cfg = self._filter.config
+            use = cfg.neighbors.share >= 1.0      # the core uses their motion with share 1
+            return {'neighbors': [nb.state(x_stamp, cfg.neighbors.timeout_s, cfg.vehicle,
+                                           use) for nb in self._neighbors]}
+
+        def _after_neighbors(self, result, x):
+            """Record the step's neighbour statuses and distances; log what changed."""
+            if not self._neighbors:
+                return
+            cfg = self._filter.config.neighbors
+            status = getattr(result, 'neighbor_status', None) or tuple(
+                nb.classify(cfg.timeout_s) for nb in self._neighbors)
+            self._nb_stepped = True
+            log = self.get_logger()
+            for nb, st in zip(self._neighbors, status):
+                prev = nb.status
+                nb.stepped(st, x[0:3])
+                if st == UNKNOWN:
+                    self._warn(f'nb_unknown_{nb.index}', f'no odometry from {nb.topic}: '
+                               'separation not enforced', error=True)
+                elif st == STALE:
+                    if prev != STALE:
+                        self._warned.pop(f'nb_stale_{nb.index}', None)    # say it now
+                    speed = float(np.linalg.norm(nb.x[3:6]))
+                    self._warn(f'nb_stale_{nb.index}',
+                               f'odometry from {nb.topic} is {nb.age_s:.2f} s old (> '
+                               f'neighbors.timeout_s {cfg.timeout_s:g} s): keeping clear of '
+                               f'a ball of radius {cfg.separation_m + speed * nb.age_s:.2f} '
+                               f'm growing at its last speed {speed:.2f} m/s')
+                elif prev != FRESH:
+                    log.info(f'odometry from {nb.topic}: separation {cfg.separation_m:g} m '
+                             'enforced')
+                if nb.ahead_s > cfg.timeout_s:
+                    self._warn(f'nb_ahead_{nb.index}',
+                               f'odometry from {nb.topic} is stamped {nb.ahead_s:.2f} s after '
+                               "this vehicle's state: do both use the same clock "
+                               '(use_sim_time)? Its age is taken as 0')
+
+        def _neighbor_diagnostics(self):
+            """Return (level, problems, key/values) of every neighbour for /diagnostics."""
+            if not self._neighbors:
+                return 0, [], []
+            cfg = self._filter.config.neighbors
+            ref = self._odom_buf[-1][0] if self._odom_buf else None
+            level, problems, kv, statuses = 0, [], [], []
+            for nb in self._neighbors:
+                status, age = nb.status, nb.age_s
+                if not self._nb_stepped:
+                    # no step this period: as the next step would see them
+                    if nb.x is not None and ref is not None:
+                        age = max(0.0, (ref - nb.stamp) * 1e-9)
+                    status = nb.classify(cfg.timeout_s, age)
+                lvl, texts, items = neighbor_diagnostic(nb, cfg, status, age)
+                level = max(level, lvl)
+                problems += texts
+                kv += items
+                statuses.append(status)
+                nb.window_rejected = 0
+                nb.min_distance_m = math.inf
+            self._nb_stepped = False
+            head = [('neighbors', ','.join(statuses)),
+                    ('neighbor_separation_m', f'{cfg.separation_m:g}'),
+                    ('neighbor_timeout_s', f'{cfg.timeout_s:g}'),
+                    ('neighbor_share', f'{cfg.share:g}')]
+            return level, problems, head + kv
 
         @property
         def fence_mode(self):
@@ -504,7 +949,9 @@ def make_node(**node_kwargs):
         # -- parameters -------------------------------------------------
         def _on_set_parameters(self, params):
             wrong = dict(self._coerce.wrong)        # lists of the wrong type
+            wrong.update(self._coerce_str.wrong)
             self._coerce.wrong.clear()
+            self._coerce_str.wrong.clear()
             if wrong:
                 self.counts['param_rejected'] += 1
                 reason = next(iter(wrong.values()))
@@ -518,6 +965,13 @@ def make_node(**node_kwargs):
                     self.counts['param_rejected'] += 1
                     return SetParametersResult(
                         successful=False, reason=f'unknown parameter {p.name}')
+                if p.name in READ_AT_START and list(p.value) != list(self._values[p.name]):
+                    self.counts['param_rejected'] += 1
+                    reason = (f'parameter {p.name}: read at start (the subscriptions are '
+                              'made then); restart the node to change it: in force '
+                              f'{list(self._values[p.name])!r}, got {list(p.value)!r}')
+                    self.get_logger().warning(f'rejected parameter change: {reason}')
+                    return SetParametersResult(successful=False, reason=reason)
                 new[p.name] = p.value
             given = self._given | {p.name for p in params if p.name in BOX_PARAMETERS}
             try:
@@ -535,8 +989,9 @@ def make_node(**node_kwargs):
             if rebuilt:
                 self._filter = SafetyFilter(cfg)
                 self._hover = HoverController(cfg.vehicle)
+                nbs = describe_neighbors(cfg)
                 self.get_logger().info(f'new filter configuration in force: '
-                                       f'{describe_fence(cfg)}')
+                                       f'{describe_fence(cfg)}' + (f', {nbs}' if nbs else ''))
             land_changed = settings['land'] != self._settings['land']
             if land_changed:
                 self.get_logger().info('landing: the floor goes down to geofence.ground_z_m'
@@ -604,12 +1059,16 @@ def make_node(**node_kwargs):
                 lifetime_s=max(1.0, 3.0 * self._status_period)))
 
         # -- inputs -----------------------------------------------------
-        def _warn(self, key, text):
-            """Log a warning at most once per second per kind."""
+        def _warn(self, key, text, error=False):
+            """Log a warning (an error) at most once per second per kind."""
             now = time.monotonic()
             if now - self._warned.get(key, -1e9) >= 1.0:
                 self._warned[key] = now
-                self.get_logger().warning(text)
+                # (rclpy keeps one severity per call site: two calls)
+                if error:
+                    self.get_logger().error(text)
+                else:
+                    self.get_logger().warning(text)
 
         def _check_frame(self, got, expected, what):
             if expected and got != expected:
@@ -637,6 +1096,7 @@ def make_node(**node_kwargs):
                                    'valid state')
                 return
             self._last_odom_stamp = stamp
+            self._own_frame = frame_id
             self._odom_buf.append((stamp, x, self.get_clock().now().nanoseconds,
                                    time.monotonic()))
             if self._silent and stamp > self._answered:
@@ -705,8 +1165,9 @@ def make_node(**node_kwargs):
                        f"{self._settings['command_timeout_s']} s: answering with the "
                        'filtered built-in level-and-hover controller')
             result = self._filter.step(x, self._hover(stamp * 1e-9, x),
-                                       t_s=stamp * 1e-9)
+                                       t_s=stamp * 1e-9, **self._neighbor_kw(stamp))
             self._last = result
+            self._after_neighbors(result, x)
             sec, nanosec = divmod(stamp, 1_000_000_000)
             header = (sec, nanosec, self._settings['body_frame'])
             self._answered = stamp
@@ -759,8 +1220,9 @@ def make_node(**node_kwargs):
                 if not matched:
                     self._bump('unmatched')
                 # the odometry's stamp feeds the disturbance observer
-                result = filt.step(x, u0, t_s=x_stamp * 1e-9)
+                result = filt.step(x, u0, t_s=x_stamp * 1e-9, **self._neighbor_kw(x_stamp))
                 self._last = result
+                self._after_neighbors(result, x)
                 cmd = result.command
                 status = result.status.value
                 self._bump('rescued', int(result.rescued))
@@ -812,6 +1274,8 @@ def make_node(**node_kwargs):
                          getattr(result, 'fence_mode', None) or self.fence_mode, active)
             else:
                 extra = ('nan nan nan', 'nan nan nan', 'nan', self.fence_mode, '')
+            if self._neighbors:         # as of the last step
+                extra += (','.join(nb.status for nb in self._neighbors),)
             self._status_pub.publish(self._status_out.pack(
                 header[0], header[1], header[2], _LEVEL[status], status,
                 (repr(float(slack)), f'{solve:.1f}') + extra))
@@ -831,6 +1295,10 @@ def make_node(**node_kwargs):
             res = self._last
             times = np.array(self._times) * 1e6 if self._times else None
             level, text = diagnostic_level(w, self._settings['enabled'])
+            nb_level, nb_problems, nb_kv = self._neighbor_diagnostics()
+            if nb_problems:
+                text = '; '.join(([text] if level else []) + nb_problems)
+                level = max(level, nb_level)
             self._window = dict.fromkeys(self.counts, 0)
             st = DiagnosticStatus()
             st.name = f'{self.get_fully_qualified_name()}: safety filter'
@@ -856,6 +1324,7 @@ def make_node(**node_kwargs):
                   ('disturbance_bound_n', ' '.join(f'{v:.4g}' for v in res.disturbance_bound_n)
                    if res else 'nan nan nan'),
                   ('tightening_m', f'{res.tightening_m:.4g}' if res else 'nan')]
+            kv += nb_kv
             kv += [(f'count_{k}', str(v)) for k, v in c.items()]
             st.values = [KeyValue(key=k, value=v) for k, v in kv]
             arr = DiagnosticArray()

@@ -366,7 +366,26 @@ def as_double_array(name, value):
     return [float(v) for v in vals]
 
 
-def declare_all(node, spec, double_arrays=()):
+def as_string_array(name, value):
+    """
+    Check a parameter holds a list of strings; return it as a list.
+
+    As for :func:`as_double_array`, an empty list arrives as "not set"
+    (None) from a file or ``-p name:=[]``, or as an empty byte, bool or
+    double array from rclpy's inference or the command line: all are the
+    empty list here.
+    """
+    if value is None:
+        return []
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple, array.array)):
+        raise _expect(name, 'a list of strings', value)
+    vals = list(value)
+    if any(not isinstance(v, str) for v in vals):
+        raise _expect(name, 'a list of strings', vals)
+    return vals
+
+
+def declare_all(node, spec, double_arrays=(), string_arrays=()):
     """
     Declare every parameter of ``spec`` and refuse unknown overrides.
 
@@ -376,7 +395,9 @@ def declare_all(node, spec, double_arrays=()):
     ``double_arrays`` (lists that may be empty) are declared statically as
     double arrays, so that an empty list is a double array rather than a
     parameter of no type (see :func:`as_double_array`; pair with
-    :func:`double_array_coercion` for runtime sets). Returns {name: value}.
+    :func:`double_array_coercion` for runtime sets); likewise the names in
+    ``string_arrays`` as string arrays (:func:`as_string_array`). Returns
+    {name: value}.
 
     Raises
     ------
@@ -395,15 +416,18 @@ def declare_all(node, spec, double_arrays=()):
             f'unknown parameter(s) {unknown} for node {node.get_name()}; '
             f'known: {sorted(spec)}')
     values = {}
+    arrays = {name: (as_double_array, Parameter.Type.DOUBLE_ARRAY,
+                     ParameterType.PARAMETER_DOUBLE_ARRAY) for name in double_arrays}
+    arrays.update({name: (as_string_array, Parameter.Type.STRING_ARRAY,
+                          ParameterType.PARAMETER_STRING_ARRAY) for name in string_arrays})
     for name, (default, description) in spec.items():
-        if name in double_arrays:
+        if name in arrays:
+            check, ptype, msg_type = arrays[name]
             given = overrides.get(name)
-            value = as_double_array(name, default if given is None else given.value)
-            desc = ParameterDescriptor(description=description,
-                                       type=ParameterType.PARAMETER_DOUBLE_ARRAY)
-            node.declare_parameter(name, Parameter.Type.DOUBLE_ARRAY, desc,
-                                   ignore_override=True)
-            node.set_parameters([Parameter(name, Parameter.Type.DOUBLE_ARRAY, value)])
+            value = check(name, default if given is None else given.value)
+            desc = ParameterDescriptor(description=description, type=msg_type)
+            node.declare_parameter(name, ptype, desc, ignore_override=True)
+            node.set_parameters([Parameter(name, ptype, value)])
             values[name] = value
             continue
         desc = ParameterDescriptor(description=description, dynamic_typing=True)
@@ -436,6 +460,35 @@ def double_array_coercion(names):
                     coerce.wrong[p.name] = str(exc)
                     value = [math.nan]
                 p = Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, value)
+            out.append(p)
+        return out
+    coerce.wrong = {}
+    return coerce
+
+
+def string_array_coercion(names):
+    """
+    Return a pre-set-parameters callback that makes ``names`` string arrays.
+
+    As :func:`double_array_coercion`, for lists of strings: an empty list
+    of any type and a "not set" value become an empty string array; a
+    value that is not a list of strings becomes ``['']`` and the callback's
+    ``wrong`` dict ({name: our one-line reason}, reset on every call)
+    tells the on-set callback to refuse it with that reason.
+    """
+    from rclpy.parameter import Parameter
+
+    def coerce(params):
+        coerce.wrong.clear()
+        out = []
+        for p in params:
+            if p.name in names and p.type_ != Parameter.Type.STRING_ARRAY:
+                try:
+                    value = as_string_array(p.name, p.value)
+                except ParameterError as exc:
+                    coerce.wrong[p.name] = str(exc)
+                    value = ['']
+                p = Parameter(p.name, Parameter.Type.STRING_ARRAY, value)
             out.append(p)
         return out
     coerce.wrong = {}
