@@ -407,8 +407,13 @@ class _Recorder:
         self._waiting = []             # (source ns, topic, data) after the newest /clock
         self._subs = []
 
-    def subscribe(self, rel, resolved):
-        """Subscribe (raw, reliable, deep queue) to a topic of TOPIC_TYPES."""
+    def subscribe(self, rel, resolved, key=None):
+        """
+        Subscribe (raw, reliable, deep queue) to a topic of TOPIC_TYPES.
+
+        Its messages are kept under ``key`` (default: ``rel``).
+        """
+        key = rel if key is None else key
         from rclpy.qos import QoSProfile
         from .nodes.common import CLOCK_QOS, COMMAND_QOS, ODOM_QOS
         from .nodes.markers import BOX_MARKER_QOS, STATUS_MARKER_QOS
@@ -418,10 +423,10 @@ class _Recorder:
                           reliability=prof.reliability,
                           durability=prof.durability)
         cls = _message_class(TOPIC_TYPES[rel])
-        self._types[rel] = cls
-        self.raw[rel] = []
+        self._types[key] = cls
+        self.raw[key] = []
         self._subs.append(self.node.create_subscription(
-            cls, resolved, self._callback(rel, resolved), deep, raw=True))
+            cls, resolved, self._callback(rel, resolved, key), deep, raw=True))
 
     def spin_once(self, timeout_sec):
         """Wait up to ``timeout_sec`` for messages; hand every one over, with its info."""
@@ -450,8 +455,8 @@ class _Recorder:
                         break
                     sub.callback(*taken)
 
-    def _callback(self, rel, resolved):
-        store = self.raw[rel]
+    def _callback(self, rel, resolved, key=None):
+        store = self.raw[rel if key is None else key]
         record = self.bag is not None and resolved in self.bag_topics
 
         def cb(data, info):
@@ -689,6 +694,61 @@ def build_log(recorder):
     return log, incomplete, fence_mode_changes(status)
 
 
+def fleet_parameters(scenario):
+    """
+    Return ({vehicle name: {node name: parameters}}, quad_sim's parameters).
+
+    A multi-vehicle scenario's graph: per vehicle (namespace ``/<name>``)
+    its cbf_filter and nominal node, as :func:`node_parameters` of the
+    vehicle alone, the filter given the other vehicles' ``odom`` and
+    ``wrench_safe`` (absolute names in the run's namespace ``prefix``, set
+    by :func:`run_ros`) and the separation (``neighbors.*``); one quad_sim
+    flying every vehicle (``bodies``) on one ``/clock``.
+    """
+    per = {}
+    sims = []
+    for i, v in enumerate(scenario.vehicles):
+        params = node_parameters(scenario.single(i))
+        sims.append(params.pop('quad_sim'))
+        per[v.name] = params
+    sim = dict(sims[0])
+    sim['bodies'] = [v.name for v in scenario.vehicles]
+    for key in ('initial_state.position_m', 'initial_state.velocity_mps',
+                'initial_state.rpy_rad', 'initial_state.body_rates_rps'):
+        sim[key] = [x for s in sims for x in s[key]]
+    return per, sim
+
+
+def neighbor_parameters(scenario, name, prefix='/'):
+    """Return the ``neighbors.*`` parameters of vehicle ``name``'s cbf_filter."""
+    nb = scenario.filter_config.neighbors
+    others = [v.name for v in scenario.vehicles if v.name != name]
+    return {'neighbors.odom_topics': [f'{prefix}{o}/odom' for o in others],
+            'neighbors.wrench_topics': [f'{prefix}{o}/wrench_safe' for o in others],
+            'neighbors.separation_m': float(nb.separation_m),
+            'neighbors.timeout_s': float(nb.timeout_s),
+            'neighbors.share': float(nb.share)}
+
+
+def filter_knows_neighbors():
+    """Tell whether this cbf_filter takes the ``neighbors.*`` parameters."""
+    from .nodes.cbf_filter_node import PARAMETERS
+    return 'neighbors.odom_topics' in PARAMETERS
+
+
+class _VehicleView:
+    """One vehicle's topics of a fleet's recorder, under their own names."""
+
+    def __init__(self, recorder, prefix):
+        self._rec = recorder
+        self._prefix = prefix
+        self.raw = {rel: recorder.raw[prefix + rel] for rel in TOPIC_TYPES
+                    if not rel.startswith('/') and prefix + rel in recorder.raw}
+
+    def messages(self, rel):
+        return self._rec.messages(self._prefix + rel)
+
+
 def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
             progress=None, stall_timeout_s=30.0, startup_timeout_s=60.0,
             max_filter_restarts=3, on_event=None, executables=None):
@@ -704,6 +764,13 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
     failures as they happen. ``executables`` maps a node name to the argv
     prefix that starts it instead of :func:`resolve_executable`'s (the
     benchmarks run bare stand-in nodes this way).
+
+    A scenario with several vehicles (:func:`fleet_parameters`): each
+    vehicle's cbf_filter and nominal node run in the namespace
+    ``<namespace>/<vehicle name>``, one quad_sim flies them all, the bag
+    holds every vehicle's topics (``record``, resolved in each vehicle's
+    namespace; ``/clock`` and ``/diagnostics`` once) and ``log`` is
+    {vehicle name: RunLog}.
     """
     env = ros_environment()
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE',
@@ -716,19 +783,70 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
             return list(executables[name])
         return resolve_executable(name)
 
-    params = node_parameters(scenario)
-    pdir = os.path.join(out_dir, 'params')
-    paths = write_parameter_files(params, pdir)
-    logs_dir = os.path.join(out_dir, 'logs')
-    os.makedirs(logs_dir, exist_ok=True)
     ns = namespace.strip('/')
     prefix = f'/{ns}/' if ns else '/'
-    resolved = {t: (t if t.startswith('/') else prefix + t)
-                for t in set(DEFAULT_RECORD) | set(record or ())}
+    fleet = bool(scenario.vehicles)
+    logs_dir = os.path.join(out_dir, 'logs')
+    os.makedirs(logs_dir, exist_ok=True)
+    pdir = os.path.join(out_dir, 'params')
+    stats_dir = os.path.join(out_dir, 'stats')
+    os.makedirs(stats_dir, exist_ok=True)
+    extra = {}
+    if fleet:
+        per, sim_params = fleet_parameters(scenario)
+        enforce = (getattr(scenario.filter_config, 'neighbors', None) is not None
+                   and scenario.filter_config.neighbors.count > 0)
+        if enforce and filter_knows_neighbors():
+            for name in per:
+                per[name]['cbf_filter'].update(neighbor_parameters(scenario, name, prefix))
+        elif enforce:
+            enforce = False
+            extra['neighbors_not_enforced'] = ('this cbf_filter takes no neighbors.* '
+                                               'parameters: nothing keeps the vehicles apart')
+            if on_event is not None:
+                on_event(extra['neighbors_not_enforced'])
+        extra['neighbors_enforced'] = enforce
+        # (vehicle name, namespace relative to the run's, node parameters)
+        groups = [(name, f'{ns}/{name}' if ns else name, params)
+                  for name, params in per.items()]
+        paths = {}
+        for name, _, params in groups:
+            for node_name, path in write_parameter_files(
+                    params, os.path.join(pdir, name)).items():
+                paths[f'{name}/{node_name}'] = path
+        paths['quad_sim'] = write_parameter_files({'quad_sim': sim_params}, pdir)['quad_sim']
+        sim_ns = ns
+        # every odom: its nominal, its filter, the recorder, the others' filters
+        sim_subscribers = 3 + (len(groups) - 1 if enforce else 0)
+        restart_handshake = ['-p', 'startup_subscribers:='
+                             f'{2 + (len(groups) - 1 if enforce else 0)}']
+    else:
+        params = node_parameters(scenario)
+        paths = write_parameter_files(params, pdir)
+        sim_params = params.pop('quad_sim')
+        groups = [(None, ns, params)]
+        sim_ns = ns
+        sim_subscribers = 3
+        restart_handshake = FILTER_HANDSHAKE['restart']
+
+    def absolute(group_ns, topic):
+        if topic.startswith('/'):
+            return topic
+        return f'/{group_ns}/{topic}' if group_ns else '/' + topic
+
     record = tuple(record or ())
     unknown = [t for t in record if t not in TOPIC_TYPES]
     if unknown:
         raise RunFailed(f'cannot record {unknown}: known topics are {sorted(TOPIC_TYPES)}')
+    # (key in the recorder, topic of TOPIC_TYPES, resolved name): keys are the
+    # relative names for one vehicle, the resolved ones for several
+    topics = {}
+    for name, gns, _ in groups:
+        for t in set(DEFAULT_RECORD) | set(record):
+            res = absolute(gns, t)
+            key = t if not fleet or t.startswith('/') else res
+            topics[key] = (t, res)
+    bag_topics = sorted({topics[k][1] for k in topics if topics[k][0] in record})
     bag = None
     if record:
         from .bag import BagRecorder, make_qos
@@ -736,32 +854,37 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         if os.path.exists(bag_dir):
             shutil.rmtree(bag_dir)
         # latched, as the filter offers it: `ros2 bag play` latches it too
-        latched = {resolved[t]: make_qos(durability='transient_local', depth=1)
-                   for t in record if t == 'safe_box_markers'}
-        bag = BagRecorder(bag_dir, {resolved[t]: TOPIC_TYPES[t] for t in record},
-                          offered_qos=latched)
+        latched = {res: make_qos(durability='transient_local', depth=1)
+                   for t, res in topics.values() if t == 'safe_box_markers' and t in record}
+        bag = BagRecorder(bag_dir, {res: TOPIC_TYPES[t] for t, res in topics.values()
+                                    if t in record}, offered_qos=latched)
     context = rclpy.Context()
     rclpy.init(context=context, args=[])
     node = rclpy.create_node('quad_cbf_run_recorder', context=context,
                              namespace=('/' + ns) if ns else None,
                              start_parameter_services=False)
-    rec = _Recorder(node, bag, {resolved[t] for t in record})
+    rec = _Recorder(node, bag, set(bag_topics))
     period_ns = int(round(1e9 / scenario.control_rate_hz))
     events = _ParameterEvents(context, ('/' + ns) if ns else None,
-                              timed_parameter_events(scenario), period_ns)
+                              [] if fleet else timed_parameter_events(scenario), period_ns)
     executor = rec                    # the node has nothing but these subscriptions
+
+    def keys_of(t):
+        return [k for k, (rel, _) in topics.items() if rel == t]
+
     # the log needs the first four; odom is subscribed last (see below);
     # /diagnostics always, recorded or not: the filter's start-up handshake
     # waits for a subscriber there (see FILTER_HANDSHAKE)
     for t in ('wrench_nominal', 'wrench_safe', 'cbf_status', '/clock', '/diagnostics'):
-        rec.subscribe(t, resolved[t])
+        for key in keys_of(t):
+            rec.subscribe(t, topics[key][1], key=key)
     for t in ('safe_box_markers', 'cbf_status_marker'):
         if t in record:
-            rec.subscribe(t, resolved[t])
+            for key in keys_of(t):
+                rec.subscribe(t, topics[key][1], key=key)
     children = []
     t_start = time.perf_counter()
     failure = None
-    extra = {}
     failures, notes = {}, []
     interrupted = []
 
@@ -770,32 +893,40 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        ros_args = ['--ros-args']
-        if ns:
-            ros_args += ['-r', f'__ns:=/{ns}']
-        stats_dir = os.path.join(out_dir, 'stats')
-        os.makedirs(stats_dir, exist_ok=True)
-        argvs = {name: command(name) + ros_args + ['--params-file', paths[name]]
-                 for name in params if name != 'quad_sim'}
-        for name, argv in argvs.items():
-            if name == 'cbf_filter':
+        def ros_args(group_ns):
+            return ['--ros-args'] + (['-r', f'__ns:=/{group_ns}'] if group_ns else [])
+
+        argvs = {}
+        for name, gns, params in groups:
+            for node_name in params:
+                child = f'{name}/{node_name}' if name else node_name
+                argvs[child] = (command(node_name) + ros_args(gns)
+                                + ['--params-file', paths[child]])
+        for child, argv in argvs.items():
+            if child.rsplit('/', 1)[-1] == 'cbf_filter':
                 # the recorder takes wrench_safe: the filter publishes nothing
                 # until its writers have matched the recorder's subscriptions
                 # (its /diagnostics timer runs from its start)
                 argv = argv + FILTER_HANDSHAKE['start']
-            children.append(Child(name, argv, env, os.path.join(logs_dir, f'{name}.log'),
-                                  os.path.join(stats_dir, f'{name}.json')))
-        # wait until the filter and the nominal node are up and matched
-        need = {resolved['wrench_nominal']: (1, 2), resolved['wrench_safe']: (1, 1),
-                resolved['cbf_status']: (1, 1)}
+            log_name = child.replace('/', '.')
+            children.append(Child(child, argv, env, os.path.join(logs_dir, f'{log_name}.log'),
+                                  os.path.join(stats_dir, f'{log_name}.json')))
+        # wait until the filters and the nominal nodes are up and matched
+        need = {}
+        for _, gns, _ in groups:
+            need.update({absolute(gns, 'wrench_nominal'): (1, 2),
+                         absolute(gns, 'wrench_safe'): (1, 1),
+                         absolute(gns, 'cbf_status'): (1, 1)})
         _wait_graph(node, executor, children, need, startup_timeout_s, interrupted,
                     ready=events.ready)
-        # odom last: the simulator starts once it sees its three subscribers
-        # (nominal, filter, recorder), i.e. once the whole graph is matched
-        rec.subscribe('odom', resolved['odom'])
-        sim_argv = (command('quad_sim') + ros_args
+        # odom last: the simulator starts once it sees its subscribers
+        # (nominal, filter, recorder; the other vehicles' filters), i.e. once
+        # the whole graph is matched
+        for key in keys_of('odom'):
+            rec.subscribe('odom', topics[key][1], key=key)
+        sim_argv = (command('quad_sim') + ros_args(sim_ns)
                     + ['--params-file', paths['quad_sim'],
-                       '-p', 'start_after_subscribers:=3'])
+                       '-p', f'start_after_subscribers:={sim_subscribers}'])
         sim = Child('quad_sim', sim_argv, env, os.path.join(logs_dir, 'quad_sim.log'),
                     os.path.join(stats_dir, 'quad_sim.json'))
         children.append(sim)
@@ -803,6 +934,7 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         total = scenario.duration_s
         t_loop = None
         dead, restarts = [], 0
+        safe_keys = keys_of('wrench_safe')
         while True:
             # take every message of the next CHECK_PERIOD_S without coming
             # back here for each one: the checks below (a waitpid per child,
@@ -836,19 +968,20 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                 failures[c.name] = c.poll()
                 note = (f'node {c.name} died (exit code {c.poll()}) at '
                         f'{max(rec.sim_time_ns, 0) * 1e-9:.3f} s simulation time')
-                if c.name == 'cbf_filter' and restarts < max_filter_restarts:
+                is_filter = c.name.rsplit('/', 1)[-1] == 'cbf_filter'
+                if is_filter and restarts < max_filter_restarts:
                     restarts += 1
                     # the simulator and the recorder take wrench_safe: the
                     # new filter answers only once both have matched it
                     # (else the bag and the log miss its first answers; at
                     # the first start the simulator starts after the filter)
-                    argv = (argvs[c.name] + FILTER_HANDSHAKE['restart']
-                            + events.overrides(c.name))
+                    argv = (argvs[c.name] + restart_handshake
+                            + events.overrides('cbf_filter'))
                     children.append(Child(c.name, argv, env,
                                           c.log_path + f'.restart{restarts}',
                                           c.stats_path + f'.restart{restarts}'))
                     note += f'; restarted it ({restarts}/{max_filter_restarts})'
-                elif c.name == 'cbf_filter':
+                elif is_filter:
                     raise RunFailed(note + ' and the restart budget is spent:\n'
                                     + c.tail())
                 else:
@@ -870,7 +1003,7 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         # drain what is still in flight
         end = time.monotonic() + 1.0
         expected = int(round(scenario.duration_s * scenario.control_rate_hz))
-        while time.monotonic() < end and len(rec.raw['wrench_safe']) < expected:
+        while time.monotonic() < end and min(len(rec.raw[k]) for k in safe_keys) < expected:
             executor.spin_once(timeout_sec=0.02)
         if progress is not None:
             progress(total, total)
@@ -900,11 +1033,11 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     wall = time.perf_counter() - t_start
-    published = {}
+    by_node = {}                     # a restarted node's counts replace its own
     for c in children:
         st = c.stats()
         if st:
-            published.update(st.get('published', {}))
+            by_node.setdefault(c.name, {}).update(st.get('published', {}))
             if c.name == 'quad_sim':
                 extra['lockstep_misses'] = st['counts'].get('misses')
                 if st['counts'].get('pauses'):
@@ -912,6 +1045,12 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
                     extra['pause_timeouts'] = st['counts'].get('pause_timeouts')
             if c.name == 'cbf_filter':
                 extra['filter_counts'] = st['counts']
+            elif c.name.endswith('/cbf_filter'):
+                extra.setdefault('filter_counts', {})[c.name.rsplit('/', 1)[0]] = st['counts']
+    published = {}                   # /diagnostics: every filter's
+    for counts in by_node.values():
+        for topic, count in counts.items():
+            published[topic] = published.get(topic, 0) + count
     extra['published_counts'] = published
     if bag is not None:
         extra['bag_counts'] = dict(bag.counts)
@@ -920,11 +1059,21 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
             for t in extra['bag_counts'] if t in published)
     extra['node_exit_codes'] = {c.name: c.poll() for c in children}
     extra['node_failures'] = failures
-    extra['filter_restarts'] = sum(1 for c in children if c.name == 'cbf_filter') - 1
+    extra['filter_restarts'] = sum(1 for c in children
+                                   if c.name.rsplit('/', 1)[-1] == 'cbf_filter') - len(groups)
     extra['events'] = notes
-    log, incomplete, modes = build_log(rec)
+    if fleet:
+        log, incomplete, modes = {}, {}, {}
+        for name, gns, _ in groups:
+            log[name], incomplete[name], modes[name] = build_log(
+                _VehicleView(rec, absolute(gns, '')))
+        modes = {k: v for k, v in modes.items()
+                 if v and (len(v) > 1 or v[0][1] != 'fenced')}
+    else:
+        log, incomplete, modes = build_log(rec)
+        modes = modes if modes and (len(modes) > 1 or modes[0][1] != 'fenced') else None
     extra['incomplete_rows'] = incomplete
-    if modes and (len(modes) > 1 or modes[0][1] != 'fenced'):
+    if modes:
         extra['fence_modes'] = modes
     if events.done or events.events:
         extra['parameter_events'] = events.done

@@ -17,6 +17,16 @@ figure; :func:`write_figures` writes all of them with stable file names:
                         vehicle's radius, dashed) and the path flown
 ======================  ===================================================
 
+Several vehicles (:func:`write_fleet_figures`): each vehicle's figures in
+``<out>/<vehicle>/``, and in ``<out>/``:
+
+======================  ===================================================
+``fleet_top_view.png``  every vehicle's path in the fence, the vehicles at
+                        the closest approach and a circle of radius D
+                        around the first of the closest pair
+``separation.png``      each pair's centre distance against time, D marked
+======================  ===================================================
+
 With a polygon fence or obstacles (``safe_set``, a
 :class:`quad_cbf_ros.core.filter.safe_set.SafeSet`) the 3-D figure draws
 the prism (floor and ceiling outlines and a vertical edge at every vertex)
@@ -54,6 +64,10 @@ MAX_3D_POINTS = 1500
 #: The top view, written with a polygon fence or obstacles.
 TOP_VIEW_FILE = 'top_view.png'
 _OBSTACLE_COLOR = '#e63946'
+#: The multi-vehicle figures (:func:`write_fleet_figures`).
+FLEET_TOP_VIEW_FILE = 'fleet_top_view.png'
+SEPARATION_FILE = 'separation.png'
+_VEHICLE_COLORS = ('#d62728', '#2ca02c', '#9467bd', '#ff7f0e', '#8c564b')
 _FENCE_COLOR = '#1d5fa8'
 
 _AXES = 'xyz'
@@ -923,3 +937,103 @@ def write_figures(log, box, out_dir, scenario_name, limits=None, rotors=None,
         paths.append(plot_top_view(log, safe_set, os.path.join(out_dir, TOP_VIEW_FILE),
                                    title=f'{s}: top view'))
     return paths
+
+
+def _closest(logs):
+    """Return (tick time, pair, distance) of the closest approach."""
+    from .core.scenarios.metrics import separations
+    t, pairs, d = separations(logs)
+    if not len(t) or not pairs:
+        raise ValueError('the vehicles share no tick to measure a separation')
+    k, p = np.unravel_index(int(np.argmin(d)), d.shape)
+    return float(t[k]), pairs[p], float(d[k, p])
+
+
+def plot_fleet_top_view(logs, safe_set, separation_m, path, title=None):
+    """
+    Plot the x-y plane with every vehicle's path and the closest approach.
+
+    ``logs``: {vehicle name: RunLog}. The fence (:func:`draw_top_view`),
+    each path in its own colour with its start (o) and end (x), the
+    vehicles' positions at the closest approach (filled dots, joined) and
+    the circle of radius ``separation_m`` (D) around the first of the pair:
+    the other's centre must stay outside it.
+    """
+    from matplotlib.patches import Circle
+    for lg in logs.values():
+        _check_log(lg)
+    t_c, pair, dist = _closest(logs)
+    fig = _new_figure((7.0, 6.6))
+    ax = fig.add_subplot()
+    draw_top_view(ax, safe_set)
+    at = {}
+    for i, (name, lg) in enumerate(logs.items()):
+        r = np.asarray(lg.state[:, 0:3], dtype=float)
+        color = _VEHICLE_COLORS[i % len(_VEHICLE_COLORS)]
+        idx = _stride_index(len(r), MAX_SERIES_POINTS)
+        ax.plot(r[idx, 0], r[idx, 1], color=color, lw=1.3, label=name)
+        ax.plot(*r[0, 0:2], 'o', color=color, ms=5, mfc='white')
+        ax.plot(*r[-1, 0:2], 'x', color=color, ms=6)
+        k = int(np.argmin(np.abs(lg.t - t_c)))
+        at[name] = r[k, 0:2]
+        ax.plot(*at[name], 'o', color=color, ms=7)
+    a, b = at[pair[0]], at[pair[1]]
+    ax.plot([a[0], b[0]], [a[1], b[1]], color='black', lw=0.8)
+    ax.add_patch(Circle((float(a[0]), float(a[1])), float(separation_m), fill=False,
+                        edgecolor='black', ls=':', lw=1.2,
+                        label=f'D = {separation_m:g} m at the closest approach'))
+    ax.set_aspect('equal', adjustable='datalim')
+    ax.autoscale_view()
+    ax.set_xlabel('x (m)')
+    ax.set_ylabel('y (m)')
+    ax.grid(alpha=0.3)
+    ax.legend(loc='best', fontsize=8, framealpha=0.8)
+    ax.set_title(title or f'Top view: closest approach {dist:.3f} m at {t_c:.2f} s')
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.08, top=0.93)
+    return _save(fig, path)
+
+
+def plot_separation(logs, separation_m, path, title=None):
+    """Plot each pair's centre distance against time, with D marked."""
+    from .core.scenarios.metrics import separations
+    for lg in logs.values():
+        _check_log(lg)
+    t, pairs, d = separations(logs)
+    if not len(t) or not pairs:
+        raise ValueError('the vehicles share no tick to measure a separation')
+    t_c, _, dist = _closest(logs)
+    fig = _new_figure((8.0, 4.2))
+    ax = fig.add_subplot()
+    idx = _stride_index(len(t), MAX_SERIES_POINTS)
+    for j, (a, b) in enumerate(pairs):
+        ax.plot(t[idx], d[idx, j], color=_VEHICLE_COLORS[j % len(_VEHICLE_COLORS)],
+                lw=1.3, label=f'|r_{a} - r_{b}|')
+    ax.axhline(separation_m, color=_BOUND_COLOR, ls='--', lw=1.0,
+               label=f'D = {separation_m:g} m')
+    ax.plot([t_c], [dist], 'o', color='black', ms=5,
+            label=f'closest: {dist:.3f} m at {t_c:.2f} s')
+    ax.set_ylim(bottom=0.0)
+    ax.set_xlabel('t (s)')
+    ax.set_ylabel('centre distance (m)')
+    ax.grid(alpha=0.3)
+    ax.legend(loc='best', fontsize=8, framealpha=0.8)
+    ax.set_title(title or 'Separation of the vehicles')
+    fig.subplots_adjust(left=0.09, right=0.97, bottom=0.13, top=0.9)
+    return _save(fig, path)
+
+
+def write_fleet_figures(logs, safe_set, separation_m, out_dir, scenario_name):
+    """
+    Write the two multi-vehicle figures into ``out_dir``; return their paths.
+
+    :data:`FLEET_TOP_VIEW_FILE` and :data:`SEPARATION_FILE` (the vehicles'
+    own figures are :func:`write_figures`' in their directories).
+    """
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    s = str(scenario_name)
+    return [plot_fleet_top_view(logs, safe_set, separation_m,
+                                os.path.join(out_dir, FLEET_TOP_VIEW_FILE),
+                                title=None),
+            plot_separation(logs, separation_m, os.path.join(out_dir, SEPARATION_FILE),
+                            title=f'{s}: separation of the vehicles')]

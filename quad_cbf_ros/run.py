@@ -12,7 +12,11 @@ Examples::
 
 Writes into ``--out``: ``log.csv`` (one row per control step),
 ``metrics.json``, the paper's figures as PNG and, with ``--animate``,
-``animation.gif``.
+``animation.gif``. A scenario with several vehicles (``two_vehicles``)
+writes each vehicle's ``log.csv`` and figures into ``--out/<vehicle>/``,
+and ``metrics.json`` (each vehicle's under ``vehicles``, the worst of
+them and the separation at the top level), ``fleet_top_view.png`` and
+``separation.png`` into ``--out``.
 """
 
 import argparse
@@ -127,6 +131,44 @@ def write_outputs(log, scenario, out_dir, wall_time_s, plots=True, extra=None):
     return metrics
 
 
+def write_fleet_outputs(logs, scenario, out_dir, wall_time_s, plots=True, extra=None):
+    """
+    Write a multi-vehicle run's logs, metrics and figures; return the metrics.
+
+    ``logs``: {vehicle name: RunLog}; see the module docstring for the
+    layout.
+    """
+    from .core.scenarios.metrics import compute_metrics, fleet_metrics
+    os.makedirs(out_dir, exist_ok=True)
+    dt = 1.0 / scenario.control_rate_hz
+    safe_set = scenario.safe_set()
+    per = {}
+    for name, log in logs.items():
+        vdir = os.path.join(out_dir, name)
+        os.makedirs(vdir, exist_ok=True)
+        log.write_csv(os.path.join(vdir, 'log.csv'))
+        per[name] = compute_metrics(log, scenario.filter_config.box, dt, wall_time_s,
+                                    safe_set=safe_set,
+                                    ground_z_m=scenario.plant.ground_z_m)
+    metrics = fleet_metrics(per, logs, scenario.separation_m, dt, wall_time_s)
+    metrics['scenario'] = scenario.name
+    metrics['vehicle_model'] = scenario.actuator
+    if extra:
+        metrics.update(extra)
+    with open(os.path.join(out_dir, 'metrics.json'), 'w', encoding='utf-8') as fh:
+        json.dump(metrics, fh, indent=2, sort_keys=True)
+        fh.write('\n')
+    if plots and logs and all(len(lg) for lg in logs.values()):
+        from .plots import write_figures, write_fleet_figures
+        veh = scenario.vehicle
+        for name, log in logs.items():
+            write_figures(log, scenario.filter_config.box, os.path.join(out_dir, name),
+                          f'{scenario.name} {name}', limits=(veh.u_min, veh.u_max),
+                          rotors=veh, safe_set=safe_set)
+        write_fleet_figures(logs, safe_set, scenario.separation_m, out_dir, scenario.name)
+    return metrics
+
+
 def summary_line(metrics):
     """One human line of the key metrics."""
     first = metrics.get('first_active_s')
@@ -137,7 +179,11 @@ def summary_line(metrics):
             f"relaxed {metrics['relaxed_steps']}, fallback "
             f"{metrics['fallback_steps']}, rolls {metrics['rolls']}, "
             f"max tilt {metrics['max_tilt_deg']:.1f} deg, RTF "
-            f"{metrics['real_time_factor']:.1f}")
+            f"{metrics['real_time_factor']:.1f}"
+            + ('' if metrics.get('min_separation_m') is None else
+               f", min separation {metrics['min_separation_m']:.3f} m "
+               f"(D {metrics['separation_m']:g} m) at "
+               f"{metrics['closest_approach_s']:.2f} s"))
 
 
 def main(argv=None):
@@ -171,6 +217,13 @@ def main(argv=None):
             log, wall, extra = exc.log, exc.wall, dict(exc.extra, failure=str(exc))
             code = 3 if isinstance(exc, RunDegraded) else 1
     extra['backend'] = args.backend
+    if scenario.vehicles:
+        metrics = write_fleet_outputs(log, scenario, out, wall,
+                                      plots=not args.no_plots and code == 0, extra=extra)
+        if metrics['steps']:
+            print(summary_line(metrics))
+        print(f'wrote {out}')
+        return code
     metrics = write_outputs(log, scenario, out, wall, plots=not args.no_plots and code == 0,
                             extra=extra)
     if args.animate and code == 0 and len(log):

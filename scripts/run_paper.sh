@@ -6,9 +6,12 @@
 # metrics.json, figures and a rosbag2 bag into out/<scenario>/; then the
 # fences beyond the box (issue 17), obstacles and takeoff_land, on both
 # backends: through the graph into out/<scenario>/, offline (RK4) into
-# out/<scenario>_offline/.
+# out/<scenario>_offline/; and two vehicles in one fence keeping their
+# distance (issue 18, two_vehicles: /quad1 and /quad2, each vehicle's files
+# in out/two_vehicles/<vehicle>/), on both backends too.
 # Extra arguments go to every quad_cbf_run call (e.g. --backend offline;
-# the second run of obstacles and takeoff_land is offline whatever they say).
+# the second run of obstacles, takeoff_land and two_vehicles is offline
+# whatever they say).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -26,7 +29,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST
 for scenario in spiral barrel_roll spiral_paper barrel_roll_paper; do
   quad_cbf_run --scenario "$scenario" --out "out/$scenario" "$@"
 done
-for scenario in obstacles takeoff_land; do
+for scenario in obstacles takeoff_land two_vehicles; do
   quad_cbf_run --scenario "$scenario" --out "out/$scenario" "$@"
   quad_cbf_run --scenario "$scenario" "$@" --backend offline --out "out/${scenario}_offline"
 done
