@@ -16,7 +16,12 @@ warm-up pass over the same data:
   rotors with a 6-edge polygon fence, two pillars and two spheres on the
   PD tracker's waypoint path (issue 17's speed goal: median <= 50 us, p99
   <= 150 us); its own configuration only, no cvxpy baseline (the naive QP
-  knows the box alone).
+  knows the box alone);
+* ``neighbors3`` (bench/scenarios/): four rotor-level vehicles in a square
+  fence flying through its centre, run offline as a fleet
+  (:func:`run_offline_fleet`); the first vehicle's steps are timed, each
+  with its three neighbours' states of the same tick (issue 18's speed
+  goal: median <= 50 us); its own configuration only.
 
 Each scenario is timed as its YAML configures it (``scenario``) and with
 the other solvers: ``dense``, ``osqp`` (with the exact DAQP rescue),
@@ -65,21 +70,24 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from quad_cbf_ros.core.filter.neighbors import neighbor_state  # noqa: E402
 from quad_cbf_ros.core.filter.safety_filter import FilterStatus, SafetyFilter  # noqa: E402
 from quad_cbf_ros.core.scenarios.scenario import load_scenario  # noqa: E402
-from quad_cbf_ros.core.scenarios.simulation import run_offline  # noqa: E402
+from quad_cbf_ros.core.scenarios.simulation import run_offline, run_offline_fleet  # noqa: E402
 
 #: The scenarios: name -> the configuration its YAML gives is the one of
 #: the row 'scenario'.
-SCENARIOS = ('spiral', 'spiral_paper', 'fence6_obstacles4')
+SCENARIOS = ('spiral', 'spiral_paper', 'fence6_obstacles4', 'neighbors3')
 #: scenarios that are not the package's: name -> YAML file
 SCENARIO_FILES = {'fence6_obstacles4': os.path.join(
     os.path.dirname(os.path.abspath(__file__)), 'scenarios',
-    'fence6_obstacles4.yaml')}
+    'fence6_obstacles4.yaml'), 'neighbors3': os.path.join(
+    os.path.dirname(os.path.abspath(__file__)), 'scenarios', 'neighbors3.yaml')}
 #: scenarios timed in their own configuration only, without the naive
 #: cvxpy baseline (which knows the box alone), and their goals (issue 17:
 #: a 6-edge fence and 4 obstacles on rotors)
-SCENARIO_GOALS = {'fence6_obstacles4': {'median_us': 50.0, 'p99_us': 150.0}}
+SCENARIO_GOALS = {'fence6_obstacles4': {'median_us': 50.0, 'p99_us': 150.0},
+                  'neighbors3': {'median_us': 50.0}}
 #: Solver configurations: name -> FilterConfig overrides.
 CONFIGS = {
     'scenario': {},
@@ -136,13 +144,24 @@ def latency_stats(ns):
 
 
 def record_run(name):
-    """Run scenario ``name`` offline once; return (scenario, log)."""
+    """
+    Run scenario ``name`` offline once; return (scenario, log, neighbours).
+
+    A fleet scenario: the first vehicle's log, and per tick its
+    neighbours' states (a list of NeighborState lists); else None.
+    """
     scenario = load_scenario(SCENARIO_FILES.get(name, name))
-    log = run_offline(scenario)
-    return scenario, log
+    if not scenario.vehicles:
+        return scenario, run_offline(scenario), None
+    logs = list(run_offline_fleet(scenario).values())
+    others = [lg.state for lg in logs[1:]]
+    neighbors = [[neighbor_state(o[k]) for o in others]
+                 for k in range(len(logs[0].state))]
+    return scenario, logs[0], neighbors
 
 
-def time_filter(scenario, name, states, times, nominal, repeat, keep):
+def time_filter(scenario, name, states, times, nominal, repeat, keep,
+                neighbors=None):
     """
     Time ``SafetyFilter.step`` over every pair, in order, ``repeat`` times.
 
@@ -152,16 +171,18 @@ def time_filter(scenario, name, states, times, nominal, repeat, keep):
     step to step, so a filter that has already flown the run answers a
     second pass differently (more rescues) than the real use would. Returns
     the JSON block of the configuration and the commands at the indices
-    ``keep`` (from the first timed pass).
+    ``keep`` (from the first timed pass). ``neighbors``: per pair, the
+    neighbours' states handed to the step (a fleet scenario), else None.
     """
     cfg = dataclasses.replace(scenario.filter_config, **CONFIGS[name])
     n = len(states)
     xs = list(states)          # rows as arrays: no indexing in the timed loop
     us = list(nominal)
     ts = [float(t) for t in times]
+    nbs = neighbors if neighbors is not None else [None] * n
     step = SafetyFilter(cfg).step
     for i in range(n):
-        step(xs[i], us[i], ts[i])
+        step(xs[i], us[i], ts[i], nbs[i])
     clock = time.perf_counter_ns
     total = np.empty(repeat * n, dtype=np.int64)
     status = np.empty(repeat * n, dtype=object)
@@ -176,7 +197,7 @@ def time_filter(scenario, name, states, times, nominal, repeat, keep):
         step = SafetyFilter(cfg).step
         for i in range(n):
             t0 = clock()
-            res = step(xs[i], us[i], ts[i])
+            res = step(xs[i], us[i], ts[i], nbs[i])
             t1 = clock()
             j = base + i
             total[j] = t1 - t0
@@ -504,7 +525,7 @@ def print_summary(report):
 def run_scenario(name, args):
     """Record scenario ``name``, time its configurations and cvxpy."""
     t0 = time.perf_counter()
-    scenario, log = record_run(name)
+    scenario, log, neighbors = record_run(name)
     states = np.ascontiguousarray(log.state, dtype=float)
     nominal = np.ascontiguousarray(log.u_nom, dtype=float)
     status = np.asarray(log.status, dtype=object)
@@ -529,7 +550,7 @@ def run_scenario(name, args):
     for conf in (('scenario',) if name in SCENARIO_GOALS
                  else SELECTIONS[args.solver]):
         block, cmds = time_filter(scenario, conf, states, log.t, nominal,
-                                  args.repeat, idx)
+                                  args.repeat, idx, neighbors)
         configs[conf] = block
         commands[conf] = cmds
     out['configurations'] = configs

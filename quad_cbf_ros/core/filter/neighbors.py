@@ -48,6 +48,7 @@ as 'unknown' in :attr:`.safety_filter.FilterResult.neighbor_status`.
 """
 
 from dataclasses import dataclass
+import math
 
 import numpy as np
 
@@ -74,6 +75,8 @@ NB_SHARE = 17      # share of P_k this filter takes
 NB_QUAD = 18       # 1.0: keep 6 |alpha_i - alpha_j|^2 (share 1)
 NB_ACTIVE = 19     # 1.0: rows in force; 0.0: unknown, rows open
 NB_SIZE = 20
+#: the row of a neighbour not known: its rows open
+_CLOSED = (0.0,) * NB_SIZE
 
 
 @dataclass(frozen=True)
@@ -182,33 +185,28 @@ def pack(cfg, states, out):
         raise ValueError(f'filter: expected {n} neighbour states, got '
                          f'{len(states)}')
     status = []
+    zero = (0.0, 0.0, 0.0)
     for j, s in enumerate(states):
-        row = out[j * NB_SIZE:(j + 1) * NB_SIZE]
-        row[:] = 0.0
+        # one row of plain floats, written at once (a few us per neighbour)
         if s is None:
+            row = _CLOSED
             status.append(UNKNOWN)
-            continue
-        row[NB_ACTIVE] = 1.0
-        p = np.asarray(s.position_m)
-        v = np.asarray(s.velocity_mps)
-        age = s.age_s
-        if age > cfg.timeout_s:
-            speed = float(np.sqrt(v @ v))
-            row[NB_POS:NB_POS + 3] = p
-            row[NB_R] = cfg.separation_m + speed * age
-            row[NB_GROW] = speed
-            row[NB_SHARE] = 1.0
-            row[NB_QUAD] = 1.0
-            status.append(STALE)
-            continue
-        row[NB_POS:NB_POS + 3] = p + v * age
-        row[NB_VEL:NB_VEL + 3] = v
-        row[NB_R] = cfg.separation_m
-        row[NB_SHARE] = cfg.share
-        if cfg.share >= 1.0:
-            row[NB_QUAD] = 1.0
-            row[NB_ACC:NB_ACC + 3] = s.acceleration_mps2
-            row[NB_JERK:NB_JERK + 3] = s.jerk_mps3
-            row[NB_SNAP:NB_SNAP + 3] = s.snap_mps4
-        status.append(FRESH)
+        else:
+            px, py, pz = s.position_m
+            vx, vy, vz = s.velocity_mps
+            age = s.age_s
+            if age > cfg.timeout_s:
+                speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+                row = ((px, py, pz) + zero * 4
+                       + (cfg.separation_m + speed * age, speed, 1.0, 1.0, 1.0))
+                status.append(STALE)
+            else:
+                full = cfg.share >= 1.0
+                row = ((px + vx * age, py + vy * age, pz + vz * age, vx, vy, vz)
+                       + (s.acceleration_mps2 + s.jerk_mps3 + s.snap_mps4
+                          if full else zero * 3)
+                       + (cfg.separation_m, 0.0, cfg.share, 1.0 if full else 0.0,
+                          1.0))
+                status.append(FRESH)
+        out[j * NB_SIZE:(j + 1) * NB_SIZE] = row
     return tuple(status)
