@@ -730,12 +730,6 @@ def neighbor_parameters(scenario, name, prefix='/'):
             'neighbors.share': float(nb.share)}
 
 
-def filter_knows_neighbors():
-    """Tell whether this cbf_filter takes the ``neighbors.*`` parameters."""
-    from .nodes.cbf_filter_node import PARAMETERS
-    return 'neighbors.odom_topics' in PARAMETERS
-
-
 class _VehicleView:
     """One vehicle's topics of a fleet's recorder, under their own names."""
 
@@ -794,17 +788,10 @@ def run_ros(scenario, out_dir, record=DEFAULT_RECORD, namespace='',
     extra = {}
     if fleet:
         per, sim_params = fleet_parameters(scenario)
-        enforce = (getattr(scenario.filter_config, 'neighbors', None) is not None
-                   and scenario.filter_config.neighbors.count > 0)
-        if enforce and filter_knows_neighbors():
+        enforce = scenario.filter_config.neighbors.count > 0
+        if enforce:
             for name in per:
                 per[name]['cbf_filter'].update(neighbor_parameters(scenario, name, prefix))
-        elif enforce:
-            enforce = False
-            extra['neighbors_not_enforced'] = ('this cbf_filter takes no neighbors.* '
-                                               'parameters: nothing keeps the vehicles apart')
-            if on_event is not None:
-                on_event(extra['neighbors_not_enforced'])
         extra['neighbors_enforced'] = enforce
         # (vehicle name, namespace relative to the run's, node parameters)
         groups = [(name, f'{ns}/{name}' if ns else name, params)

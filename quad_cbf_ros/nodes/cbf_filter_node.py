@@ -72,7 +72,6 @@ neighbour, in order); /diagnostics per neighbour ``neighbor_<j>_topic``,
 
 from collections import deque
 import copy
-import dataclasses
 import math
 import time
 
@@ -217,8 +216,6 @@ PARAMETERS = {
 }
 
 STALE_FALLBACKS = ('level_hover', 'zero_thrust', 'hold_last')
-#: the fields of this core's FilterConfig (``neighbors`` since issue 18)
-_CONFIG_FIELDS = {f.name for f in dataclasses.fields(FilterConfig)}
 #: lists that may be empty: declared as double arrays (see common.declare_all)
 DOUBLE_ARRAYS = ('geofence.polygon_xy_m', 'obstacles.spheres_m', 'obstacles.cylinders_m')
 #: ... and as string arrays
@@ -393,17 +390,9 @@ def settings_from_parameters(values):
             cylinders_m=tuple(as_double_array('obstacles.cylinders_m',
                                               v['obstacles.cylinders_m'])))
         neighbors, odom_topics, wrench_topics = neighbors_from_parameters(v)
-        if 'neighbors' in _CONFIG_FIELDS:
-            extra = {'neighbors': neighbors}
-        elif neighbors.count:
-            raise ParameterError('parameter neighbors.odom_topics: expected [], got '
-                                 f'{list(odom_topics)!r}: this filter core has no '
-                                 'neighbours (no FilterConfig.neighbors)')
-        else:
-            extra = {}
         cfg = FilterConfig(
-            **extra,
-            box=box, gains=gains, vehicle=vehicle, geofence=geofence, obstacles=obstacles,
+            neighbors=neighbors, box=box, gains=gains, vehicle=vehicle, geofence=geofence,
+            obstacles=obstacles,
             input_model=as_str('limits.input_model', v['limits.input_model']),
             weights=as_floats('weights', v['weights'], 4),
             slack_penalty=as_float('slack_penalty', v['slack_penalty']),
@@ -663,8 +652,8 @@ def neighbor_diagnostic(nb, cfg, status, age_s):
 
 def describe_neighbors(cfg):
     """Return a short text of a FilterConfig's neighbours ('' without)."""
-    nbs = getattr(cfg, 'neighbors', None)
-    if nbs is None or not nbs.count:
+    nbs = cfg.neighbors
+    if not nbs.count:
         return ''
     return (f'{nbs.count} neighbours at >= {nbs.separation_m:g} m (share {nbs.share:g}, '
             f'timeout {nbs.timeout_s:g} s)')
@@ -841,7 +830,7 @@ def make_node(**node_kwargs):
             if not self._neighbors:
                 return
             cfg = self._filter.config.neighbors
-            status = getattr(result, 'neighbor_status', None) or tuple(
+            status = result.neighbor_status or tuple(
                 nb.classify(cfg.timeout_s) for nb in self._neighbors)
             self._nb_stepped = True
             log = self.get_logger()

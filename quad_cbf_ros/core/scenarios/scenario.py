@@ -291,10 +291,9 @@ class Scenario:
     @property
     def separation_m(self):
         """Return D, the least centre distance of the vehicles (m), or None."""
-        nb = getattr(self.filter_config, 'neighbors', None)
-        if not self.vehicles or nb is None:
+        if not self.vehicles:
             return None
-        return float(nb.separation_m)
+        return float(self.filter_config.neighbors.separation_m)
 
     def single(self, i):
         """
@@ -359,8 +358,7 @@ class Scenario:
 
 def neighbor_count(cfg):
     """Return the number of neighbours a FilterConfig has rows for."""
-    nb = getattr(cfg, 'neighbors', None)
-    return 0 if nb is None else int(nb.count)
+    return cfg.neighbors.count
 
 
 def _state_from(path, data):
