@@ -1320,15 +1320,21 @@ def kernels():
     Return the kernels, compiled with numba when possible (a namespace).
 
     The step's kernels with those of the modules it calls: the rows
-    (:mod:`.barriers`), the observer (:mod:`.observer`) and the dense QP
-    solver (:mod:`.dense_qp`); see :mod:`..jit`; attribute ``compiled``
-    tells which.
+    (:mod:`.barriers`), the observer (:mod:`.observer`), the dense QP
+    solver (:mod:`.dense_qp`), the backup law, the mixer and the backup's
+    rollouts (:mod:`.recovery`, :mod:`.rotor_set`, and the simulation's
+    RK4 and rotor kernels of :mod:`..model.kernels`); see :mod:`..jit`;
+    attribute ``compiled`` tells which.
     """
-    from . import barriers, dense_qp, observer
+    from . import barriers, dense_qp, observer, recovery, rotor_set
     from ..jit import compiled
+    from ..model import kernels as model_kernels
     funcs = {}
-    for module in (barriers, observer, dense_qp):
+    for module in (barriers, observer, dense_qp, recovery, rotor_set):
         funcs.update((name, getattr(module, name)) for name in module.KERNELS)
+    # the backup's rollouts fly the simulation's RK4 and rotor kernels
+    funcs.update((name, getattr(model_kernels, name))
+                 for name in model_kernels._COMPILED)
     funcs.update((name, globals()[name]) for name in KERNELS)
     return compiled('filter', funcs)
 

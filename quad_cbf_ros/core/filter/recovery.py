@@ -13,10 +13,14 @@ import math
 
 import numpy as np
 
-from .rotor_set import RotorInputSet
+from .rotor_set import allocate_attitude, R_BOX_HI, R_BOX_LO, RotorInputSet
+from ..model.actuator import make_actuator
+from ..model.kernels import hold_params, rk4_hold, rk4_rotors, rotor_params
 
 #: 30 deg, rad
 _RAD30 = math.radians(30.0)
+#: cos(10 deg): level enough to count as a hover in a rollout
+_COS10 = math.cos(math.radians(10.0))
 
 
 def _cross(a, b):
@@ -75,9 +79,9 @@ class BackupController:
       only brakes);
     * thrust ``m a_d . z_B`` clipped to the thrust range, but at least a
       floor that grows with the attitude error (``authority_floor`` times
-      the hover thrust from 30 deg, the hover thrust from 120 deg): rotors
-      make torque only with thrust, and an inverted vehicle must turn over
-      fast;
+      the hover thrust from 30 deg, ``inverted_floor`` times the hover
+      thrust from 120 deg): rotors make torque only with thrust, and an
+      inverted vehicle must turn over fast;
     * attitude in two loops scaled to the vehicle: the body rate asked for
       turns z_B toward a_d at ``att_gain_rps`` times the angle, but never
       faster than the vehicle can stop at the end, ``sqrt(2 eta alpha
@@ -107,14 +111,15 @@ class BackupController:
     def __init__(self, vehicle, box, kp=2.0, kv=6.0, inset_m=0.3,
                  max_tilt_rad=math.radians(45.0), authority_floor=0.5,
                  att_gain_rps=7.5, rate_gain_rps=18.0, authority_margin=0.5,
-                 tilt_ramp=0.25, reference=None):
+                 tilt_ramp=0.25, reference=None, inverted_floor=1.0):
         """
         Keep the gains (1/s^2, 1/s), the box and the vehicle.
 
         ``reference``: optional callable ``position (3,) -> p_ref (3,)``
         replacing the box's closest point (a polygon fence, obstacles:
         :meth:`.safe_set.SafeSet.nearest_safe_point` of the set shrunk by
-        the inset).
+        the inset). ``inverted_floor``: the thrust floor beyond 120 deg of
+        attitude error, times the hover thrust.
         """
         self.vehicle = vehicle
         self._reference = reference
@@ -141,28 +146,54 @@ class BackupController:
         self._f_auth = 0.5 * (max(f_lo, float(vehicle.u_min[0])) + self._f_max)
         self._t_max = (float(vehicle.u_max[1]), float(vehicle.u_max[2]))
         self._t_min = (float(vehicle.u_min[1]), float(vehicle.u_min[2]))
+        self._inverted = float(inverted_floor)
+        self._bp = self._pack()
+        self._force = np.zeros(3)
+        self._ref = np.zeros(3)
         #: the thrust floor of the last call, N
         self.last_floor_n = 0.0
+
+    def _pack(self):
+        """Return the parameter vector ``bp`` of :func:`backup_law`."""
+        veh = self.vehicle
+        bp = np.zeros(B_ROWS + 4 * len(self._rows))
+        bp[B_M] = veh.mass_kg
+        bp[B_G] = veh.gravity_mps2
+        bp[B_KP] = self.kp
+        bp[B_KV] = self.kv
+        bp[B_TAN] = self._tan
+        bp[B_RAMP] = self._ramp
+        bp[B_FLOOR] = self._floor
+        bp[B_KATT] = self._k_att
+        bp[B_KW] = self._k_w
+        bp[B_ETA] = self._eta
+        bp[B_DELAY] = self._delay
+        bp[B_J:B_J + 3] = self._jf
+        bp[B_FMAX] = self._f_max
+        bp[B_FAUTH] = self._f_auth
+        bp[B_TMAX:B_TMAX + 2] = self._t_max
+        bp[B_TMIN:B_TMIN + 2] = self._t_min
+        bp[B_HOVER] = veh.hover_thrust_n
+        bp[B_LO:B_LO + 3] = self._lo
+        bp[B_HI:B_HI + 3] = self._hi
+        bp[B_INVERTED] = self._inverted
+        bp[B_NROWS] = len(self._rows)
+        bp[B_ROWS:] = np.asarray(self._rows, dtype=float).reshape(-1)
+        return bp
+
+    def params(self):
+        """Return a copy of this controller's parameter vector (see :func:`backup_law`)."""
+        return self._bp.copy()
 
     def torque_authority(self, f_t, tx, ty):
         """
         Return the largest s >= 0 with ``s (tx, ty)`` realizable at thrust f_t.
 
         On the rotors' set projected onto (f_T, tau_x, tau_y) and in the
-        input box; ``math.inf`` for a zero torque.
+        input box; ``math.inf`` for a zero torque (:func:`torque_authority`).
         """
-        s = math.inf
-        for g0, gx, gy, c in self._rows:
-            need = gx * tx + gy * ty
-            if need > 0.0:
-                s = min(s, max(c - g0 * f_t, 0.0) / need)
-        for t, lo, hi in ((tx, self._t_min[0], self._t_max[0]),
-                          (ty, self._t_min[1], self._t_max[1])):
-            if t > 0.0:
-                s = min(s, max(hi, 0.0) / t)
-            elif t < 0.0:
-                s = min(s, min(lo, 0.0) / t)
-        return s
+        return _kernels().torque_authority(self._bp, float(f_t), float(tx),
+                                           float(ty))
 
     def __call__(self, t, x, force_n=None):
         """
@@ -171,86 +202,331 @@ class BackupController:
         ``force_n`` (3,), optional: the estimated external force (world
         frame, N), compensated.
         """
-        veh = self.vehicle
-        m, g = veh.mass_kg, veh.gravity_mps2
-        px, py, pz, vx, vy, vz, qx, qy, qz, qw, wx, wy, wz = (
-            float(c) for c in x[0:13])
-        lo, hi = self._lo, self._hi
-        kp, kv = self.kp, self.kv
-        if self._reference is not None:
-            rx, ry, rz = (float(c) for c in self._reference(x[0:3]))
-        else:
-            rx = min(max(px, lo[0]), hi[0])
-            ry = min(max(py, lo[1]), hi[1])
-            rz = min(max(pz, lo[2]), hi[2])
-        ax = kp * (rx - px) - kv * vx
-        ay = kp * (ry - py) - kv * vy
-        az = kp * (rz - pz) - kv * vz
-        if force_n is not None:
-            ax -= float(force_n[0]) / m
-            ay -= float(force_n[1]) / m
-            az -= float(force_n[2]) / m
-        az = max(az + g, 0.0)
-        horiz = math.hypot(ax, ay)
-        limit = self._tan * az * min(1.0, az / self._ramp)
-        if horiz > limit:
-            ax, ay = ax * (limit / horiz), ay * (limit / horiz)
-        norm = math.sqrt(ax * ax + ay * ay + az * az)
-        # braking downwards as hard as gravity does: level, thrust off
-        if norm > 1e-12:
-            dx, dy, dz = ax / norm, ay / norm, az / norm
-        else:
-            dx, dy, dz = 0.0, 0.0, 1.0
-        # z_B, the third column of the attitude (rotation.rotation_matrix)
-        bx = 2.0 * (qx * qz + qw * qy)
-        by = 2.0 * (qy * qz - qw * qx)
-        bz = 1.0 - 2.0 * (qx * qx + qy * qy)
-        # the turning axis z_B x z_d (world), in the body frame: R^T axis
-        cx, cy, cz = by * dz - bz * dy, bz * dx - bx * dz, bx * dy - by * dx
-        s = math.sqrt(cx * cx + cy * cy + cz * cz)
-        theta = math.atan2(s, bx * dx + by * dy + bz * dz)
-        if s > 1e-9:
-            ex = ((1.0 - 2.0 * (qy * qy + qz * qz)) * cx
-                  + 2.0 * (qx * qy + qw * qz) * cy
-                  + 2.0 * (qx * qz - qw * qy) * cz) / s
-            ey = (2.0 * (qx * qy - qw * qz) * cx
-                  + (1.0 - 2.0 * (qx * qx + qz * qz)) * cy
-                  + 2.0 * (qy * qz + qw * qx) * cz) / s
-        else:                                        # aligned or opposite
-            ex, ey = 1.0, 0.0
-        f_t = m * (ax * bx + ay * by + az * bz)
-        # up to 30 deg the floor grows to authority_floor x hover; beyond
-        # 90 deg (turning an inverted vehicle over) to the hover thrust
-        floor = self._floor * min(1.0, theta / _RAD30)
-        if theta > 0.5 * math.pi:
-            floor += (veh.hover_thrust_n - self._floor) * min(
-                1.0, (theta - 0.5 * math.pi) / _RAD30)
+        x = np.ascontiguousarray(x, dtype=float)
+        force = self._force
+        has_force = force_n is not None
+        if has_force:
+            force[0], force[1], force[2] = force_n[0], force_n[1], force_n[2]
+        ref = self._ref
+        has_ref = self._reference is not None
+        if has_ref:
+            ref[:] = self._reference(x[0:3])
+        out = np.empty(4)
         #: the thrust floor of the last call, N
-        self.last_floor_n = floor
-        f_t = min(max(f_t, floor), self._f_max)
-        f_auth = min(f_t, self._f_auth)
-        jx, jy, jz = self._jf
-        # the body rate that turns z_B toward z_d and can still be stopped
-        j_e = jx * ex * ex + jy * ey * ey
-        alpha = self._eta * min(self.torque_authority(f_auth, ex, ey),
-                                1e6) / max(j_e, 1e-12)
-        w_d = self._k_att * theta
-        if alpha > 0.0:
-            # at most the braking curve with the delay d: w (d + w / (2
-            # alpha)) = theta
-            d = self._delay
-            w_d = min(w_d, alpha * (math.sqrt(d * d + 2.0 * theta / alpha) - d))
+        self.last_floor_n = _kernels().backup_law(
+            x, force, has_force, ref, has_ref, self._bp, out)
+        return out
+
+
+#: the backup's parameter vector (``bp``): offsets
+B_M = 0            # mass, kg
+B_G = 1            # gravity, m/s^2
+B_KP = 2           # 1/s^2
+B_KV = 3           # 1/s
+B_TAN = 4          # tan(max_tilt)
+B_RAMP = 5         # tilt_ramp G, m/s^2
+B_FLOOR = 6        # authority_floor x hover, N
+B_KATT = 7         # att_gain_rps
+B_KW = 8           # rate_gain_rps
+B_ETA = 9          # authority_margin
+B_DELAY = 10       # lag allowed for + control period, s
+B_J = 11           # 3: inertia, kg m^2
+B_FMAX = 14        # largest thrust, N
+B_FAUTH = 15       # thrust of the largest torque authority, N
+B_TMAX = 16        # 2: roll, pitch torque box upper, N m
+B_TMIN = 18        # 2: lower
+B_HOVER = 20       # m G, N
+B_LO = 21          # 3: the box shrunk by the inset (reference without one)
+B_HI = 24          # 3
+B_INVERTED = 27    # the floor beyond 120 deg, times the hover thrust
+B_NROWS = 28       # projected rotor rows
+B_ROWS = 29        # then 4 per row: g0, gx, gy, c
+
+
+def torque_authority(bp, f_t, tx, ty):
+    """
+    Return the largest s >= 0 with ``s (tx, ty)`` realizable at thrust f_t.
+
+    On the rotor rows of ``bp`` (the rotor set projected onto (f_T,
+    tau_x, tau_y)) and in its torque box; ``math.inf`` for a zero torque.
+    """
+    s = math.inf
+    for k in range(int(bp[B_NROWS])):
+        i = B_ROWS + 4 * k
+        need = bp[i + 1] * tx + bp[i + 2] * ty
+        if need > 0.0:
+            s = min(s, max(bp[i + 3] - bp[i] * f_t, 0.0) / need)
+    if tx > 0.0:
+        s = min(s, max(bp[B_TMAX], 0.0) / tx)
+    elif tx < 0.0:
+        s = min(s, min(bp[B_TMIN], 0.0) / tx)
+    if ty > 0.0:
+        s = min(s, max(bp[B_TMAX + 1], 0.0) / ty)
+    elif ty < 0.0:
+        s = min(s, min(bp[B_TMIN + 1], 0.0) / ty)
+    return s
+
+
+def backup_law(x, force, has_force, ref, has_ref, bp, out):
+    """
+    Write the backup command (4,) at flat state x (13,) into out; its floor (N).
+
+    :class:`BackupController`'s law in plain floats (compiled with the
+    filter's kernels): ``force`` (3,) the estimated external force (world,
+    N) when ``has_force``; ``ref`` (3,) the reference when ``has_ref``,
+    else the closest point of the box ``bp[B_LO:B_HI + 3]``.
+    """
+    m = bp[B_M]
+    g = bp[B_G]
+    px = x[0]
+    py = x[1]
+    pz = x[2]
+    vx = x[3]
+    vy = x[4]
+    vz = x[5]
+    qx = x[6]
+    qy = x[7]
+    qz = x[8]
+    qw = x[9]
+    wx = x[10]
+    wy = x[11]
+    wz = x[12]
+    kp = bp[B_KP]
+    kv = bp[B_KV]
+    if has_ref:
+        rx = ref[0]
+        ry = ref[1]
+        rz = ref[2]
+    else:
+        rx = min(max(px, bp[B_LO]), bp[B_HI])
+        ry = min(max(py, bp[B_LO + 1]), bp[B_HI + 1])
+        rz = min(max(pz, bp[B_LO + 2]), bp[B_HI + 2])
+    ax = kp * (rx - px) - kv * vx
+    ay = kp * (ry - py) - kv * vy
+    az = kp * (rz - pz) - kv * vz
+    if has_force:
+        ax -= force[0] / m
+        ay -= force[1] / m
+        az -= force[2] / m
+    az = max(az + g, 0.0)
+    horiz = math.hypot(ax, ay)
+    limit = bp[B_TAN] * az * min(1.0, az / bp[B_RAMP])
+    if horiz > limit:
+        ax, ay = ax * (limit / horiz), ay * (limit / horiz)
+    norm = math.sqrt(ax * ax + ay * ay + az * az)
+    # braking downwards as hard as gravity does: level, thrust off
+    if norm > 1e-12:
+        dx, dy, dz = ax / norm, ay / norm, az / norm
+    else:
+        dx, dy, dz = 0.0, 0.0, 1.0
+    # z_B, the third column of the attitude (rotation.rotation_matrix)
+    bx = 2.0 * (qx * qz + qw * qy)
+    by = 2.0 * (qy * qz - qw * qx)
+    bz = 1.0 - 2.0 * (qx * qx + qy * qy)
+    # the turning axis z_B x z_d (world), in the body frame: R^T axis
+    cx, cy, cz = by * dz - bz * dy, bz * dx - bx * dz, bx * dy - by * dx
+    s = math.sqrt(cx * cx + cy * cy + cz * cz)
+    theta = math.atan2(s, bx * dx + by * dy + bz * dz)
+    if s > 1e-9:
+        ex = ((1.0 - 2.0 * (qy * qy + qz * qz)) * cx
+              + 2.0 * (qx * qy + qw * qz) * cy
+              + 2.0 * (qx * qz - qw * qy) * cz) / s
+        ey = (2.0 * (qx * qy - qw * qz) * cx
+              + (1.0 - 2.0 * (qx * qx + qz * qz)) * cy
+              + 2.0 * (qy * qz + qw * qx) * cz) / s
+    else:                                        # aligned or opposite
+        ex, ey = 1.0, 0.0
+    f_t = m * (ax * bx + ay * by + az * bz)
+    # up to 30 deg the floor grows to authority_floor x hover; beyond
+    # 90 deg (turning an inverted vehicle over) to B_INVERTED x hover
+    floor = bp[B_FLOOR] * min(1.0, theta / _RAD30)
+    if theta > 0.5 * math.pi:
+        floor += (bp[B_INVERTED] * bp[B_HOVER] - bp[B_FLOOR]) * min(
+            1.0, (theta - 0.5 * math.pi) / _RAD30)
+    f_t = min(max(f_t, floor), bp[B_FMAX])
+    f_auth = min(f_t, bp[B_FAUTH])
+    jx = bp[B_J]
+    jy = bp[B_J + 1]
+    jz = bp[B_J + 2]
+    # the body rate that turns z_B toward z_d and can still be stopped
+    j_e = jx * ex * ex + jy * ey * ey
+    alpha = bp[B_ETA] * min(torque_authority(bp, f_auth, ex, ey),
+                            1e6) / max(j_e, 1e-12)
+    w_d = bp[B_KATT] * theta
+    if alpha > 0.0:
+        # at most the braking curve with the delay d: w (d + w / (2
+        # alpha)) = theta
+        d = bp[B_DELAY]
+        w_d = min(w_d, alpha * (math.sqrt(d * d + 2.0 * theta / alpha) - d))
+    else:
+        w_d = 0.0
+    # J k_w (omega_d - omega) + omega x J omega, the yaw rate damped
+    k_w = bp[B_KW]
+    tx = k_w * jx * (ex * w_d - wx) + (wy * jz * wz - wz * jy * wy)
+    ty = k_w * jy * (ey * w_d - wy) + (wz * jx * wx - wx * jz * wz)
+    tz = -k_w * jz * wz + (wx * jy * wy - wy * jx * wx)
+    # 1e-6 inside the rotors' limit: at the limit itself a rounding of
+    # the mixer's rows can move its thrust window far off (rows with
+    # f_T coefficients of 1e-17, see .rotor_set._thrust_window)
+    scale = torque_authority(bp, f_auth, tx, ty) * (1.0 - 1e-6)
+    if scale < 1.0:
+        tx, ty = tx * scale, ty * scale
+    out[0] = f_t
+    out[1] = tx
+    out[2] = ty
+    out[3] = tz
+    return floor
+
+
+def backup_rollout(x0, f0, force, has_force, bp, rp, mp, powers, lagged,
+                   rotors, n_steps, lo, hi):
+    """
+    Fly the backup law alone from x0 (13,); return (worst distance out, steps).
+
+    The prediction of :class:`PredictiveBackup`: ``n_steps`` control
+    periods, each the law (:func:`backup_law`, the box's reference) made
+    admissible (rotors: :func:`.rotor_set.allocate_attitude` with ``rp``,
+    flown through the rotors from the thrusts ``f0`` (4,) with their lag,
+    :func:`..model.kernels.rk4_rotors` with ``mp`` and ``powers``; the
+    input box: clipped to ``rp``'s box and held,
+    :func:`..model.kernels.rk4_hold`), the package's one RK4 and rotor
+    kernel. The distance is the Euclidean one outside the box ``lo``,
+    ``hi`` (3 each) after each period; the flight stops early once the
+    vehicle is inside, level to 10 deg, slower than 0.05 m/s and turning
+    slower than 0.2 rad/s (a hover the law holds).
+    """
+    xa = np.empty(13)
+    u = np.empty(4)
+    ua = np.empty(4)
+    ref = np.zeros(3)
+    for i in range(13):
+        xa[i] = x0[i]
+    f = (f0[0], f0[1], f0[2], f0[3])
+    worst = 0.0
+    n_sub = powers.shape[0]
+    for k in range(n_steps):
+        backup_law(xa, force, has_force, ref, False, bp, u)
+        if rotors:
+            allocate_attitude(u, rp, ua)
+            x, f = rk4_rotors(xa, f, ua, powers, mp, lagged)
         else:
-            w_d = 0.0
-        # J k_w (omega_d - omega) + omega x J omega, the yaw rate damped
-        k_w = self._k_w
-        tx = k_w * jx * (ex * w_d - wx) + (wy * jz * wz - wz * jy * wy)
-        ty = k_w * jy * (ey * w_d - wy) + (wz * jx * wx - wx * jz * wz)
-        tz = -k_w * jz * wz + (wx * jy * wy - wy * jx * wx)
-        # 1e-6 inside the rotors' limit: at the limit itself a rounding of
-        # the mixer's rows can move its thrust window far off (rows with
-        # f_T coefficients of 1e-17, see RotorInputSet._thrust_window)
-        scale = self.torque_authority(f_auth, tx, ty) * (1.0 - 1e-6)
-        if scale < 1.0:
-            tx, ty = tx * scale, ty * scale
-        return np.array((f_t, tx, ty, tz))
+            for i in range(4):
+                ua[i] = min(max(u[i], rp[R_BOX_LO + i]), rp[R_BOX_HI + i])
+            x = rk4_hold(xa, ua, n_sub, mp)
+        for i in range(13):
+            xa[i] = x[i]
+        d2 = 0.0
+        for i in range(3):
+            if xa[i] < lo[i]:
+                d2 += (lo[i] - xa[i]) * (lo[i] - xa[i])
+            elif xa[i] > hi[i]:
+                d2 += (xa[i] - hi[i]) * (xa[i] - hi[i])
+        worst = max(worst, math.sqrt(d2))
+        level = 1.0 - 2.0 * (xa[6] * xa[6] + xa[7] * xa[7])
+        if (d2 == 0.0 and level > _COS10
+                and xa[3] * xa[3] + xa[4] * xa[4] + xa[5] * xa[5] < 0.0025
+                and xa[10] * xa[10] + xa[11] * xa[11] + xa[12] * xa[12] < 0.04):
+            return worst, k + 1
+    return worst, n_steps
+
+
+#: the kernels of this module, compiled with the filter's step
+KERNELS = ('torque_authority', 'backup_law', 'backup_rollout')
+
+
+def _kernels():
+    """Return the filter's kernels (compiled when possible), which include these."""
+    from .kernel import kernels
+    return kernels()
+
+
+class PredictiveBackup:
+    """
+    The backup chosen by prediction: the variant that keeps the vehicle inside.
+
+    Several :class:`BackupController` variants (:data:`VARIANTS`: the gains
+    of the attitude loop and the thrust floors of a turn-over) are each
+    flown from the current state by :func:`backup_rollout` (the filter's
+    vehicle model, its rotors and lag, ``horizon_s`` ahead); the one whose
+    predicted flight leaves the box least is used, the current one kept
+    unless another leaves it by ``hysteresis_m`` less (so the command does
+    not switch laws back and forth), and the first (the default law) when
+    they tie. Re-chosen every ``every_steps`` calls while a recovery lasts
+    (:meth:`restart` at its start). A box fence only: the rollouts know
+    the box's reference, not a polygon's or an obstacle's.
+    """
+
+    #: (att_gain_rps, authority_floor, inverted_floor) of the variants: the
+    #: default law first; a faster attitude loop; and with it a turn-over
+    #: at a quarter of the hover thrust, with the floor at 0.5 or 0.1 x
+    #: hover (an inverted vehicle near a face pushes itself out with the
+    #: hover thrust, one near the floor falls with too little)
+    VARIANTS = ((7.5, 0.5, 1.0), (12.0, 0.5, 1.0), (12.0, 0.5, 0.25),
+                (12.0, 0.1, 0.25))
+
+    def __init__(self, vehicle, box, control_period_s=0.005, horizon_s=1.5,
+                 physics_dt_s=0.001, every_steps=10, hysteresis_m=1e-3):
+        """Build the variants for ``vehicle`` in ``box`` (the filter's)."""
+        self.variants = [BackupController(vehicle, box, att_gain_rps=a,
+                                          authority_floor=f, inverted_floor=i)
+                         for a, f, i in self.VARIANTS]
+        self.vehicle = vehicle
+        self.rotors = RotorInputSet(vehicle)
+        n_sub = max(1, int(round(control_period_s / physics_dt_s)))
+        act = make_actuator('rotors', vehicle, physics_dt_s)
+        self._act = act
+        self._powers = np.ascontiguousarray(act.decay_powers(n_sub), dtype=float)
+        self._lagged = act.decay != 0.0
+        self._mp_rotors = np.array(rotor_params(physics_dt_s, vehicle, act), dtype=float)
+        self._mp_hold = np.array(hold_params(physics_dt_s, vehicle), dtype=float)
+        self._rp = self.rotors.mixer_params(vehicle.u_min, vehicle.u_max)
+        self._n = max(1, int(round(horizon_s / control_period_s)))
+        self._lo = np.array(box.min_m, dtype=float)
+        self._hi = np.array(box.max_m, dtype=float)
+        self.every_steps = int(every_steps)
+        self.hysteresis_m = float(hysteresis_m)
+        self.choice = 0
+        self._since = self.every_steps
+        #: the predicted worst distance out of each variant at the last choice, m
+        self.predicted_m = [math.nan] * len(self.variants)
+        self._force = np.zeros(3)
+
+    def restart(self):
+        """Choose again, from the default law, on the next call (a recovery begins)."""
+        self._since = self.every_steps
+        self.choice = 0
+
+    def predict(self, x, last_command, force_n=None, rotors=True):
+        """Return the predicted worst distance out (m) of each variant from x."""
+        x = np.ascontiguousarray(x, dtype=float)
+        f0 = np.clip(self.rotors.thrusts(last_command), self.rotors.f_min,
+                     self.rotors.f_max)
+        has_force = force_n is not None
+        if has_force:
+            self._force[:] = force_n
+        k = _kernels()
+        mp = self._mp_rotors if rotors else self._mp_hold
+        out = []
+        for ctl in self.variants:
+            worst, _ = k.backup_rollout(x, f0, self._force, has_force, ctl._bp,
+                                        self._rp, mp, self._powers, self._lagged,
+                                        rotors, self._n, self._lo, self._hi)
+            out.append(worst)
+        return out
+
+    def __call__(self, x, last_command, force_n=None, rotors=True):
+        """Return the chosen variant's command (4,) at x; choose first if due."""
+        if self._since >= self.every_steps:
+            pred = self.predict(x, last_command, force_n, rotors)
+            self.predicted_m = pred
+            best = min(range(len(pred)), key=lambda i: (pred[i], i))
+            if pred[best] < pred[self.choice] - self.hysteresis_m:
+                self.choice = best
+            self._since = 0
+        self._since += 1
+        return self.variants[self.choice](0.0, x, force_n)
+
+    @property
+    def last_floor_n(self):
+        """Return the thrust floor of the chosen variant's last call, N."""
+        return self.variants[self.choice].last_floor_n

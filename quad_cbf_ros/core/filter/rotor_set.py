@@ -86,6 +86,7 @@ class RotorInputSet:
                                                  vehicle.u_max[3])
         #: number of projected rows
         self.rows = len(self.proj_c)
+        self._rp = None
 
     def _project(self, tz_min, tz_max):
         """
@@ -183,6 +184,11 @@ class RotorInputSet:
         closest to the one asked. Either way the yaw torque is clipped last
         into the interval the rotors leave it.
         """
+        if priority == 'attitude':
+            rp = self.mixer_params(box_min, box_max)
+            out = np.empty(4)
+            _kernels().allocate_attitude(np.asarray(u, dtype=float), rp, out)
+            return out
         u = np.asarray(u, dtype=float)
         f_lo, f_hi = self.thrust_range
         t_lo = np.full(3, -np.inf) if box_min is None else np.asarray(box_min[1:4])
@@ -194,19 +200,15 @@ class RotorInputSet:
         f = min(max(float(u[0]), f_lo), f_hi)
         tx = min(max(float(u[1]), t_lo[0]), t_hi[0])
         ty = min(max(float(u[2]), t_lo[1]), t_hi[1])
-        if priority == 'attitude':
-            scale, lo, hi = self._torque_fraction(tx, ty, f_lo, f_hi)
-            f = min(max(f, lo), hi)
-        elif priority != 'thrust':
+        if priority != 'thrust':
             raise ValueError(f"allocate: priority must be 'thrust' or "
                              f"'attitude', got {priority!r}")
-        else:
-            scale = 1.0
-            for (g0, gx, gy), c in zip(self.proj_g, self.proj_c):
-                need = gx * tx + gy * ty
-                room = c - g0 * f
-                if need > room:
-                    scale = min(scale, max(room, 0.0) / need if need > 0.0 else 0.0)
+        scale = 1.0
+        for (g0, gx, gy), c in zip(self.proj_g, self.proj_c):
+            need = gx * tx + gy * ty
+            room = c - g0 * f
+            if need > room:
+                scale = min(scale, max(room, 0.0) / need if need > 0.0 else 0.0)
         tx, ty = tx * scale, ty * scale
         z_lo, z_hi = self.yaw_interval(f, tx, ty)
         z_lo, z_hi = max(z_lo, t_lo[2]), min(z_hi, t_hi[2])
@@ -224,39 +226,41 @@ class RotorInputSet:
 
     def _thrust_window(self, s, tx, ty, f_lo, f_hi):
         """Return the thrusts (lo, hi) making (s tau_x, s tau_y); lo > hi: none."""
-        lo, hi = f_lo, f_hi
-        for (g0, gx, gy), c in zip(self.proj_g, self.proj_c):
-            room = c - s * (gx * tx + gy * ty)
-            if g0 > 0.0:
-                hi = min(hi, room / g0)
-            elif g0 < 0.0:
-                lo = max(lo, room / g0)
-            elif room < 0.0:
-                return math.inf, -math.inf
-        return lo, hi
+        rp = self._rp if self._rp is not None else self._pack()
+        return _thrust_window(rp, s, tx, ty, f_lo, f_hi)
 
-    def _torque_fraction(self, tx, ty, f_lo, f_hi):
+    def mixer_params(self, box_min=None, box_max=None):
         """
-        Return (s, lo, hi): the largest s in [0, 1] some thrust makes s tau.
+        Return the parameter vector ``rp`` of :func:`allocate_attitude`.
 
-        The thrust window of ``s (tau_x, tau_y)`` is an intersection of
-        half-lines affine in s, so the s that leave it non-empty form an
-        interval containing 0 (zero torque at any thrust in range):
-        bisection finds its end to 1e-9.
+        The rotors (thrust shares, torque arms, range, allocation, the
+        projected rows) and the box (4 each, optional) the command is
+        clipped into.
         """
-        lo, hi = self._thrust_window(1.0, tx, ty, f_lo, f_hi)
-        if lo <= hi:
-            return 1.0, lo, hi
-        a, b = 0.0, 1.0
-        while b - a > 1e-9:
-            mid = 0.5 * (a + b)
-            lo, hi = self._thrust_window(mid, tx, ty, f_lo, f_hi)
-            if lo <= hi:
-                a = mid
-            else:
-                b = mid
-        lo, hi = self._thrust_window(a, tx, ty, f_lo, f_hi)
-        return a, lo, hi
+        rp = self._rp.copy() if self._rp is not None else self._pack()
+        f_lo, f_hi = self.thrust_range
+        if box_min is not None:
+            rp[R_F_LO] = max(f_lo, box_min[0])
+            rp[R_BOX_LO:R_BOX_LO + 4] = box_min
+        if box_max is not None:
+            rp[R_F_HI] = min(f_hi, box_max[0])
+            rp[R_BOX_HI:R_BOX_HI + 4] = box_max
+        return rp
+
+    def _pack(self):
+        rp = np.zeros(R_ROWS + 4 * self.rows)
+        rp[R_F_LO], rp[R_F_HI] = self.thrust_range
+        rp[R_BOX_LO:R_BOX_LO + 4] = -math.inf
+        rp[R_BOX_HI:R_BOX_HI + 4] = math.inf
+        rp[R_F_MIN] = self.f_min
+        rp[R_F_MAX] = self.f_max
+        rp[R_INV:R_INV + 16] = np.asarray(self._inv).reshape(16)
+        rp[R_A:R_A + 16] = np.asarray(self._a).reshape(16)
+        rp[R_NROWS] = self.rows
+        rp[R_ROWS:] = np.concatenate([self.proj_g, self.proj_c[:, None]],
+                                     axis=1).reshape(-1)
+        self._rp = rp
+        return rp.copy()
 
     # -- the filter's rows --------------------------------------------------
     def yaw_interval(self, f_t, tx, ty):
@@ -277,3 +281,131 @@ class RotorInputSet:
             elif not self.f_min <= base <= self.f_max:
                 return math.inf, -math.inf
         return lo, hi
+
+
+#: the parameter vector of :func:`allocate_attitude` (``rp``): offsets
+R_F_LO = 0         # thrust range of the command (rotors and box), N
+R_F_HI = 1
+R_BOX_LO = 2       # 4: the box the command is clipped into (-inf: none)
+R_BOX_HI = 6       # 4
+R_F_MIN = 10       # rotor thrust range, N
+R_F_MAX = 11
+R_INV = 12         # 16: A^-1, row-major
+R_A = 28           # 16: A
+R_NROWS = 44       # projected rows
+R_ROWS = 45        # then 4 per row: g0, gx, gy, c
+
+
+def _thrust_window(rp, s, tx, ty, f_lo, f_hi):
+    """Return the thrusts (lo, hi) making (s tau_x, s tau_y); lo > hi: none."""
+    lo = f_lo
+    hi = f_hi
+    for k in range(int(rp[R_NROWS])):
+        i = R_ROWS + 4 * k
+        g0 = rp[i]
+        room = rp[i + 3] - s * (rp[i + 1] * tx + rp[i + 2] * ty)
+        if g0 > 0.0:
+            hi = min(hi, room / g0)
+        elif g0 < 0.0:
+            lo = max(lo, room / g0)
+        elif room < 0.0:
+            return math.inf, -math.inf
+    return lo, hi
+
+
+def _torque_fraction(rp, tx, ty, f_lo, f_hi):
+    """
+    Return (s, lo, hi): the largest s in [0, 1] some thrust makes s tau.
+
+    The thrust window of ``s (tau_x, tau_y)`` is an intersection of
+    half-lines affine in s, so the s that leave it non-empty form an
+    interval containing 0 (zero torque at any thrust in range):
+    bisection finds its end to 1e-9.
+    """
+    lo, hi = _thrust_window(rp, 1.0, tx, ty, f_lo, f_hi)
+    if lo <= hi:
+        return 1.0, lo, hi
+    a = 0.0
+    b = 1.0
+    while b - a > 1e-9:
+        mid = 0.5 * (a + b)
+        lo, hi = _thrust_window(rp, mid, tx, ty, f_lo, f_hi)
+        if lo <= hi:
+            a = mid
+        else:
+            b = mid
+    lo, hi = _thrust_window(rp, a, tx, ty, f_lo, f_hi)
+    return a, lo, hi
+
+
+def allocate_attitude(u, rp, out):
+    """
+    Write the realizable command nearest u (4,) with attitude first into out.
+
+    :meth:`RotorInputSet.allocate` with ``priority='attitude'`` (PX4's
+    desaturation): the roll and pitch torques are kept if any thrust in
+    range makes them, the thrust moving as little as that takes; otherwise
+    scaled down to the largest fraction some thrust makes, at the thrust
+    closest to the one asked; the yaw torque clipped last into the
+    interval the rotors leave it.
+    """
+    f_lo = rp[R_F_LO]
+    f_hi = rp[R_F_HI]
+    f = min(max(u[0], f_lo), f_hi)
+    tx = min(max(u[1], rp[R_BOX_LO + 1]), rp[R_BOX_HI + 1])
+    ty = min(max(u[2], rp[R_BOX_LO + 2]), rp[R_BOX_HI + 2])
+    scale, lo, hi = _torque_fraction(rp, tx, ty, f_lo, f_hi)
+    f = min(max(f, lo), hi)
+    tx = tx * scale
+    ty = ty * scale
+    f_min = rp[R_F_MIN]
+    f_max = rp[R_F_MAX]
+    z_lo = -math.inf
+    z_hi = math.inf
+    for i in range(4):
+        base = rp[R_INV + 4 * i] * f + rp[R_INV + 4 * i + 1] * tx + rp[R_INV + 4 * i + 2] * ty
+        bz = rp[R_INV + 4 * i + 3]
+        if bz > 0.0:
+            z_lo = max(z_lo, (f_min - base) / bz)
+            z_hi = min(z_hi, (f_max - base) / bz)
+        elif bz < 0.0:
+            z_lo = max(z_lo, (f_max - base) / bz)
+            z_hi = min(z_hi, (f_min - base) / bz)
+        elif not f_min <= base <= f_max:
+            z_lo = math.inf
+            z_hi = -math.inf
+            break
+    z_lo = max(z_lo, rp[R_BOX_LO + 3])
+    z_hi = min(z_hi, rp[R_BOX_HI + 3])
+    tz = min(max(u[3], z_lo), z_hi) if z_lo <= z_hi else 0.5 * (z_lo + z_hi)
+    out[0] = f
+    out[1] = tx
+    out[2] = ty
+    out[3] = tz
+    viol = 0.0
+    for i in range(4):
+        fi = (rp[R_INV + 4 * i] * f + rp[R_INV + 4 * i + 1] * tx
+              + rp[R_INV + 4 * i + 2] * ty + rp[R_INV + 4 * i + 3] * tz)
+        viol = max(viol, f_min - fi, fi - f_max)
+    if viol > 0.0:          # rounding: the rotors' own clip, then the box
+        fr = np.empty(4)
+        for i in range(4):
+            acc = 0.0
+            for j in range(4):
+                acc += rp[R_INV + 4 * i + j] * out[j]
+            fr[i] = min(max(acc, f_min), f_max)
+        for i in range(4):
+            acc = 0.0
+            for j in range(4):
+                acc += rp[R_A + 4 * i + j] * fr[j]
+            out[i] = min(max(acc, rp[R_BOX_LO + i]), rp[R_BOX_HI + i])
+
+
+#: the kernels of this module, compiled with the filter's step
+KERNELS = ('_thrust_window', '_torque_fraction', 'allocate_attitude')
+
+
+def _kernels():
+    """Return the filter's kernels (compiled when possible), which include these."""
+    from .kernel import kernels
+    return kernels()

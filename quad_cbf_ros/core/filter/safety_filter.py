@@ -201,7 +201,7 @@ from .extra_barriers import BodyRateBarrier, FlipGate
 from .neighbors import Neighbors
 from .observer import DisturbanceObserver, OP_SIZE, OS_SIZE
 from .qp import available_backends, INF, make_backend
-from .recovery import attitude_torque, BackupController
+from .recovery import attitude_torque, BackupController, PredictiveBackup
 from .rotor_set import RotorInputSet
 from .safe_set import (CYLINDER, EDGE, FenceMode, Geofence, Obstacles,
                        SafeSet, SPHERE)
@@ -351,6 +351,13 @@ class FilterConfig:
         realizable attitude first: roll/pitch torque, then thrust, then
         yaw); 'least_violation': the least relaxation alone (and, at zero
         thrust with the input box, a righting torque).
+    predictive_recovery : bool
+        With ``recovery: backup`` and the box fence (no polygon, obstacles
+        or neighbours): the backup law is chosen among a few variants by
+        flying each from the state on the filter's model, rotors and lag
+        included (:class:`.recovery.PredictiveBackup`, 1.5 s ahead, chosen
+        again every 10 steps of a recovery): the one predicted to leave the
+        box least. False: the default law alone.
 
     """
 
@@ -383,6 +390,7 @@ class FilterConfig:
     disturbance_timeout_s: float = 0.1
     disturbance_noise_sigmas: float = 3.0
     recovery: str = 'backup'
+    predictive_recovery: bool = True
     geofence: Geofence = field(default_factory=Geofence)
     obstacles: Obstacles = field(default_factory=Obstacles)
     neighbors: Neighbors = field(default_factory=Neighbors)
@@ -426,6 +434,9 @@ class FilterConfig:
         _set_scalar(self, 'rate_gain', 0.0)
         self._validate_flip_gate()
         _one_of('recovery', self.recovery, RECOVERIES)
+        if not isinstance(self.predictive_recovery, bool):
+            raise ValueError('predictive_recovery: expected true or false, got '
+                             f'{self.predictive_recovery!r}')
         if not isinstance(self.disturbance_observer, bool):
             raise ValueError('disturbance_observer: expected true or false, got '
                              f'{self.disturbance_observer!r}')
@@ -784,9 +795,15 @@ class SafetyFilter:
         self._row_lo, self._row_hi = self._rows_lower, self._rows_upper
         self._est = None
         self._backup = None
+        #: the backup chosen by prediction (box fences), else None
+        self._predictive = None
         if cfg.recovery == 'backup':
             self._backup = BackupController(veh, self.box,
                                             reference=self._backup_reference())
+            sset = self.safe_set
+            if cfg.predictive_recovery and not (
+                    sset.is_polygon or sset.obstacle_names() or cfg.neighbors.count):
+                self._predictive = PredictiveBackup(veh, self.box)
         #: in recovery: from a relaxed step with a large slack until a step
         #: meets the rows again
         self._recovering = False
@@ -926,6 +943,13 @@ class SafetyFilter:
                                  self._cst, sin.copy(), prm.copy(),
                                  ost.copy(), scratch,
                                  np.empty(self._offsets[-1]))
+        # and the recovery's kernels (the backup law, the mixer, the
+        # rollouts): compiled now, not on the first relaxed step
+        if self._backup is not None:
+            self._admissible(self._backup(0.0, x, None))
+        if self._predictive is not None:
+            self._predictive.predict(x, self.hover_command(), None,
+                                     rotors=self._rotors is not None)
 
     def _register(self, backend):
         """Register a Python QP backend for the kernel; its key (0: none)."""
@@ -1129,7 +1153,7 @@ class SafetyFilter:
             self._tbox = self._limits
             self._gate_active = False
         if kind == 0.0:
-            self._recovering = False
+            self._end_recovery()
             return self._result(x, out[fk.O_CMD:fk.O_CMD + 4],
                                 FilterStatus.PASS_THROUGH, g, t0, 0, '',
                                 False, out)
@@ -1139,7 +1163,7 @@ class SafetyFilter:
         if cmd is not None and out[fk.O_VERIFIED] == 1.0 and (
                 not extra or out[fk.O_EXTRA] <= self.config.row_tolerance):
             # active: the kernel summarised the command
-            self._recovering = False
+            self._end_recovery()
             return self._result(x, cmd, FilterStatus.ACTIVE, g, t0,
                                 int(out[fk.O_ITERS]), message, rescued, out)
         iters = int(out[fk.O_ITERS])
@@ -1261,14 +1285,14 @@ class SafetyFilter:
             cmd = self._admissible(backup)
             return (cmd, self._rows_at(c, a, cmd),
                     f'{message}; recovery: backup (level and brake)')
-        if backup is not None and cmd[0] < self._backup.last_floor_n:
+        if backup is not None and cmd[0] < self._backup_floor_n():
             # The least relaxation cuts the thrust below what attitude
             # control needs (rotors make no torque without thrust): an
             # inverted vehicle would fall inverted. Keep that thrust and
             # level with the backup's torques (the rows barely depend on
             # torque at such a thrust).
             cmd = self._admissible(np.array((
-                self._backup.last_floor_n, *backup[1:4])))
+                self._backup_floor_n(), *backup[1:4])))
             return (cmd, self._rows_at(c, a, cmd),
                     f'{message}; recovery: thrust floor and backup torques')
         if cmd[0] <= 1e-9 and self._rotors is None:
@@ -1284,7 +1308,23 @@ class SafetyFilter:
     def _backup_command(self, x):
         """Return the backup controller's command (4,), given the force estimate."""
         est = self._est
-        return self._backup(0.0, x, None if est is None else est[0:3])
+        force = None if est is None else est[0:3]
+        if self._predictive is not None:
+            return self._predictive(x, self._last_command, force,
+                                    rotors=self._rotors is not None)
+        return self._backup(0.0, x, force)
+
+    def _end_recovery(self):
+        """Note that a step met the rows: a later recovery starts afresh."""
+        self._recovering = False
+        if self._predictive is not None:
+            self._predictive.restart()
+
+    def _backup_floor_n(self):
+        """Return the thrust floor of the backup's last command, N."""
+        if self._predictive is not None:
+            return self._predictive.last_floor_n
+        return self._backup.last_floor_n
 
     def _admissible(self, u):
         """
