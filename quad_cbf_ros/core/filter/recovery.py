@@ -489,6 +489,8 @@ class PredictiveBackup:
         self._since = self.every_steps
         #: the predicted worst distance out of each variant at the last choice, m
         self.predicted_m = [math.nan] * len(self.variants)
+        #: how many choices (rounds of rollouts) were made
+        self.choices = 0
         self._force = np.zeros(3)
 
     def restart(self):
@@ -519,6 +521,7 @@ class PredictiveBackup:
         if self._since >= self.every_steps:
             pred = self.predict(x, last_command, force_n, rotors)
             self.predicted_m = pred
+            self.choices += 1
             best = min(range(len(pred)), key=lambda i: (pred[i], i))
             if pred[best] < pred[self.choice] - self.hysteresis_m:
                 self.choice = best
