@@ -112,6 +112,8 @@
     disturbance.noise_sigmas: 3.0
     # When no command meets the rows: 'backup' (least relaxation, but enough thrust to level, with levelling torques) or 'least_violation'.
     recovery: 'backup'
+    # With recovery 'backup' and a box fence: choose the backup law among its variants by flying each ahead on the model (true), or the default law alone (false).
+    predictive_recovery: true
     # Odometry older than this (node clock, s) is stale (> 0).
     state_timeout_s: 0.1
     # Command when the state is stale: 'level_hover' (zero torque, thrust m g / cos(last tilt)), 'zero_thrust' or 'hold_last'.

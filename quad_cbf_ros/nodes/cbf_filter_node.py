@@ -189,6 +189,10 @@ PARAMETERS = {
     'recovery': (_F.recovery, "When no command meets the rows: 'backup' (least relaxation, "
                               'but enough thrust to level, with levelling torques) or '
                               "'least_violation'."),
+    'predictive_recovery': (_F.predictive_recovery, "With recovery 'backup' and a box fence: "
+                                                    'choose the backup law among its variants '
+                                                    'by flying each ahead on the model (true), '
+                                                    'or the default law alone (false).'),
     'state_timeout_s': (0.1, 'Odometry older than this (node clock, s) is stale (> 0).'),
     'stale_fallback': ('level_hover', "Command when the state is stale: 'level_hover' "
                                       '(zero torque, thrust m g / cos(last tilt)), '
@@ -423,7 +427,8 @@ def settings_from_parameters(values):
                                            v['disturbance.timeout_s']),
             disturbance_noise_sigmas=as_float('disturbance.noise_sigmas',
                                               v['disturbance.noise_sigmas']),
-            recovery=as_str('recovery', v['recovery']))
+            recovery=as_str('recovery', v['recovery']),
+            predictive_recovery=as_bool('predictive_recovery', v['predictive_recovery']))
     except ParameterError:
         raise
     except ValueError as exc:
