@@ -18,6 +18,7 @@ from .dense_qp import INFEASIBLE, INVALID, MAX_ITER, qp_solve, SOLVED
 from .neighbors import (NB_ACC, NB_ACTIVE, NB_GROW, NB_JERK, NB_POS, NB_QUAD,
                         NB_R, NB_SHARE, NB_SIZE, NB_SNAP, NB_VEL)
 from .observer import observer_update
+from .rotor_set import rotor_excess, saturate_rotors, yaw_window
 from ..jit import objmode
 
 # -- the filter's step (see .filter: the QP, _attempt, _solve_rotors) --------
@@ -236,8 +237,9 @@ def output_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi):
                     + abs(ny) * abs(cst[C_FGAIN + 3 + k]) * b1)
             continue
         if kind == 3.0:
-            _neighbor_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi,
-                           S_SIZE + NB_SIZE * int(cst[base + 1]), i0)
+            _neighbor_rows(x, t, cst, sin, c, a, lo, hi,
+                           S_SIZE + NB_SIZE * int(cst[base + 1]), i0,
+                           d0, d1, d2 - grav, b0, b1, b2)
             continue
         pz = 1.0 if kind == 1.0 else 0.0
         e0 = x[0] - cst[base + 1]
@@ -293,8 +295,15 @@ def output_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi):
             hi[i] = cst[ext + 2 * nr + i]
 
 
-def _neighbor_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi, nb, i0):
-    """Write a neighbour's three rows (from row i0), its data at sin[nb:]."""
+def _neighbor_rows(x, t, cst, sin, c, a, lo, hi, nb, i0, d0, d1, d2, b0, b1,
+                   b2):
+    """
+    Write a neighbour's three rows (from row i0), its data at sin[nb:].
+
+    ``d0, d1, d2``: this vehicle's acceleration at zero thrust (the force
+    estimate over the mass, gravity included), m/s^2; ``b0, b1, b2`` the
+    estimate's error bound, N (all as :func:`output_rows` has them).
+    """
     if sin[nb + NB_ACTIVE] == 0.0:
         for k in range(3):
             i = i0 + k
@@ -305,20 +314,6 @@ def _neighbor_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi, nb, i0):
             hi[i] = INF
         return
     m_inv = cst[C_MINV]
-    grav = cst[C_HOVER] * m_inv
-    b0 = 0.0
-    b1 = 0.0
-    b2 = 0.0
-    d0 = 0.0
-    d1 = 0.0
-    d2 = 0.0
-    if use_obs:
-        d0 = est[0] * m_inv
-        d1 = est[1] * m_inv
-        d2 = est[2] * m_inv
-        b0 = est[3]
-        b1 = est[4]
-        b2 = est[5]
     e0 = x[0] - sin[nb + NB_POS]
     e1 = x[1] - sin[nb + NB_POS + 1]
     e2 = x[2] - sin[nb + NB_POS + 2]
@@ -328,7 +323,7 @@ def _neighbor_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi, nb, i0):
     # own acceleration at zero thrust (gravity, estimate) less the neighbour's
     a00 = d0 - sin[nb + NB_ACC]
     a01 = d1 - sin[nb + NB_ACC + 1]
-    a02 = d2 - grav - sin[nb + NB_ACC + 2]
+    a02 = d2 - sin[nb + NB_ACC + 2]
     j0 = sin[nb + NB_JERK]
     j1 = sin[nb + NB_JERK + 1]
     j2 = sin[nb + NB_JERK + 2]
@@ -384,29 +379,12 @@ def _neighbor_rows(x, t, est, use_obs, cst, sin, c, a, lo, hi, nb, i0):
 
 def rotor_violation(u, cst):
     """Return the largest rotor-thrust violation of u (N), 0 when realizable."""
-    out = 0.0
-    f_min = cst[C_F_MIN]
-    f_max = cst[C_F_MAX]
-    for i in range(4):
-        fi = (cst[C_ALPHA + i] * u[0] + cst[C_BETA + 3 * i] * u[1]
-              + cst[C_BETA + 3 * i + 1] * u[2] + cst[C_BETA + 3 * i + 2] * u[3])
-        out = max(out, f_min - fi, fi - f_max)
-    return out
+    return rotor_excess(cst, C_ALPHA, C_BETA, cst[C_F_MIN], cst[C_F_MAX], u)
 
 
 def saturate(u, cst, out):
     """Write ``A clip(A^-1 u)`` (what the rotors make of u) into out (4,)."""
-    f = np.empty(4)
-    for i in range(4):
-        acc = 0.0
-        for j in range(4):
-            acc += cst[C_AINV + 4 * i + j] * u[j]
-        f[i] = min(max(acc, cst[C_F_MIN]), cst[C_F_MAX])
-    for i in range(4):
-        acc = 0.0
-        for j in range(4):
-            acc += cst[C_ALLOC + 4 * i + j] * f[j]
-        out[i] = acc
+    saturate_rotors(cst, C_AINV, C_ALLOC, cst[C_F_MIN], cst[C_F_MAX], u, out)
 
 
 def realizable(u, cst, out):
@@ -422,23 +400,7 @@ def realizable(u, cst, out):
 
 def yaw_interval(f_t, tx, ty, cst):
     """Return the tau_z range (lo, hi) keeping every rotor in range (lo > hi: none)."""
-    lo = -math.inf
-    hi = math.inf
-    f_min = cst[C_F_MIN]
-    f_max = cst[C_F_MAX]
-    for i in range(4):
-        base = (cst[C_ALPHA + i] * f_t + cst[C_BETA + 3 * i] * tx
-                + cst[C_BETA + 3 * i + 1] * ty)
-        bz = cst[C_BETA + 3 * i + 2]
-        if bz > 0.0:
-            lo = max(lo, (f_min - base) / bz)
-            hi = min(hi, (f_max - base) / bz)
-        elif bz < 0.0:
-            lo = max(lo, (f_max - base) / bz)
-            hi = min(hi, (f_min - base) / bz)
-        elif not f_min <= base <= f_max:
-            return math.inf, -math.inf
-    return lo, hi
+    return yaw_window(cst, C_ALPHA, C_BETA, cst[C_F_MIN], cst[C_F_MAX], f_t, tx, ty)
 
 
 def _row_violation_sum(f, a_f, lo_t, hi_t, shift):

@@ -254,6 +254,8 @@ class RotorInputSet:
         rp[R_BOX_HI:R_BOX_HI + 4] = math.inf
         rp[R_F_MIN] = self.f_min
         rp[R_F_MAX] = self.f_max
+        rp[R_ALPHA:R_ALPHA + 4] = self.alpha
+        rp[R_BETA:R_BETA + 12] = np.asarray(self.beta).reshape(12)
         rp[R_INV:R_INV + 16] = np.asarray(self._inv).reshape(16)
         rp[R_A:R_A + 16] = np.asarray(self._a).reshape(16)
         rp[R_NROWS] = self.rows
@@ -290,10 +292,12 @@ R_BOX_LO = 2       # 4: the box the command is clipped into (-inf: none)
 R_BOX_HI = 6       # 4
 R_F_MIN = 10       # rotor thrust range, N
 R_F_MAX = 11
-R_INV = 12         # 16: A^-1, row-major
-R_A = 28           # 16: A
-R_NROWS = 44       # projected rows
-R_ROWS = 45        # then 4 per row: g0, gx, gy, c
+R_ALPHA = 12       # 4: (A^-1)[i, 0]
+R_BETA = 16        # 4 x 3: (A^-1)[i, 1:4]
+R_INV = 28         # 16: A^-1, row-major
+R_A = 44           # 16: A
+R_NROWS = 60       # projected rows
+R_ROWS = 61        # then 4 per row: g0, gx, gy, c
 
 
 def _thrust_window(rp, s, tx, ty, f_lo, f_hi):
@@ -360,21 +364,7 @@ def allocate_attitude(u, rp, out):
     ty = ty * scale
     f_min = rp[R_F_MIN]
     f_max = rp[R_F_MAX]
-    z_lo = -math.inf
-    z_hi = math.inf
-    for i in range(4):
-        base = rp[R_INV + 4 * i] * f + rp[R_INV + 4 * i + 1] * tx + rp[R_INV + 4 * i + 2] * ty
-        bz = rp[R_INV + 4 * i + 3]
-        if bz > 0.0:
-            z_lo = max(z_lo, (f_min - base) / bz)
-            z_hi = min(z_hi, (f_max - base) / bz)
-        elif bz < 0.0:
-            z_lo = max(z_lo, (f_max - base) / bz)
-            z_hi = min(z_hi, (f_min - base) / bz)
-        elif not f_min <= base <= f_max:
-            z_lo = math.inf
-            z_hi = -math.inf
-            break
+    z_lo, z_hi = yaw_window(rp, R_ALPHA, R_BETA, f_min, f_max, f, tx, ty)
     z_lo = max(z_lo, rp[R_BOX_LO + 3])
     z_hi = min(z_hi, rp[R_BOX_HI + 3])
     tz = min(max(u[3], z_lo), z_hi) if z_lo <= z_hi else 0.5 * (z_lo + z_hi)
@@ -382,27 +372,66 @@ def allocate_attitude(u, rp, out):
     out[1] = tx
     out[2] = ty
     out[3] = tz
-    viol = 0.0
+    if rotor_excess(rp, R_ALPHA, R_BETA, f_min, f_max, out) > 0.0:
+        # rounding: the rotors' own clip, then the box
+        saturate_rotors(rp, R_INV, R_A, f_min, f_max, out, out)
+        for i in range(4):
+            out[i] = min(max(out[i], rp[R_BOX_LO + i]), rp[R_BOX_HI + i])
+
+
+def rotor_excess(v, i_alpha, i_beta, f_min, f_max, u):
+    """
+    Return the largest rotor-thrust violation of u (4,), N; 0 when realizable.
+
+    ``v[i_alpha + i]`` and ``v[i_beta + 3 i : i_beta + 3 i + 3]`` are row i
+    of A^-1 (the thrust share and the torque arms), as the filter's
+    constants and :func:`allocate_attitude`'s parameters hold them.
+    """
+    out = 0.0
     for i in range(4):
-        fi = (rp[R_INV + 4 * i] * f + rp[R_INV + 4 * i + 1] * tx
-              + rp[R_INV + 4 * i + 2] * ty + rp[R_INV + 4 * i + 3] * tz)
-        viol = max(viol, f_min - fi, fi - f_max)
-    if viol > 0.0:          # rounding: the rotors' own clip, then the box
-        fr = np.empty(4)
-        for i in range(4):
-            acc = 0.0
-            for j in range(4):
-                acc += rp[R_INV + 4 * i + j] * out[j]
-            fr[i] = min(max(acc, f_min), f_max)
-        for i in range(4):
-            acc = 0.0
-            for j in range(4):
-                acc += rp[R_A + 4 * i + j] * fr[j]
-            out[i] = min(max(acc, rp[R_BOX_LO + i]), rp[R_BOX_HI + i])
+        fi = (v[i_alpha + i] * u[0] + v[i_beta + 3 * i] * u[1]
+              + v[i_beta + 3 * i + 1] * u[2] + v[i_beta + 3 * i + 2] * u[3])
+        out = max(out, f_min - fi, fi - f_max)
+    return out
+
+
+def saturate_rotors(v, i_inv, i_alloc, f_min, f_max, u, out):
+    """Write ``A clip(A^-1 u)`` into out (4,; may be u): A^-1, A row-major in v."""
+    f = np.empty(4)
+    for i in range(4):
+        acc = 0.0
+        for j in range(4):
+            acc += v[i_inv + 4 * i + j] * u[j]
+        f[i] = min(max(acc, f_min), f_max)
+    for i in range(4):
+        acc = 0.0
+        for j in range(4):
+            acc += v[i_alloc + 4 * i + j] * f[j]
+        out[i] = acc
+
+
+def yaw_window(v, i_alpha, i_beta, f_min, f_max, f_t, tx, ty):
+    """Return the tau_z range (lo, hi) keeping every rotor in range (lo > hi: none)."""
+    lo = -math.inf
+    hi = math.inf
+    for i in range(4):
+        base = (v[i_alpha + i] * f_t + v[i_beta + 3 * i] * tx
+                + v[i_beta + 3 * i + 1] * ty)
+        bz = v[i_beta + 3 * i + 2]
+        if bz > 0.0:
+            lo = max(lo, (f_min - base) / bz)
+            hi = min(hi, (f_max - base) / bz)
+        elif bz < 0.0:
+            lo = max(lo, (f_max - base) / bz)
+            hi = min(hi, (f_min - base) / bz)
+        elif not f_min <= base <= f_max:
+            return math.inf, -math.inf
+    return lo, hi
 
 
 #: the kernels of this module, compiled with the filter's step
-KERNELS = ('_thrust_window', '_torque_fraction', 'allocate_attitude')
+KERNELS = ('_thrust_window', '_torque_fraction', 'allocate_attitude',
+           'rotor_excess', 'saturate_rotors', 'yaw_window')
 
 
 def _kernels():
