@@ -448,22 +448,8 @@ def double_array_coercion(names):
     call) tells the on-set callback to refuse it with that reason.
     """
     from rclpy.parameter import Parameter
-
-    def coerce(params):
-        coerce.wrong.clear()
-        out = []
-        for p in params:
-            if p.name in names and p.type_ != Parameter.Type.DOUBLE_ARRAY:
-                try:
-                    value = as_double_array(p.name, p.value)
-                except ParameterError as exc:
-                    coerce.wrong[p.name] = str(exc)
-                    value = [math.nan]
-                p = Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, value)
-            out.append(p)
-        return out
-    coerce.wrong = {}
-    return coerce
+    return _array_coercion(names, Parameter.Type.DOUBLE_ARRAY, as_double_array,
+                           [math.nan])
 
 
 def string_array_coercion(names):
@@ -477,18 +463,29 @@ def string_array_coercion(names):
     tells the on-set callback to refuse it with that reason.
     """
     from rclpy.parameter import Parameter
+    return _array_coercion(names, Parameter.Type.STRING_ARRAY, as_string_array, [''])
+
+
+def _array_coercion(names, array_type, convert, bad):
+    """
+    Return the pre-set callback of the two above: ``names`` made ``array_type``.
+
+    ``convert(name, value)`` gives the list or raises ParameterError, after
+    which the value is ``bad`` and the reason is in the callback's ``wrong``.
+    """
+    from rclpy.parameter import Parameter
 
     def coerce(params):
         coerce.wrong.clear()
         out = []
         for p in params:
-            if p.name in names and p.type_ != Parameter.Type.STRING_ARRAY:
+            if p.name in names and p.type_ != array_type:
                 try:
-                    value = as_string_array(p.name, p.value)
+                    value = convert(p.name, p.value)
                 except ParameterError as exc:
                     coerce.wrong[p.name] = str(exc)
-                    value = ['']
-                p = Parameter(p.name, Parameter.Type.STRING_ARRAY, value)
+                    value = list(bad)
+                p = Parameter(p.name, array_type, value)
             out.append(p)
         return out
     coerce.wrong = {}
