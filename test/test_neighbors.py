@@ -14,7 +14,7 @@ from quad_cbf_ros.core.filter.barriers import ecbf_coefficients, flat_derivative
 from quad_cbf_ros.core.filter.neighbors import neighbor_state, Neighbors, NeighborState
 from quad_cbf_ros.core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
 from quad_cbf_ros.core.model.plant import Plant
-from quad_cbf_ros.core.scenarios.controllers import PDTracker
+from quad_cbf_ros.core.scenarios.controllers import PDTracker, WaypointReference
 
 BOX = SafeBox((-6.0, -6.0, 0.0), (6.0, 6.0, 6.0))
 D = 1.0
@@ -150,16 +150,9 @@ def test_bad_neighbor_configuration_and_states_are_refused():
                                                  neighbors=[None])
 
 
-class _Line:
-    """From a to b in T seconds at constant speed, then hold."""
-
-    def __init__(self, a, b, duration_s):
-        self.a, self.b, self.T = np.array(a, float), np.array(b, float), duration_s
-
-    def __call__(self, t):
-        k = min(t / self.T, 1.0)
-        vel = (self.b - self.a) / self.T if t < self.T else np.zeros(3)
-        return self.a + k * (self.b - self.a), vel, np.zeros(3)
+def _line(a, b, duration_s):
+    """Return the path from a to b (3 each, m) in duration_s at constant speed, then hold."""
+    return WaypointReference((*a, *b), float(np.linalg.norm(np.subtract(b, a))) / duration_s)
 
 
 def _fly(refs, cfgs, steps=900, filtered=(True, True)):
@@ -190,10 +183,10 @@ def _fly(refs, cfgs, steps=900, filtered=(True, True)):
     return least, statuses, xs
 
 
-HEAD_ON = [_Line((-4.0, 0.05, 3.0), (4.0, 0.05, 3.0), 6.0),
-           _Line((4.0, -0.05, 3.0), (-4.0, -0.05, 3.0), 6.0)]
-CROSSING = [_Line((-4.0, 0.0, 3.0), (4.0, 0.0, 3.0), 5.0),
-            _Line((0.0, -4.0, 3.1), (0.0, 4.0, 3.1), 5.0)]
+HEAD_ON = [_line((-4.0, 0.05, 3.0), (4.0, 0.05, 3.0), 6.0),
+           _line((4.0, -0.05, 3.0), (-4.0, -0.05, 3.0), 6.0)]
+CROSSING = [_line((-4.0, 0.0, 3.0), (4.0, 0.0, 3.0), 5.0),
+            _line((0.0, -4.0, 3.1), (0.0, 4.0, 3.1), 5.0)]
 
 
 @pytest.mark.parametrize('refs', [HEAD_ON, CROSSING], ids=['head_on', 'crossing'])
@@ -203,7 +196,7 @@ def test_two_filtered_vehicles_keep_their_distance(refs):
     assert least >= D - 1e-3
     assert all(s in (FilterStatus.PASS_THROUGH, FilterStatus.ACTIVE) for s in statuses)
     for x, r in zip(xs, refs):          # both got past each other to their goals
-        assert np.linalg.norm(x[0:3] - r.b) < 0.5
+        assert np.linalg.norm(x[0:3] - r.waypoints_m[3:6]) < 0.5
     # the control: the same paths without the barrier come closer than D
     plain = FilterConfig(box=BOX, disturbance_observer=True)
     least_plain = _fly(refs, [plain, plain], steps=600,

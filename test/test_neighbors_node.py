@@ -26,7 +26,7 @@ from nav_msgs.msg import Odometry  # noqa: E402
 from quad_cbf_ros.core.model.dynamics import State  # noqa: E402
 from quad_cbf_ros.core.model.plant import Plant  # noqa: E402
 from quad_cbf_ros.core.model.vehicle import VehicleParams  # noqa: E402
-from quad_cbf_ros.core.scenarios.controllers import PDTracker  # noqa: E402
+from quad_cbf_ros.core.scenarios.controllers import PDTracker, WaypointReference  # noqa: E402
 from quad_cbf_ros.nodes import cbf_filter_node  # noqa: E402
 from quad_cbf_ros.nodes.cbf_filter_node import NeighborTrack  # noqa: E402
 from quad_cbf_ros.nodes.common import ns_to_stamp, ParameterError, state_to_odometry  # noqa: E402
@@ -426,16 +426,9 @@ def test_a_close_neighbor_makes_the_filter_act(ctx):
         g.close()
 
 
-class _Line:
-    """A PD reference from a to b in T seconds at constant speed, then hold."""
-
-    def __init__(self, a, b, duration_s):
-        self.a, self.b, self.T = np.array(a, float), np.array(b, float), duration_s
-
-    def __call__(self, t):
-        k = min(t / self.T, 1.0)
-        vel = (self.b - self.a) / self.T if t < self.T else np.zeros(3)
-        return self.a + k * (self.b - self.a), vel, np.zeros(3)
+def _line(a, b, duration_s):
+    """Return the path from a to b (3 each, m) in duration_s at constant speed, then hold."""
+    return WaypointReference((*a, *b), float(np.linalg.norm(np.subtract(b, a))) / duration_s)
 
 
 def test_two_filter_nodes_flying_head_on_keep_their_separation(ctx):
@@ -448,8 +441,8 @@ def test_two_filter_nodes_flying_head_on_keep_their_separation(ctx):
     vehicles at 100 Hz, 6 s: they go round each other to their goals.
     """
     D = 1.0
-    refs = {'/quad1': _Line((-2.5, 0.05, 3.0), (2.5, 0.05, 3.0), 5.0),
-            '/quad2': _Line((2.5, -0.05, 3.0), (-2.5, -0.05, 3.0), 5.0)}
+    refs = {'/quad1': _line((-2.5, 0.05, 3.0), (2.5, 0.05, 3.0), 5.0),
+            '/quad2': _line((2.5, -0.05, 3.0), (-2.5, -0.05, 3.0), 5.0)}
     g = Graph(ctx, {'/quad1': [Parameter('neighbors.odom_topics', value=['/quad2/odom'])],
                     '/quad2': [Parameter('neighbors.odom_topics', value=['/quad1/odom'])]})
     try:
@@ -472,7 +465,7 @@ def test_two_filter_nodes_flying_head_on_keep_their_separation(ctx):
             assert [nb.status for nb in node._neighbors] == ['fresh']
         # they got past each other (the nominal's lines cross at t = 2.5 s)
         for ns, r in refs.items():
-            assert np.linalg.norm(xs[ns][0:3] - r.b) < 0.5
+            assert np.linalg.norm(xs[ns][0:3] - r.waypoints_m[3:6]) < 0.5
     finally:
         g.close()
     # the control: the nominal alone
