@@ -137,13 +137,18 @@ def _messages(states, period_ns, first_ns, count):
     return out
 
 
-def run_latency(rate_hz, duration_s, states, target='filter'):
+def run_latency(rate_hz, duration_s, states, target='filter', burst=False,
+                drain_s=5.0, quiet_s=1.0):
     """
     Drive ``target`` (a LATENCY_TARGETS name) in its own process; return its figures.
 
     The probe publishes pre-serialised odometry and nominal commands on the
     same QoS as the nodes, blocks in ``spin_once`` until the next send is
-    due, and timestamps every answer in its callback.
+    due, and timestamps every answer in its callback. ``burst``: publish
+    all ``rate_hz * duration_s`` pairs back to back (stamped ``1 / rate_hz``
+    apart) instead: what the queues absorb, whatever the machine's speed.
+    After the warm-up and after the last send it waits for the answers, up
+    to ``drain_s``, until none came for ``quiet_s``.
     """
     import rclpy
     from geometry_msgs.msg import WrenchStamped
@@ -151,9 +156,14 @@ def run_latency(rate_hz, duration_s, states, target='filter'):
     from quad_cbf_ros.nodes.common import COMMAND_QOS, make_executor, ODOM_QOS
     from quad_cbf_ros.orchestrator import ros_environment, stop_process_group
 
+    from quad_cbf_ros.nodes.cdr import parse_wrench
+
     namespace = f'/bench_{target}'
     env = ros_environment()
     log = tempfile.NamedTemporaryFile(prefix=f'{target}_', suffix='.log', delete=False)
+    # the node's own counts (commands taken, answers published) on its way out
+    stats_file = log.name[:-4] + '.stats.json'
+    env['QUAD_CBF_STATS_FILE'] = stats_file
     proc = subprocess.Popen(_target_argv(target, namespace), env=env, stdout=log,
                             stderr=subprocess.STDOUT, start_new_session=True)
     context = rclpy.Context()
@@ -170,19 +180,23 @@ def run_latency(rate_hz, duration_s, states, target='filter'):
     received = []                       # (stamp_ns, arrival perf_counter_ns)
     clock = time.perf_counter_ns
 
+    bad = []                            # stamps of answers that are not finite
+
     def on_safe(data):
         t = clock()
         sec, nanosec = _STAMP.unpack_from(data, 4)
         received.append((sec * 1_000_000_000 + nanosec, t))
+        if not all(np.isfinite(parse_wrench(data)[3])):
+            bad.append(received[-1][0])
 
     odom_pub = node.create_publisher(Odometry, 'odom', ODOM_QOS)
     cmd_pub = node.create_publisher(WrenchStamped, 'wrench_nominal', COMMAND_QOS)
     node.create_subscription(WrenchStamped, 'wrench_safe', on_safe, COMMAND_QOS, raw=True)
 
-    def send(batch, t0, record):
+    def send(batch, t0, record, paced=True):
         for k, (odom, cmd) in enumerate(batch):
             due = t0 + k * period_ns
-            while True:                 # block in the executor until the send is due
+            while paced:                # block in the executor until the send is due
                 left = due - clock()
                 if left <= 0:
                     break
@@ -191,6 +205,17 @@ def run_latency(rate_hz, duration_s, states, target='filter'):
             if record:
                 sent[k] = clock()
             cmd_pub.publish(cmd)
+
+    def drain_answers(count, since_ns):
+        # wait for the answers: all ``count`` of them, or until none came for
+        # quiet_s (the node is idle then: the next batch meets no backlog,
+        # and stopping it cuts no step short), at most drain_s
+        drain = time.monotonic() + drain_s
+        while len(received) < count and time.monotonic() < drain:
+            ex.spin_once(timeout_sec=0.01)
+            last = received[-1][1] if received else since_ns
+            if clock() - last > quiet_s * 1e9:
+                break
 
     try:
         end = time.monotonic() + 60
@@ -204,18 +229,15 @@ def run_latency(rate_hz, duration_s, states, target='filter'):
         while time.monotonic() < settle:
             ex.spin_once(timeout_sec=0.05)
         send(warm, clock(), False)
-        settle = time.monotonic() + 0.2
-        while time.monotonic() < settle:
-            ex.spin_once(timeout_sec=0.05)
+        drain_answers(WARMUP_MESSAGES, clock())
+        warm_answers = len(received)
         received.clear()
         pids = child_pids(proc.pid)
         cpu0 = sum(cpu_seconds(p) for p in pids)
-        wall0 = time.monotonic()
-        send(msgs, clock() + period_ns, True)
+        wall0, wall0_ns = time.monotonic(), clock()
+        send(msgs, clock() + period_ns, True, paced=not burst)
         wall = time.monotonic() - wall0
-        drain = time.monotonic() + 2.0
-        while len(received) < n and time.monotonic() < drain:
-            ex.spin_once(timeout_sec=0.01)
+        drain_answers(n, wall0_ns)
         cpu1 = sum(cpu_seconds(p) for p in child_pids(proc.pid))
     finally:
         node.destroy_node()
@@ -226,13 +248,56 @@ def run_latency(rate_hz, duration_s, states, target='filter'):
     stamps = [s for s, _ in received if s in index]
     lat = [(t - sent[index[s]]) * 1e-6 for s, t in received if s in index]
     reordered = int(np.sum(np.diff(stamps) <= 0)) if len(stamps) > 1 else 0
+    got = np.zeros(n, dtype=bool)
+    got[[index[s] for s in stamps]] = True
+    arrivals = np.array([t for s, t in received if s in index], dtype=np.int64)
     out = {'target': target, 'rate_hz': rate_hz, 'duration_s': duration_s, 'sent': n,
-           'received': len(stamps), 'lost': n - len(set(stamps)),
+           'burst': burst, 'received': len(stamps), 'lost': n - len(set(stamps)),
+           'duplicates': len(stamps) - len(set(stamps)),
+           'unknown_stamps': sum(1 for s, _ in received if s not in index),
            'reordered': reordered, 'publish_wall_s': wall, 'achieved_rate_hz': n / wall,
-           'cpu_percent': 100.0 * (cpu1 - cpu0) / wall, 'node_log': log.name}
+           'cpu_percent': 100.0 * (cpu1 - cpu0) / wall, 'node_log': log.name,
+           # where answers went missing: (first send index, count) of each run
+           'lost_runs': _runs(~got),
+           # the probe's own stalls (a send later than due) and the longest
+           # silence between answers, both ms
+           'max_send_late_ms': float(np.max(np.diff(sent)) * 1e-6 - 1e3 / rate_hz)
+           if n > 1 else float('nan'),
+           'max_answer_gap_ms': float(np.max(np.diff(arrivals)) * 1e-6)
+           if len(arrivals) > 1 else float('nan')}
     out.update(_stats(lat))
     out['filter_cpu_percent'] = out['cpu_percent']      # the key the tests read
+    out['non_finite_answers'] = len(bad)
+    out['node_counts'] = _read_counts(stats_file)
+    # where what was lost went missing: before the node took it (its input
+    # queue overflowed) or after it answered (the probe's queue)
+    c = out['node_counts']
+    if c is not None and 'published' in c:
+        out['node_published'] = c['published'] - warm_answers
+        out['lost_after_node'] = out['node_published'] - len(received)
+        if 'commands' in c:
+            taken = (c['commands'] + c.get('late_command', 0)
+                     + c.get('rejected_command', 0) - WARMUP_MESSAGES)
+            out['lost_before_node'] = n - taken
     return out
+
+
+def _read_counts(path):
+    """Return the ``counts`` a node wrote to its stats file, or None."""
+    try:
+        with open(path, encoding='utf-8') as fh:
+            return json.load(fh).get('counts')
+    except (OSError, ValueError):
+        return None
+    finally:
+        if os.path.exists(path):
+            os.unlink(path)
+
+
+def _runs(mask):
+    """Return [first, length] of each run of True in a boolean array."""
+    idx = np.flatnonzero(np.diff(np.concatenate(([0], mask.astype(np.int8), [0]))))
+    return [[int(a), int(b - a)] for a, b in zip(idx[::2], idx[1::2])]
 
 
 def make_states():

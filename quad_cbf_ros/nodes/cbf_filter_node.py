@@ -722,6 +722,7 @@ def make_node(**node_kwargs):
             self._answered = -1                 # newest odom stamp answered
             self._silence_answered = -1         # ... by the watchdog
             self._silent = False                # answering for a silent controller
+            self._in_step = False               # between taking a command and answering it
             self._times = deque(maxlen=2000)
             self._diag_count = 0
             self._last = None                        # last FilterResult
@@ -1154,7 +1155,7 @@ def make_node(**node_kwargs):
 
         def _answer_silence(self, stamp, x):
             """Publish the filtered built-in hover command for odometry ``stamp``."""
-            self._bump('no_command')
+            self._in_step = True                # _emit counts it as 'no_command'
             self._warn('no_command', 'no nominal command for '
                        f"{self._settings['command_timeout_s']} s: answering with the "
                        'filtered built-in level-and-hover controller')
@@ -1195,6 +1196,7 @@ def make_node(**node_kwargs):
             return open_loop_hover(veh, q)
 
         def _process(self, header, u0, stamp):
+            self._in_step = True
             self._bump('commands')
             self._answered = max(self._answered, stamp)
             found = self._state_for(stamp)
@@ -1240,6 +1242,7 @@ def make_node(**node_kwargs):
             self._last_safe = cmd
             self._bump(status)
             self._bump('published')
+            self._in_step = False
             if result is not None:
                 self._times.append(result.solve_time_s)
                 if result.disturbance_beyond_authority:
@@ -1276,6 +1279,9 @@ def make_node(**node_kwargs):
 
         def close(self):
             """Write the publish counts if the orchestrator asked for them."""
+            # a stop (SIGINT) that came between taking a command and
+            # publishing its answer: that one command went unanswered
+            self.counts['stopped_mid_step'] = int(self._in_step)
             write_stats(self, {self._pub.topic_name: self.counts['published'],
                                self._status_pub.topic_name: self.counts['published'],
                                self._diag_pub.topic_name: self._diag_count,
