@@ -33,13 +33,15 @@ import math
 import numpy as np
 import pytest
 from quad_cbf_ros.core.filter.barriers import SafeBox
-from quad_cbf_ros.core.filter.recovery import BackupController
+from quad_cbf_ros.core.filter.recovery import BackupController, PredictiveBackup
 from quad_cbf_ros.core.filter.rotor_set import RotorInputSet
 from quad_cbf_ros.core.model.plant import Plant
 from quad_cbf_ros.core.model.rotation import quaternion_from_rotvec, quaternion_multiply
 from quad_cbf_ros.core.model.vehicle import IF750A, perturbed_vehicle
 
 N_VEHICLES = 250
+#: vehicles drawn for each of the predictive recovery's other variants
+N_VARIANT_VEHICLES = 60
 LAGS_S = (0.0, 0.03)
 CONTROL_HZ = 200.0
 SUBSTEPS = 5                      # RK4 at 1 kHz
@@ -102,14 +104,20 @@ def outside_m(r, box=BOX):
     return float(np.linalg.norm(np.maximum(lo - r, 0.0) + np.maximum(r - hi, 0.0)))
 
 
-def fly(vehicle, x0, box=BOX, duration_s=DURATION_S):
+def fly(vehicle, x0, box=BOX, duration_s=DURATION_S, variant=None):
     """
     Fly the backup alone from x0; return what the checks need.
 
     The command is the backup's (no force estimate) made realizable as the
-    filter's ``_admissible`` makes it on rotors.
+    filter's ``_admissible`` makes it on rotors. ``variant``: one of
+    :data:`PredictiveBackup.VARIANTS` (default: the default law).
     """
-    backup = BackupController(vehicle, box)
+    if variant is None:
+        backup = BackupController(vehicle, box)
+    else:
+        turn, f, i, eta = variant
+        backup = BackupController(vehicle, box, turn_gain_rps=turn, authority_floor=f,
+                                  inverted_floor=i, authority_margin=eta)
     rotors = RotorInputSet(vehicle)
     dt = 1.0 / CONTROL_HZ
     plant = Plant(vehicle, 'rotors', dt / SUBSTEPS)
@@ -136,7 +144,7 @@ def fly(vehicle, x0, box=BOX, duration_s=DURATION_S):
             'yaw_rate': abs(float(x[12])), 'yaw_rate0': abs(float(x0[12]))}
 
 
-def campaign(n_vehicles=N_VEHICLES, seed=SEED):
+def campaign(n_vehicles=N_VEHICLES, seed=SEED, variant=None):
     """Return one flight record per drawn vehicle and lag, with its draw."""
     rng = np.random.default_rng(seed)
     out = []
@@ -145,7 +153,7 @@ def campaign(n_vehicles=N_VEHICLES, seed=SEED):
         x0 = draw_start(rng)
         for lag in LAGS_S:
             vehicle = replace(drawn, motor_time_constant_s=lag)
-            rec = fly(vehicle, x0)
+            rec = fly(vehicle, x0, variant=variant)
             rec.update(index=i, lag_s=lag, vehicle=vehicle, x0=x0)
             out.append(rec)
     return out
@@ -199,3 +207,12 @@ def test_backup_reaches_a_hover_inside_without_chattering(flights):
     bad = [r for r in flights if failures(r)]
     assert not bad, (f'{len(bad)} of {len(flights)} flights fail; first: '
                      + '; '.join(_describe(r) for r in bad[:5]))
+
+
+@pytest.mark.parametrize('variant', PredictiveBackup.VARIANTS[1:])
+def test_every_predictive_variant_reaches_a_hover_without_chattering(variant):
+    """The predictive recovery's other laws meet the same checks (fewer draws)."""
+    flights = campaign(N_VARIANT_VEHICLES, variant=variant)
+    bad = [r for r in flights if failures(r)]
+    assert not bad, (f'variant {variant}: {len(bad)} of {len(flights)} flights fail; '
+                     'first: ' + '; '.join(_describe(r) for r in bad[:5]))

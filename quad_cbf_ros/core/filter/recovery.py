@@ -83,7 +83,8 @@ class BackupController:
       thrust from 120 deg): rotors make torque only with thrust, and an
       inverted vehicle must turn over fast;
     * attitude in two loops scaled to the vehicle: the body rate asked for
-      turns z_B toward a_d at ``att_gain_rps`` times the angle, but never
+      turns z_B toward a_d at ``att_gain_rps`` times the angle (beyond
+      30 deg growing at ``turn_gain_rps``), but never
       faster than the vehicle can stop at the end, ``sqrt(2 eta alpha
       theta)`` with ``alpha`` the angular acceleration the rotors make about
       the turning axis at the thrust (``eta = authority_margin``) and the
@@ -111,7 +112,8 @@ class BackupController:
     def __init__(self, vehicle, box, kp=2.0, kv=6.0, inset_m=0.3,
                  max_tilt_rad=math.radians(45.0), authority_floor=0.5,
                  att_gain_rps=7.5, rate_gain_rps=18.0, authority_margin=0.5,
-                 tilt_ramp=0.25, reference=None, inverted_floor=1.0):
+                 tilt_ramp=0.25, reference=None, inverted_floor=1.0,
+                 turn_gain_rps=None):
         """
         Keep the gains (1/s^2, 1/s), the box and the vehicle.
 
@@ -119,7 +121,13 @@ class BackupController:
         replacing the box's closest point (a polygon fence, obstacles:
         :meth:`.safe_set.SafeSet.nearest_safe_point` of the set shrunk by
         the inset). ``inverted_floor``: the thrust floor beyond 120 deg of
-        attitude error, times the hover thrust.
+        attitude error, times the hover thrust. ``turn_gain_rps``: the
+        attitude gain beyond 30 deg of error (default ``att_gain_rps``):
+        the body rate asked for is ``att_gain_rps theta`` up to 30 deg and
+        grows at ``turn_gain_rps`` beyond, so a turn-over can be faster
+        while the loop near level keeps the gain that is stable with the
+        motor lag (an outer gain near the rate loop's, 18 rad/s, circles
+        about the hover with a 30 ms lag).
         """
         self.vehicle = vehicle
         self._reference = reference
@@ -132,6 +140,7 @@ class BackupController:
         self._ramp = float(tilt_ramp) * vehicle.gravity_mps2
         self._floor = authority_floor * vehicle.hover_thrust_n
         self._k_att, self._k_w = float(att_gain_rps), float(rate_gain_rps)
+        self._k_turn = float(att_gain_rps if turn_gain_rps is None else turn_gain_rps)
         self._eta = float(authority_margin)
         self._delay = (max(vehicle.motor_time_constant_s, self.MIN_LAG_S)
                        + self.CONTROL_PERIOD_S)
@@ -177,6 +186,7 @@ class BackupController:
         bp[B_LO:B_LO + 3] = self._lo
         bp[B_HI:B_HI + 3] = self._hi
         bp[B_INVERTED] = self._inverted
+        bp[B_KTURN] = self._k_turn
         bp[B_NROWS] = len(self._rows)
         bp[B_ROWS:] = np.asarray(self._rows, dtype=float).reshape(-1)
         return bp
@@ -239,8 +249,9 @@ B_HOVER = 20       # m G, N
 B_LO = 21          # 3: the box shrunk by the inset (reference without one)
 B_HI = 24          # 3
 B_INVERTED = 27    # the floor beyond 120 deg, times the hover thrust
-B_NROWS = 28       # projected rotor rows
-B_ROWS = 29        # then 4 per row: g0, gx, gy, c
+B_KTURN = 28       # turn_gain_rps: the attitude gain beyond 30 deg
+B_NROWS = 29       # projected rotor rows
+B_ROWS = 30        # then 4 per row: g0, gx, gy, c
 
 
 def torque_authority(bp, f_t, tx, ty):
@@ -352,7 +363,7 @@ def backup_law(x, force, has_force, ref, has_ref, bp, out):
     j_e = jx * ex * ex + jy * ey * ey
     alpha = bp[B_ETA] * min(torque_authority(bp, f_auth, ex, ey),
                             1e6) / max(j_e, 1e-12)
-    w_d = bp[B_KATT] * theta
+    w_d = bp[B_KATT] * theta + (bp[B_KTURN] - bp[B_KATT]) * max(theta - _RAD30, 0.0)
     if alpha > 0.0:
         # at most the braking curve with the delay d: w (d + w / (2
         # alpha)) = theta
@@ -456,20 +467,28 @@ class PredictiveBackup:
     the box's reference, not a polygon's or an obstacle's.
     """
 
-    #: (att_gain_rps, authority_floor, inverted_floor) of the variants: the
-    #: default law first; a faster attitude loop; and with it a turn-over
-    #: at a quarter of the hover thrust, with the floor at 0.5 or 0.1 x
-    #: hover (an inverted vehicle near a face pushes itself out with the
-    #: hover thrust, one near the floor falls with too little)
-    VARIANTS = ((7.5, 0.5, 1.0), (12.0, 0.5, 1.0), (12.0, 0.5, 0.25),
-                (12.0, 0.1, 0.25))
+    #: (turn_gain_rps, authority_floor, inverted_floor, authority_margin) of
+    #: the variants, all with the default law's attitude gain near level:
+    #: the default law first; then turn-overs at 35 or 25 rad/s per rad
+    #: beyond 30 deg that plan their stop on 0.8 of the angular
+    #: acceleration the rotors make, with the thrust floor at 0.5, 0.25 or
+    #: 0.05 x hover and the inverted floor at a quarter or a tenth of it (an
+    #: inverted vehicle near a face pushes itself out with the hover thrust,
+    #: one near the floor falls with too little). Chosen by
+    #: ``bench/recovery_variants.py`` (a greedy choice among 160 laws by the
+    #: excursion predicted from the starts that left the box in the
+    #: campaigns of seeds 1 and 7, among the laws that pass
+    #: test/test_recovery_stability.py's checks)
+    VARIANTS = ((7.5, 0.5, 1.0, 0.5), (35.0, 0.5, 0.25, 0.8), (35.0, 0.25, 0.1, 0.8),
+                (25.0, 0.05, 0.25, 0.8))
 
     def __init__(self, vehicle, box, control_period_s=0.005, horizon_s=1.5,
                  physics_dt_s=0.001, every_steps=10, hysteresis_m=1e-3):
         """Build the variants for ``vehicle`` in ``box`` (the filter's)."""
-        self.variants = [BackupController(vehicle, box, att_gain_rps=a,
-                                          authority_floor=f, inverted_floor=i)
-                         for a, f, i in self.VARIANTS]
+        self.variants = [BackupController(vehicle, box, turn_gain_rps=turn,
+                                          authority_floor=f, inverted_floor=i,
+                                          authority_margin=eta)
+                         for turn, f, i, eta in self.VARIANTS]
         self.vehicle = vehicle
         self.rotors = RotorInputSet(vehicle)
         n_sub = max(1, int(round(control_period_s / physics_dt_s)))
