@@ -114,6 +114,8 @@
     recovery: 'backup'
     # With recovery 'backup' and a box fence: choose the backup law among its variants by flying each ahead on the model (true), or the default law alone (false).
     predictive_recovery: true
+    # With the predictive recovery and a box fence: refuse a filtered command from which no backup keeps the vehicle in the box on the model, and fly the backup instead (true; up to eight rollouts a step), or not (false).
+    gatekeeper: false
     # Odometry older than this (node clock, s) is stale (> 0).
     state_timeout_s: 0.1
     # Command when the state is stale: 'level_hover' (zero torque, thrust m g / cos(last tilt)), 'zero_thrust' or 'hold_last'.

@@ -220,6 +220,7 @@ BAD_PARAMETERS = [
      'obstacles.cylinders_m: expected a multiple of 3'),
     ('vehicle.radius_m', -0.1, 'vehicle.radius_m: expected a value >= 0'),
     ('vehicle.radius_m', 5.0, 'vehicle.radius_m: a radius plus margin'),
+    ('gatekeeper', 'yes', 'gatekeeper'),
 ]
 
 
@@ -237,6 +238,19 @@ def test_bad_parameters_refuse_start(ctx, name, value, needle):
     text = str(err.value)
     assert needle in text
     assert '\n' not in text          # one clear line
+
+
+@pytest.mark.parametrize('others, needle', [
+    ([Parameter('predictive_recovery', value=False)],
+     'gatekeeper: needs recovery backup and predictive_recovery true'),
+    ([Parameter('obstacles.spheres_m', value=[1.0, 1.0, 2.0, 0.3])],
+     'gatekeeper: needs the box fence'),
+])
+def test_a_gatekeeper_without_what_it_needs_refuses_start(ctx, others, needle):
+    with pytest.raises(ParameterError) as err:
+        cbf_filter_node.make_node(context=ctx, parameter_overrides=fenced(
+            Parameter('gatekeeper', value=True), *others))
+    assert f'parameter {needle}' in str(err.value)
 
 
 @pytest.mark.parametrize('name, value, needle', BAD_PARAMETERS)

@@ -193,6 +193,10 @@ PARAMETERS = {
                                                     'choose the backup law among its variants '
                                                     'by flying each ahead on the model (true), '
                                                     'or the default law alone (false).'),
+    'gatekeeper': (_F.gatekeeper, 'With the predictive recovery and a box fence: refuse a '
+                                  'filtered command from which no backup keeps the vehicle '
+                                  'in the box on the model, and fly the backup instead '
+                                  '(true; up to eight rollouts a step), or not (false).'),
     'state_timeout_s': (0.1, 'Odometry older than this (node clock, s) is stale (> 0).'),
     'stale_fallback': ('level_hover', "Command when the state is stale: 'level_hover' "
                                       '(zero torque, thrust m g / cos(last tilt)), '
@@ -428,7 +432,8 @@ def settings_from_parameters(values):
             disturbance_noise_sigmas=as_float('disturbance.noise_sigmas',
                                               v['disturbance.noise_sigmas']),
             recovery=as_str('recovery', v['recovery']),
-            predictive_recovery=as_bool('predictive_recovery', v['predictive_recovery']))
+            predictive_recovery=as_bool('predictive_recovery', v['predictive_recovery']),
+            gatekeeper=as_bool('gatekeeper', v['gatekeeper']))
     except ParameterError:
         raise
     except ValueError as exc:
@@ -716,7 +721,7 @@ def make_node(**node_kwargs):
                            'rejected_command': 0, 'unmatched': 0,
                            'param_rejected': 0, 'rescued': 0,
                            'disturbance_beyond_authority': 0,
-                           'outside_safe_set': 0, 'late_command': 0}
+                           'outside_safe_set': 0, 'late_command': 0, 'gated': 0}
             self._window = dict.fromkeys(self.counts, 0)   # since last /diagnostics
             self._last_cmd_wall = None          # wall time of the last command
             self._answered = -1                 # newest odom stamp answered
@@ -1222,6 +1227,7 @@ def make_node(**node_kwargs):
                 cmd = result.command
                 status = result.status.value
                 self._bump('rescued', int(result.rescued))
+                self._bump('gated', int(result.gated))
                 if result.status in (FilterStatus.RELAXED, FilterStatus.FALLBACK):
                     self._warn(status, f'filter {status}: slack {result.slack_m:.3g} m, '
                                        f'the CBF guarantee is off for this step')

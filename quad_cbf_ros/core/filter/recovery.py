@@ -390,9 +390,13 @@ def backup_law(x, force, has_force, ref, has_ref, bp, out):
 
 
 def backup_rollout(x0, f0, force, has_force, bp, rp, mp, powers, lagged,
-                   rotors, n_steps, lo, hi):
+                   rotors, n_steps, lo, hi, first, has_first):
     """
     Fly the backup law alone from x0 (13,); return (worst distance out, steps).
+
+    With ``has_first``, the first control period flies the command
+    ``first`` (4,) instead of the law (the gatekeeper's candidate: this
+    command, then the backup).
 
     The prediction of :class:`PredictiveBackup`: ``n_steps`` control
     periods, each the law (:func:`backup_law`, the box's reference) made
@@ -416,7 +420,11 @@ def backup_rollout(x0, f0, force, has_force, bp, rp, mp, powers, lagged,
     worst = 0.0
     n_sub = powers.shape[0]
     for k in range(n_steps):
-        backup_law(xa, force, has_force, ref, False, bp, u)
+        if has_first and k == 0:
+            for i in range(4):
+                u[i] = first[i]
+        else:
+            backup_law(xa, force, has_force, ref, False, bp, u)
         if rotors:
             allocate_attitude(u, rp, ua)
             x, f = rk4_rotors(xa, f, ua, powers, mp, lagged)
@@ -511,28 +519,42 @@ class PredictiveBackup:
         #: how many choices (rounds of rollouts) were made
         self.choices = 0
         self._force = np.zeros(3)
+        self._first = np.zeros(4)
 
     def restart(self):
         """Choose again, from the default law, on the next call (a recovery begins)."""
         self._since = self.every_steps
         self.choice = 0
 
-    def predict(self, x, last_command, force_n=None, rotors=True):
-        """Return the predicted worst distance out (m) of each variant from x."""
+    def predict(self, x, last_command, force_n=None, rotors=True, first=None,
+                until_m=None):
+        """
+        Return the predicted worst distance out (m) of each variant from x.
+
+        ``first`` (4,): fly this command for the first control period, then
+        each variant. ``until_m``: stop at the first variant predicted to
+        leave by no more than this (the list is then shorter).
+        """
         x = np.ascontiguousarray(x, dtype=float)
         f0 = np.clip(self.rotors.thrusts(last_command), self.rotors.f_min,
                      self.rotors.f_max)
         has_force = force_n is not None
         if has_force:
             self._force[:] = force_n
+        has_first = first is not None
+        if has_first:
+            self._first[:] = first
         k = _kernels()
         mp = self._mp_rotors if rotors else self._mp_hold
         out = []
         for ctl in self.variants:
             worst, _ = k.backup_rollout(x, f0, self._force, has_force, ctl._bp,
                                         self._rp, mp, self._powers, self._lagged,
-                                        rotors, self._n, self._lo, self._hi)
+                                        rotors, self._n, self._lo, self._hi,
+                                        self._first, has_first)
             out.append(worst)
+            if until_m is not None and worst <= until_m:
+                break
         return out
 
     def __call__(self, x, last_command, force_n=None, rotors=True):

@@ -184,7 +184,7 @@ torque) in ``max_residual``. With both options off (the default) the QP,
 its rows and the step are exactly as above.
 """
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 import enum
 from functools import cached_property
 import itertools
@@ -231,7 +231,8 @@ class FilterStatus(enum.Enum):
 
     PASS_THROUGH: the nominal met every row and went out unchanged;
     ACTIVE: the QP's answer, verified on the true rows (guarantee holds);
-    RELAXED: no command meets every row, the guarantee is off for the step;
+    RELAXED: no command meets every row (or the gatekeeper flies a backup
+    that does not), the guarantee is off for the step;
     FALLBACK: the solver failed, the least-violating fallback went out.
     """
 
@@ -358,6 +359,16 @@ class FilterConfig:
         included (:class:`.recovery.PredictiveBackup`, 1.5 s ahead, chosen
         again every 10 steps of a recovery): the one predicted to leave the
         box least. False: the default law alone.
+    gatekeeper : bool
+        With the predictive recovery: on every step that meets the rows,
+        fly the filtered command for one control period and then each
+        backup variant on the filter's model (1.5 s ahead); if none keeps
+        the vehicle within 1 mm of the box while a backup flown from the
+        state now leaves it by at least 1 mm less, refuse the command and
+        fly that backup's command instead (``FilterResult.gated``; status
+        active if it meets every row, else relaxed). Off by default: each
+        check flies one to eight rollouts (on the rotor spiral a step
+        costs a median of about 0.2 ms with it).
 
     """
 
@@ -391,6 +402,7 @@ class FilterConfig:
     disturbance_noise_sigmas: float = 3.0
     recovery: str = 'backup'
     predictive_recovery: bool = True
+    gatekeeper: bool = False
     geofence: Geofence = field(default_factory=Geofence)
     obstacles: Obstacles = field(default_factory=Obstacles)
     neighbors: Neighbors = field(default_factory=Neighbors)
@@ -437,6 +449,16 @@ class FilterConfig:
         if not isinstance(self.predictive_recovery, bool):
             raise ValueError('predictive_recovery: expected true or false, got '
                              f'{self.predictive_recovery!r}')
+        if not isinstance(self.gatekeeper, bool):
+            raise ValueError(f'gatekeeper: expected true or false, got {self.gatekeeper!r}')
+        if self.gatekeeper and not (self.predictive_recovery and self.recovery == 'backup'):
+            raise ValueError('gatekeeper: needs recovery backup and predictive_recovery '
+                             f'true, got recovery {self.recovery!r} and predictive_recovery '
+                             f'{self.predictive_recovery!r}')
+        if self.gatekeeper and (self.geofence.is_polygon or self.obstacles.spheres_m
+                                or self.obstacles.cylinders_m or self.neighbors.count):
+            raise ValueError('gatekeeper: needs the box fence (no polygon, obstacles or '
+                             'neighbours): its rollouts know the box only')
         if not isinstance(self.disturbance_observer, bool):
             raise ValueError('disturbance_observer: expected true or false, got '
                              f'{self.disturbance_observer!r}')
@@ -580,6 +602,11 @@ class FilterResult:
         separation from it not enforced); () without neighbours.
     state : ndarray (13,)
         The state the command was computed for.
+    gated : bool
+        True when the gatekeeper (``FilterConfig.gatekeeper``) refused the
+        nominal's filtered command: ``command`` is then the backup's
+        command filtered the same way (its status and guarantee those of
+        that solve).
 
     The barrier values and active faces are computed on first access, so
     the hot path does not pay for them.
@@ -603,6 +630,7 @@ class FilterResult:
     fence_mode: str
     neighbor_status: tuple
     state: np.ndarray
+    gated: bool
     _rows: np.ndarray = field(repr=False)
     _filter: object = field(repr=False)
     _bounds: tuple = field(repr=False)
@@ -804,6 +832,8 @@ class SafetyFilter:
             if cfg.predictive_recovery and not (
                     sset.is_polygon or sset.obstacle_names() or cfg.neighbors.count):
                 self._predictive = PredictiveBackup(veh, self.box)
+        #: steps whose filtered command the gatekeeper refused
+        self.gatekeeper_refusals = 0
         #: in recovery: from a relaxed step with a large slack until a step
         #: meets the rows again
         self._recovering = False
@@ -1098,6 +1128,63 @@ class SafetyFilter:
             the caller, and garbage is refused rather than filtered.
 
         """
+        if not self.config.gatekeeper:
+            return self._step(x, u_nominal, t_s, neighbors)
+        t0 = time.perf_counter()
+        applied = self._last_command
+        res = self._step(x, u_nominal, t_s, neighbors)
+        if res.status not in (FilterStatus.PASS_THROUGH, FilterStatus.ACTIVE):
+            return res                  # relaxed: the recovery flies already
+        return self._gatekeep(res, applied, t0)
+
+    def _gatekeep(self, res, applied, t0):
+        """Return res, or the best backup's command if the gatekeeper refuses res's."""
+        x = res.state
+        force = None if self._est is None else self._est[0:3].copy()
+        rotors = self._rotors is not None
+        pb = self._predictive
+        tol = self._GATE_MARGIN_M
+        after = pb.predict(x, applied, force, rotors, first=res.command, until_m=tol)
+        if min(after) > tol:
+            now = pb.predict(x, applied, force, rotors, until_m=tol)
+            if min(now) <= min(after) - self._GATE_MARGIN_M:
+                return self._refuse(res, applied, after, now, force, t0)
+        # accepted (or no backup does better from here): the step's time
+        # includes the check (the result is this step's own, not shared yet)
+        object.__setattr__(res, 'solve_time_s', time.perf_counter() - t0)
+        return res
+
+    def _refuse(self, res, applied, after, now, force, t0):
+        """Return the result of flying the best backup instead of res's command."""
+        x = res.state
+        # refused: fly the backup itself (its prediction is the promise; the
+        # rows are those of this step, they do not depend on the command)
+        self.gatekeeper_refusals += 1
+        backup = self._admissible(self._variant_command(x, now, force))
+        nr = self.n_rows
+        _, _, _, o_c, o_a, _ = self._offsets
+        out = self._step_out
+        g = self._rows_at(out[o_c:o_c + nr],
+                          out[o_a:o_a + fk.A_WIDTH * nr].reshape(nr, fk.A_WIDTH), backup)
+        message = (f'{res.solver_message}; gatekeeper: the command leaves by '
+                   f'{min(after):.3g} m on the model, the backup by {min(now):.3g} m')
+        self._last_command = applied
+        gated = self._result(x, backup, FilterStatus.ACTIVE, g, t0, res.qp_iterations,
+                             message, res.rescued)
+        if gated.max_residual > self.config.row_tolerance:
+            # the backup does not meet every row: the CBF's guarantee is off
+            gated = self._result(x, backup, FilterStatus.RELAXED, g, t0,
+                                 res.qp_iterations, message + ' (rows not met)',
+                                 res.rescued)
+        return replace(gated, gated=True)
+
+    def _variant_command(self, x, predicted_m, force):
+        """Return the command (4,) of the variant predicted to leave least."""
+        best = min(range(len(predicted_m)), key=lambda i: (predicted_m[i], i))
+        return self._predictive.variants[best](0.0, x, force)
+
+    def _step(self, x, u_nominal, t_s, neighbors):
+        """Filter one nominal command (:meth:`step` without the gatekeeper)."""
         t0 = time.perf_counter()
         # copies: the kernel takes writable contiguous float64 arrays
         x = np.array(x, dtype=float)
@@ -1137,6 +1224,7 @@ class SafetyFilter:
         self._kernel.filter_step(x, u0, float(t_s) if use_obs else 0.0,
                                  use_obs, self._last_command, self._cst, sin,
                                  prm, ost, self._ws, out)
+        self._step_out = out
         kind = out[fk.O_KIND]
         if kind < 0.0:
             raise ValueError('filter: state or nominal command is not finite')
@@ -1268,6 +1356,9 @@ class SafetyFilter:
     #: a least relaxation missing the rows by more than this (m) hands over
     #: to the backup controller
     _RECOVERY_SLACK_M = 0.1
+    #: the gatekeeper accepts a command predicted to leave the box by at
+    #: most this, and refuses one only for a backup better by this, m
+    _GATE_MARGIN_M = 1e-3
 
     def _recover(self, x, c, a, cmd, g, message):
         """
@@ -1441,7 +1532,7 @@ class SafetyFilter:
                            time.perf_counter() - t0, iters, message,
                            bool(rescued), rotor, dist, bound,
                            tight, beyond, self.fence_mode, self._nb_status,
-                           x, g, self, (self._row_lo, self._row_hi),
+                           x, False, g, self, (self._row_lo, self._row_hi),
                            self._neighbor_data())
 
     def _neighbor_data(self):
