@@ -6,8 +6,9 @@ The gatekeeper (``FilterConfig.gatekeeper``): refuse a command no backup recover
   same commands bit for bit;
 * a campaign trial that meets every row for 2.5 s on its way into a state
   no backup saves (7885328501158529: 6.8 m/s, then on its back, 1.55 m
-  out) is refused on the way (at 3.245 s, eight steps of the backup) and
-  stays inside; its refusals are reported in the result and counted;
+  out) is refused on the way (at 3.245 s; the backup then flies for 20
+  steps before the nominal is checked again) and stays inside; its
+  refusals are reported in the result and counted;
 * the configuration it needs is checked when the filter is built.
 """
 
@@ -68,8 +69,12 @@ def test_refusals_are_reported_and_counted():
             gated.append(res)
         for wrench in act.wrenches(res.command, trial.SUBSTEPS):
             x = trial.rk4_step_fast(x, wrench, dt_p, veh)
-    assert gated and filt.gatekeeper_refusals == len(gated)
-    assert all('gatekeeper: the command leaves by' in r.solver_message for r in gated)
+    refused = [r for r in gated if 'gatekeeper: the command leaves by' in r.solver_message]
+    held = [r for r in gated if 'gatekeeper: holding the backup' in r.solver_message]
+    assert refused and filt.gatekeeper_refusals == len(refused)
+    # each refusal flies its backup for the hold's steps (unless one relaxes)
+    assert len(refused) + len(held) == len(gated)
+    assert 0 < len(held) <= len(refused) * SafetyFilter._GATE_HOLD_STEPS
     assert all(np.isfinite(r.command).all() for r in gated)
     # the backup does not meet the rows here: the CBF's guarantee is off
     assert all(r.status.value in ('active', 'relaxed') for r in gated)

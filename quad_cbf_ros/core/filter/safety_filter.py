@@ -365,7 +365,8 @@ class FilterConfig:
         backup variant on the filter's model (1.5 s ahead); if none keeps
         the vehicle within 1 mm of the box while a backup flown from the
         state now leaves it by at least 1 mm less, refuse the command and
-        fly that backup's command instead (``FilterResult.gated``; status
+        fly that backup's command instead, and go on flying it for 20
+        steps (``FilterResult.gated``; status
         active if it meets every row, else relaxed). Off by default: each
         check flies one to eight rollouts (on the rotor spiral a step
         costs a median of about 0.2 ms with it).
@@ -834,6 +835,8 @@ class SafetyFilter:
                 self._predictive = PredictiveBackup(veh, self.box)
         #: steps whose filtered command the gatekeeper refused
         self.gatekeeper_refusals = 0
+        self._gate_hold = 0                 # steps the last refusal's backup still flies
+        self._gate_variant = 0
         #: in recovery: from a relaxed step with a large slack until a step
         #: meets the rows again
         self._recovering = False
@@ -1143,6 +1146,15 @@ class SafetyFilter:
         force = None if self._est is None else self._est[0:3].copy()
         rotors = self._rotors is not None
         pb = self._predictive
+        if self._gate_hold > 0:
+            # a refusal commits to its backup for a while: alternating the
+            # nominal and the backup every step rides the edge of the
+            # certified set, where the rotors' lag (not in the rollouts'
+            # first period) leaks out of it
+            self._gate_hold -= 1
+            return self._fly_backup(res, applied, self._gate_variant, force, t0,
+                                    f'{res.solver_message}; gatekeeper: holding the '
+                                    f'backup ({self._gate_hold} steps left)')
         tol = self._GATE_MARGIN_M
         after = pb.predict(x, applied, force, rotors, first=res.command, until_m=tol)
         if min(after) > tol:
@@ -1156,18 +1168,26 @@ class SafetyFilter:
 
     def _refuse(self, res, applied, after, now, force, t0):
         """Return the result of flying the best backup instead of res's command."""
-        x = res.state
-        # refused: fly the backup itself (its prediction is the promise; the
-        # rows are those of this step, they do not depend on the command)
         self.gatekeeper_refusals += 1
-        backup = self._admissible(self._variant_command(x, now, force))
+        best = min(range(len(now)), key=lambda i: (now[i], i))
+        self._gate_variant = best
+        self._gate_hold = self._GATE_HOLD_STEPS
+        return self._fly_backup(res, applied, best, force, t0,
+                                f'{res.solver_message}; gatekeeper: the command leaves by '
+                                f'{min(after):.3g} m on the model, the backup by '
+                                f'{min(now):.3g} m')
+
+    def _fly_backup(self, res, applied, variant, force, t0, message):
+        """Return the result of flying backup ``variant`` instead of res's command."""
+        x = res.state
+        # the backup itself (its prediction is the promise; the rows are
+        # those of this step, they do not depend on the command)
+        backup = self._admissible(self._predictive.variants[variant](0.0, x, force))
         nr = self.n_rows
         _, _, _, o_c, o_a, _ = self._offsets
         out = self._step_out
         g = self._rows_at(out[o_c:o_c + nr],
                           out[o_a:o_a + fk.A_WIDTH * nr].reshape(nr, fk.A_WIDTH), backup)
-        message = (f'{res.solver_message}; gatekeeper: the command leaves by '
-                   f'{min(after):.3g} m on the model, the backup by {min(now):.3g} m')
         self._last_command = applied
         gated = self._result(x, backup, FilterStatus.ACTIVE, g, t0, res.qp_iterations,
                              message, res.rescued)
@@ -1177,11 +1197,6 @@ class SafetyFilter:
                                  res.qp_iterations, message + ' (rows not met)',
                                  res.rescued)
         return replace(gated, gated=True)
-
-    def _variant_command(self, x, predicted_m, force):
-        """Return the command (4,) of the variant predicted to leave least."""
-        best = min(range(len(predicted_m)), key=lambda i: (predicted_m[i], i))
-        return self._predictive.variants[best](0.0, x, force)
 
     def _step(self, x, u_nominal, t_s, neighbors):
         """Filter one nominal command (:meth:`step` without the gatekeeper)."""
@@ -1359,6 +1374,8 @@ class SafetyFilter:
     #: the gatekeeper accepts a command predicted to leave the box by at
     #: most this, and refuses one only for a backup better by this, m
     _GATE_MARGIN_M = 1e-3
+    #: steps a refusal keeps flying its backup before the nominal is checked again
+    _GATE_HOLD_STEPS = 20
 
     def _recover(self, x, c, a, cmd, g, message):
         """
