@@ -363,8 +363,8 @@ class FilterConfig:
         With the predictive recovery: on every step that meets the rows,
         fly the filtered command for one control period and then each
         backup variant on the filter's model (1.5 s ahead); if none keeps
-        the vehicle within 1 mm of the box while a backup flown from the
-        state now leaves it by at least 1 mm less, refuse the command and
+        the vehicle within 1 cm of the box while a backup flown from the
+        state now leaves it by at least 1 cm less, refuse the command and
         fly that backup's command instead, and go on flying it for 20
         steps (``FilterResult.gated``; status
         active if it meets every row, else relaxed). Off by default: each
@@ -1373,7 +1373,7 @@ class SafetyFilter:
     _RECOVERY_SLACK_M = 0.1
     #: the gatekeeper accepts a command predicted to leave the box by at
     #: most this, and refuses one only for a backup better by this, m
-    _GATE_MARGIN_M = 1e-3
+    _GATE_MARGIN_M = 0.01
     #: steps a refusal keeps flying its backup before the nominal is checked again
     _GATE_HOLD_STEPS = 20
 
