@@ -63,6 +63,8 @@ import math
 
 import numpy as np
 
+from .rotor_set import clipped_thrusts
+
 #: time constant of the innovations' running variance, s
 NOISE_WINDOW_S = 1.0
 
@@ -137,11 +139,7 @@ def _mean_thrust(ost, oprm, u, dt):
     f_lo = oprm[OP_F_LO]
     f_hi = oprm[OP_F_HI]
     f_cmd = np.empty(4)
-    for i in range(4):
-        acc = 0.0
-        for j in range(4):
-            acc += oprm[OP_AINV + 4 * i + j] * u[j]
-        f_cmd[i] = min(max(acc, f_lo), f_hi)
+    clipped_thrusts(oprm, OP_AINV, f_lo, f_hi, u, f_cmd)
     if ost[OS_HAS_ROTOR] == 0.0:
         ost[OS_HAS_ROTOR] = 1.0
         total = 0.0

@@ -395,14 +395,19 @@ def rotor_excess(v, i_alpha, i_beta, f_min, f_max, u):
     return out
 
 
-def saturate_rotors(v, i_inv, i_alloc, f_min, f_max, u, out):
-    """Write ``A clip(A^-1 u)`` into out (4,; may be u): A^-1, A row-major in v."""
-    f = np.empty(4)
+def clipped_thrusts(v, i_inv, f_min, f_max, u, f):
+    """Write the rotor thrusts ``clip(A^-1 u, f_min, f_max)`` into f (4,): A^-1 row-major in v."""
     for i in range(4):
         acc = 0.0
         for j in range(4):
             acc += v[i_inv + 4 * i + j] * u[j]
         f[i] = min(max(acc, f_min), f_max)
+
+
+def saturate_rotors(v, i_inv, i_alloc, f_min, f_max, u, out):
+    """Write ``A clip(A^-1 u)`` into out (4,; may be u): A^-1, A row-major in v."""
+    f = np.empty(4)
+    clipped_thrusts(v, i_inv, f_min, f_max, u, f)
     for i in range(4):
         acc = 0.0
         for j in range(4):
@@ -431,7 +436,7 @@ def yaw_window(v, i_alpha, i_beta, f_min, f_max, f_t, tx, ty):
 
 #: the kernels of this module, compiled with the filter's step
 KERNELS = ('_thrust_window', '_torque_fraction', 'allocate_attitude',
-           'rotor_excess', 'saturate_rotors', 'yaw_window')
+           'clipped_thrusts', 'rotor_excess', 'saturate_rotors', 'yaw_window')
 
 
 def _kernels():
