@@ -184,7 +184,7 @@ torque) in ``max_residual``. With both options off (the default) the QP,
 its rows and the step are exactly as above.
 """
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 import enum
 from functools import cached_property
 import itertools
@@ -1188,15 +1188,14 @@ class SafetyFilter:
         out = self._step_out
         g = self._rows_at(out[o_c:o_c + nr],
                           out[o_a:o_a + fk.A_WIDTH * nr].reshape(nr, fk.A_WIDTH), backup)
-        self._last_command = applied
-        gated = self._result(x, backup, FilterStatus.ACTIVE, g, t0, res.qp_iterations,
-                             message, res.rescued)
-        if gated.max_residual > self.config.row_tolerance:
+        out = self._summarise(backup, g)
+        status = FilterStatus.ACTIVE
+        if max(out[fk.O_MAX_RES], out[fk.O_EXTRA]) > self.config.row_tolerance:
             # the backup does not meet every row: the CBF's guarantee is off
-            gated = self._result(x, backup, FilterStatus.RELAXED, g, t0,
-                                 res.qp_iterations, message + ' (rows not met)',
-                                 res.rescued)
-        return replace(gated, gated=True)
+            status = FilterStatus.RELAXED
+            message += ' (rows not met)'
+        return self._result(x, backup, status, g, t0, res.qp_iterations, message,
+                            res.rescued, out, gated=True)
 
     def _step(self, x, u_nominal, t_s, neighbors):
         """Filter one nominal command (:meth:`step` without the gatekeeper)."""
@@ -1511,23 +1510,30 @@ class SafetyFilter:
         self._gate_tau = abs(row[2]) + abs(row[3]) > 1e-12
         self._gate_active = True
 
+    def _summarise(self, cmd, g):
+        """Summarise the command (4,) and its rows g into the step's scratch output."""
+        out = self._out
+        out[fk.O_TIGHT] = self._tight
+        lo, hi = self._row_lo, self._row_hi
+        est = self._est if self._est is not None else _ZERO6
+        self._kernel.summarise(cmd, g, lo, hi, est, self._cst, out)
+        out[fk.O_EXTRA] = (self._kernel.extra_residual(self._sin, cmd)
+                           if self._rate is not None
+                           or self._gate is not None else 0.0)
+        return out
+
     def _result(self, x, cmd, status, g, t0, iters, message, rescued,
-                out=None):
+                out=None, gated=False):
         """
         Build the step's FilterResult for the command (4,) and its rows g.
 
         ``out``: the kernel's output when it summarised this very command
-        (pass-through, active); else the command is summarised here.
+        (pass-through, active), or :meth:`_summarise`'s; else the command is
+        summarised here. ``gated``: the gatekeeper's backup (see
+        ``FilterResult.gated``).
         """
         if out is None:
-            out = self._out
-            out[fk.O_TIGHT] = self._tight
-            lo, hi = self._row_lo, self._row_hi
-            est = self._est if self._est is not None else _ZERO6
-            self._kernel.summarise(cmd, g, lo, hi, est, self._cst, out)
-            out[fk.O_EXTRA] = (self._kernel.extra_residual(self._sin, cmd)
-                               if self._rate is not None
-                               or self._gate is not None else 0.0)
+            out = self._summarise(cmd, g)
         max_res, slack, rotor, tight, beyond, res_x = \
             out[fk.O_MAX_RES:fk.O_EXTRA + 1].tolist()
         max_res = max(max_res, res_x)
@@ -1549,7 +1555,7 @@ class SafetyFilter:
                            time.perf_counter() - t0, iters, message,
                            bool(rescued), rotor, dist, bound,
                            tight, beyond, self.fence_mode, self._nb_status,
-                           x, False, g, self, (self._row_lo, self._row_hi),
+                           x, gated, g, self, (self._row_lo, self._row_hi),
                            self._neighbor_data())
 
     def _neighbor_data(self):
