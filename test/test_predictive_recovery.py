@@ -3,7 +3,8 @@ The predictive recovery: its rollouts, its choice, and what the filter flies.
 
 * a rollout (``backup_rollout``) is the simulation of the backup law: the
   same law, mixer, rotors and RK4 flown step by step through the package's
-  ``Plant`` leave the box by the same distance (1e-9 m);
+  ``Plant`` (test_recovery_stability's ``fly``) leave the box by the same
+  distance (1e-9 m);
 * the choice is the variant predicted to leave least, the default law on a
   tie (inside, at a hover, every variant predicts 0);
 * on starts the campaign lost with the default law alone, the filter with
@@ -17,8 +18,7 @@ import sys
 import numpy as np
 import pytest
 from quad_cbf_ros.core.filter.recovery import PredictiveBackup
-from quad_cbf_ros.core.filter.rotor_set import RotorInputSet
-from quad_cbf_ros.core.model.plant import Plant
+from test_recovery_stability import CONTROL_HZ, fly, SUBSTEPS  # noqa: I100
 
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                      'bench')
@@ -30,28 +30,6 @@ from falsification import trial  # noqa: E402, I100
 #: campaign trials (seed 1 and 7, rotors) that left the box with the
 #: default law alone
 LOST_SEEDS = (3205059453153437, 4798731693314560, 8289267506397902)
-CONTROL_DT_S = 0.005
-SUBSTEPS = 5
-
-
-def _outside(r, lo, hi):
-    return float(np.linalg.norm(np.maximum(lo - r, 0.0) + np.maximum(r - hi, 0.0)))
-
-
-def fly_law(law, vehicle, box, x0, f0, n_steps):
-    """Fly ``law`` step by step through Plant; return the worst distance out, m."""
-    rotors = RotorInputSet(vehicle)
-    plant = Plant(vehicle, 'rotors', CONTROL_DT_S / SUBSTEPS)
-    plant.actuator.thrusts_n = np.array(f0, dtype=float)
-    lo, hi = np.array(box.min_m), np.array(box.max_m)
-    x = np.array(x0, dtype=float)
-    worst = 0.0
-    for _ in range(n_steps):
-        u = rotors.allocate(law(0.0, x, None), vehicle.u_min, vehicle.u_max,
-                            priority='attitude')
-        x = plant.advance(x, u, SUBSTEPS)
-        worst = max(worst, _outside(x[0:3], lo, hi))
-    return worst
 
 
 @pytest.fixture(scope='module')
@@ -63,6 +41,12 @@ def starts():
     return out
 
 
+def test_the_flights_step_as_the_rollouts_do():
+    # control periods of 5 ms, each 5 RK4 steps (PredictiveBackup's defaults)
+    defaults = PredictiveBackup.__init__.__defaults__[:3]
+    assert (1.0 / CONTROL_HZ, defaults[0] / SUBSTEPS) == (defaults[0], defaults[2])
+
+
 def test_a_rollout_is_the_simulation_of_its_law(starts):
     for seed, tr in starts:
         veh, box, x0 = tr['vehicle'], tr['box'], tr['x0']
@@ -72,7 +56,7 @@ def test_a_rollout_is_the_simulation_of_its_law(starts):
         pred = pb.predict(x0, hover)
         assert max(pred) > 0.01, f'{seed}: no variant leaves; the check would be weak'
         for law, p in zip(pb.variants, pred):
-            flown = fly_law(law, veh, box, x0, f0, int(round(1.0 / CONTROL_DT_S)))
+            flown = fly(veh, x0, box, 1.0, backup=law, thrusts_n=f0)['outside_m']
             # the rollout stops at a hover inside: the worst lies before it
             assert flown == pytest.approx(p, abs=1e-9), seed
 

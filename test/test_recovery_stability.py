@@ -104,23 +104,28 @@ def outside_m(r, box=BOX):
     return float(np.linalg.norm(np.maximum(lo - r, 0.0) + np.maximum(r - hi, 0.0)))
 
 
-def fly(vehicle, x0, box=BOX, duration_s=DURATION_S, variant=None):
+def fly(vehicle, x0, box=BOX, duration_s=DURATION_S, variant=None, backup=None,
+        thrusts_n=None):
     """
     Fly the backup alone from x0; return what the checks need.
 
     The command is the backup's (no force estimate) made realizable as the
     filter's ``_admissible`` makes it on rotors. ``variant``: one of
-    :data:`PredictiveBackup.VARIANTS` (default: the default law).
+    :data:`PredictiveBackup.VARIANTS` (default: the default law);
+    ``backup``: a law object instead; ``thrusts_n`` (4,): the rotors'
+    thrusts at the start (default: the actuator's own start).
     """
-    if variant is None:
+    if backup is None and variant is None:
         backup = BackupController(vehicle, box)
-    else:
+    elif backup is None:
         turn, f, i, eta = variant
         backup = BackupController(vehicle, box, turn_gain_rps=turn, authority_floor=f,
                                   inverted_floor=i, authority_margin=eta)
     rotors = RotorInputSet(vehicle)
     dt = 1.0 / CONTROL_HZ
     plant = Plant(vehicle, 'rotors', dt / SUBSTEPS)
+    if thrusts_n is not None:
+        plant.actuator.thrusts_n = np.array(thrusts_n, dtype=float)
     n = int(round(duration_s * CONTROL_HZ))
     x = np.array(x0, dtype=float)
     thrust = np.empty(n)
@@ -131,10 +136,8 @@ def fly(vehicle, x0, box=BOX, duration_s=DURATION_S, variant=None):
         u = rotors.allocate(u, vehicle.u_min, vehicle.u_max, priority='attitude')
         thrust[k] = u[0]
         x = plant.advance(x, u, SUBSTEPS)
-        for i in range(3):
-            d = max(lo[i] - x[i], x[i] - hi[i])
-            if d > worst_out:
-                worst_out = max(worst_out, outside_m(x[0:3], box))
+        if any(x[i] < lo[i] or x[i] > hi[i] for i in range(3)):
+            worst_out = max(worst_out, outside_m(x[0:3], box))
     steps = np.abs(np.diff(thrust))
     return {'x': x, 'thrust': thrust, 'outside_m': worst_out,
             'jumps': int((steps > JUMP_FRACTION * rotors.thrust_range[1]).sum()),
