@@ -125,6 +125,11 @@ def source_stamp(functions):
     return ('quad_cbf_ros', digest.hexdigest())
 
 
+def loaded(key):
+    """Return the namespace :func:`compiled` made for ``key``, or None if none yet."""
+    return _cache.get(key)
+
+
 def compiled(key, functions, warm_up=None):
     """
     Return ``functions`` (a dict name -> function) compiled if possible.

@@ -1288,8 +1288,13 @@ def kernels():
     RK4 and rotor kernels of :mod:`..model.kernels`); see :mod:`..jit`;
     attribute ``compiled`` tells which.
     """
+    from ..jit import compiled, loaded
+    space = loaded('filter')
+    if space is not None:
+        # called on every backup command and mixer call: gathering the
+        # functions again costs some 50 us, the lookup well under one
+        return space
     from . import barriers, dense_qp, observer, recovery, rotor_set
-    from ..jit import compiled
     from ..model import kernels as model_kernels
     funcs = {}
     for module in (barriers, observer, dense_qp, recovery, rotor_set):
