@@ -12,6 +12,7 @@ The predictive recovery: its rollouts, its choice, and what the filter flies.
   prediction and by the chosen variant's prediction within 1 cm.
 """
 
+import math
 import os
 import sys
 
@@ -68,6 +69,8 @@ def test_the_choice_is_the_least_predicted_and_the_default_on_a_tie(starts):
     pb = PredictiveBackup(veh, box)
     pb(x0, hover)
     pred = pb.predicted_m
+    # the current (default) law leaves: every variant was flown, as predict does
+    assert pred == pb.predict(x0, hover)
     assert pred[pb.choice] == min(pred)
     assert pred[pb.choice] < pred[0] - pb.hysteresis_m     # the default law loses here
     pb.restart()
@@ -75,7 +78,10 @@ def test_the_choice_is_the_least_predicted_and_the_default_on_a_tie(starts):
     inside[0:3] = 0.5 * (np.array(box.min_m) + np.array(box.max_m))
     inside[9] = 1.0
     pb(inside, hover)
-    assert pb.predicted_m == [0.0] * len(PredictiveBackup.VARIANTS)
+    # the current law stays inside: no other can replace it, none is flown
+    assert pb.predicted_m[0] == 0.0
+    assert all(math.isnan(p) for p in pb.predicted_m[1:])
+    assert pb.predict(inside, hover) == [0.0] * len(PredictiveBackup.VARIANTS)
     assert pb.choice == 0
 
 

@@ -470,7 +470,9 @@ class PredictiveBackup:
     predicted flight leaves the box least is used, the current one kept
     unless another leaves it by ``hysteresis_m`` less (so the command does
     not switch laws back and forth), and the first (the default law) when
-    they tie. Re-chosen every ``every_steps`` calls while a recovery lasts
+    they tie (a choice flies the current variant first, and the others only
+    when it leaves by more than ``hysteresis_m``: otherwise none could
+    replace it). Re-chosen every ``every_steps`` calls while a recovery lasts
     (:meth:`restart` at its start). A box fence only: the rollouts know
     the box's reference, not a polygon's or an obstacle's.
     """
@@ -514,7 +516,8 @@ class PredictiveBackup:
         self.hysteresis_m = float(hysteresis_m)
         self.choice = 0
         self._since = self.every_steps
-        #: the predicted worst distance out of each variant at the last choice, m
+        #: the predicted worst distance out of each variant at the last choice,
+        #: m (NaN: not flown, the current one staying within hysteresis_m)
         self.predicted_m = [math.nan] * len(self.variants)
         #: how many choices (rounds of rollouts) were made
         self.choices = 0
@@ -527,13 +530,14 @@ class PredictiveBackup:
         self.choice = 0
 
     def predict(self, x, last_command, force_n=None, rotors=True, first=None,
-                until_m=None):
+                until_m=None, variants=None):
         """
         Return the predicted worst distance out (m) of each variant from x.
 
         ``first`` (4,): fly this command for the first control period, then
         each variant. ``until_m``: stop at the first variant predicted to
-        leave by no more than this (the list is then shorter).
+        leave by no more than this (the list is then shorter). ``variants``:
+        the indices to fly, in that order (default: all); the list follows it.
         """
         x = np.ascontiguousarray(x, dtype=float)
         f0 = np.clip(self.rotors.thrusts(last_command), self.rotors.f_min,
@@ -547,7 +551,8 @@ class PredictiveBackup:
         k = _kernels()
         mp = self._mp_rotors if rotors else self._mp_hold
         out = []
-        for ctl in self.variants:
+        for i in range(len(self.variants)) if variants is None else variants:
+            ctl = self.variants[i]
             worst, _ = k.backup_rollout(x, f0, self._force, has_force, ctl._bp,
                                         self._rp, mp, self._powers, self._lagged,
                                         rotors, self._n, self._lo, self._hi,
@@ -560,12 +565,22 @@ class PredictiveBackup:
     def __call__(self, x, last_command, force_n=None, rotors=True):
         """Return the chosen variant's command (4,) at x; choose first if due."""
         if self._since >= self.every_steps:
-            pred = self.predict(x, last_command, force_n, rotors)
+            cur = self.choice
+            pred = [math.nan] * len(self.variants)
+            pred[cur] = self.predict(x, last_command, force_n, rotors, variants=(cur,))[0]
+            if pred[cur] > self.hysteresis_m:
+                # another variant may leave by hysteresis_m less: fly them
+                # (a prediction is >= 0, so none can when the current one
+                # stays within it: the usual case, one rollout not four)
+                others = [i for i in range(len(pred)) if i != cur]
+                for i, p in zip(others, self.predict(x, last_command, force_n, rotors,
+                                                     variants=others)):
+                    pred[i] = p
+                best = min(range(len(pred)), key=lambda i: (pred[i], i))
+                if pred[best] < pred[cur] - self.hysteresis_m:
+                    self.choice = best
             self.predicted_m = pred
             self.choices += 1
-            best = min(range(len(pred)), key=lambda i: (pred[i], i))
-            if pred[best] < pred[self.choice] - self.hysteresis_m:
-                self.choice = best
             self._since = 0
         self._since += 1
         return self.variants[self.choice](0.0, x, force_n)
