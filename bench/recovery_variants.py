@@ -3,9 +3,9 @@ Choose the predictive recovery's backup laws from the starts a campaign lost.
 
 For every trial of the given campaign reports (``bench/falsify.py --json``)
 that left its box, each law of a grid (``turn_gain_rps``,
-``authority_floor``, ``inverted_floor``, ``authority_margin`` of
-:class:`quad_cbf_ros.core.filter.recovery.BackupController`, the attitude
-gain near level the default's) is flown alone from the trial's start by
+``authority_floor``, ``inverted_floor``, ``authority_margin``,
+``escape_gain`` of :class:`quad_cbf_ros.core.filter.recovery.BackupController`,
+the attitude gain near level the default's) is flown alone from the trial's start by
 the filter's own rollout (:meth:`PredictiveBackup.predict`: the trial's
 vehicle, its rotors and lag, ``--horizon-s`` ahead). A greedy choice then
 adds, to the default law, the law that lowers the sum over the starts of
@@ -15,12 +15,12 @@ the least predicted excursion most, until ``--count`` laws. Laws that fail
 
 Example (the choice of ``PredictiveBackup.VARIANTS``, made from the
 campaigns of commit 2a434ec, i.e. the starts the earlier variants lost;
-``35,0.05,0.25,0.8`` lets a yaw rate grow in one of the stability test's
-flights)::
+``35,0.05,0.25,0.8,0`` lets a yaw rate grow in one of the stability test's
+flights; the escape gain was added later, see docs/falsification.md)::
 
     python bench/falsify.py --trials 300 --seed 1 --workers 2 --json out/c1.json
     python bench/falsify.py --trials 300 --seed 7 --workers 2 --json out/c7.json
-    python bench/recovery_variants.py out/c1.json out/c7.json --exclude 35,0.05,0.25,0.8
+    python bench/recovery_variants.py out/c1.json out/c7.json --exclude 35,0.05,0.25,0.8,0
 """
 
 import argparse
@@ -38,7 +38,8 @@ TURN_GAINS = (7.5, 12.0, 18.0, 25.0, 35.0)
 FLOORS = (0.05, 0.1, 0.25, 0.5)
 INVERTED_FLOORS = (0.1, 0.25, 0.5, 1.0)
 MARGINS = (0.5, 0.8)
-DEFAULT_LAW = (7.5, 0.5, 1.0, 0.5)
+ESCAPES = (0.0, 3.0)
+DEFAULT_LAW = (7.5, 0.5, 1.0, 0.5, 0.0)
 
 
 def lost_starts(reports, threshold_m=1e-3):
@@ -58,15 +59,13 @@ def lost_starts(reports, threshold_m=1e-3):
 def predicted(starts, laws, horizon_s):
     """Return the predicted excursion (m), shape (len(starts), len(laws))."""
     from bench.falsification.trial import build_trial
-    from quad_cbf_ros.core.filter.recovery import BackupController, PredictiveBackup
+    from quad_cbf_ros.core.filter.recovery import PredictiveBackup
     out = np.zeros((len(starts), len(laws)))
     for i, (seed, _, _, vm) in enumerate(starts):
         tr = build_trial(seed, None, None, vm)
         veh, box = tr['vehicle'], tr['box']
         pb = PredictiveBackup(veh, box, horizon_s=horizon_s)
-        pb.variants = [BackupController(veh, box, turn_gain_rps=a, authority_floor=f,
-                                        inverted_floor=inv, authority_margin=eta)
-                       for a, f, inv, eta in laws]
+        pb.variants = [PredictiveBackup.law(veh, box, law) for law in laws]
         hover = np.array([veh.hover_thrust_n, 0.0, 0.0, 0.0])
         out[i] = pb.predict(tr['x0'], hover, rotors=vm == 'rotors')
     return out
@@ -85,8 +84,9 @@ def greedy(pred, laws, count, first, excluded=()):
 
 def _law(text):
     vals = tuple(float(v) for v in text.split(','))
-    if len(vals) != 4:
-        raise argparse.ArgumentTypeError(f'expected turn,floor,inverted,margin; got {text!r}')
+    if len(vals) != 5:
+        raise argparse.ArgumentTypeError(
+            f'expected turn,floor,inverted,margin,escape; got {text!r}')
     return vals
 
 
@@ -97,10 +97,10 @@ def main(argv=None):
     p.add_argument('--count', type=int, default=4, help='laws to choose, the default first')
     p.add_argument('--horizon-s', type=float, default=3.0)
     p.add_argument('--exclude', type=_law, action='append', default=[],
-                   metavar='TURN,FLOOR,INVERTED,MARGIN')
+                   metavar='TURN,FLOOR,INVERTED,MARGIN,ESCAPE')
     args = p.parse_args(argv)
     from quad_cbf_ros.core.filter.recovery import PredictiveBackup
-    laws = list(itertools.product(TURN_GAINS, FLOORS, INVERTED_FLOORS, MARGINS))
+    laws = list(itertools.product(TURN_GAINS, FLOORS, INVERTED_FLOORS, MARGINS, ESCAPES))
     starts = lost_starts(args.reports)
     if not starts:
         print('no trial left its box')

@@ -98,3 +98,58 @@ def test_the_filter_flies_the_prediction(seed):
     assert on['max_violation_m'] <= pred[0] + 1e-3
     assert on['max_violation_m'] <= min(pred) + 0.01
     assert on['max_violation_m'] < off['max_violation_m']
+
+
+def _state(r, z_b, v=(0.0, 0.0, 0.0)):
+    """Return a flat state at r with z_B along z_b (unit), body rates 0."""
+    z_b = np.asarray(z_b, dtype=float) / np.linalg.norm(z_b)
+    axis = np.cross((0.0, 0.0, 1.0), z_b)
+    s, c = np.linalg.norm(axis), z_b[2]
+    x = np.zeros(13)
+    x[0:3], x[3:6] = r, v
+    if s < 1e-12:
+        x[9] = 1.0 if c > 0 else 0.0
+        x[6] = 0.0 if c > 0 else 1.0
+        return x
+    half = 0.5 * math.atan2(s, c)
+    x[6:9] = axis / s * math.sin(half)
+    x[9] = math.cos(half)
+    return x
+
+
+def test_the_escape_bends_the_target_away_from_the_face_the_thrust_points_at():
+    from quad_cbf_ros.core.filter import recovery
+    from quad_cbf_ros.core.model.vehicle import IF750A
+    from quad_cbf_ros.core.filter.barriers import SafeBox
+    box = SafeBox((-2.0, -2.0, 0.0), (2.0, 2.0, 4.0))
+    law = recovery.BackupController(IF750A, box, escape_gain=3.0)
+    bp = law.params()
+    # tilted 110 deg, the thrust toward the x_max face 0.2 m away
+    z_b = np.array([math.sin(math.radians(110.0)), 0.0, math.cos(math.radians(110.0))])
+    up = (0.0, 0.0, 1.0)
+    d = recovery._escape(1.8, 0.0, 2.0, *z_b, *up, bp)
+    assert np.linalg.norm(d) == pytest.approx(1.0, abs=1e-12)
+    # toward the turn that lowers z_B . n fastest (-x here), away from the face
+    assert d[0] < -0.5
+    # the same start 1.5 m from every face (beyond escape_range_m): unchanged
+    assert recovery._escape(0.0, 0.0, 2.0, *z_b, *up, bp) == up
+    # upright under the ceiling: a hover's thrust points there, unchanged
+    assert recovery._escape(0.0, 0.0, 3.9, 0.0, 0.0, 1.0, *up, bp) == up
+    # and the law itself: at that hover the escape law commands the default's
+    hover = _state((0.0, 0.0, 3.9), (0.05, 0.0, 1.0))
+    base = recovery.BackupController(IF750A, box)
+    assert np.array_equal(law(0.0, hover), base(0.0, hover))
+
+
+def test_an_escape_variant_keeps_inside_a_start_the_shortest_turn_loses():
+    # a campaign start (seed 1, rotors): 105 deg of tilt, the thrust toward
+    # the y_max face 0.21 m away; the arc to z_d keeps pushing that way
+    tr = trial.build_trial(6659077917786400, None, None, 'rotors')
+    veh = tr['vehicle']
+    hover = np.array([veh.hover_thrust_n, 0.0, 0.0, 0.0])
+    pb = PredictiveBackup(veh, tr['box'])
+    pred = pb.predict(tr['x0'], hover)
+    escape = [p for p, v in zip(pred, PredictiveBackup.VARIANTS) if v[4] > 0.0]
+    shortest = [p for p, v in zip(pred, PredictiveBackup.VARIANTS) if v[4] == 0.0]
+    assert min(shortest) > 0.1
+    assert min(escape) <= 1e-3

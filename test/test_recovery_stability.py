@@ -118,9 +118,7 @@ def fly(vehicle, x0, box=BOX, duration_s=DURATION_S, variant=None, backup=None,
     if backup is None and variant is None:
         backup = BackupController(vehicle, box)
     elif backup is None:
-        turn, f, i, eta = variant
-        backup = BackupController(vehicle, box, turn_gain_rps=turn, authority_floor=f,
-                                  inverted_floor=i, authority_margin=eta)
+        backup = PredictiveBackup.law(vehicle, box, variant)
     rotors = RotorInputSet(vehicle)
     dt = 1.0 / CONTROL_HZ
     plant = Plant(vehicle, 'rotors', dt / SUBSTEPS)

@@ -113,7 +113,7 @@ class BackupController:
                  max_tilt_rad=math.radians(45.0), authority_floor=0.5,
                  att_gain_rps=7.5, rate_gain_rps=18.0, authority_margin=0.5,
                  tilt_ramp=0.25, reference=None, inverted_floor=1.0,
-                 turn_gain_rps=None):
+                 turn_gain_rps=None, escape_gain=0.0, escape_range_m=1.0):
         """
         Keep the gains (1/s^2, 1/s), the box and the vehicle.
 
@@ -127,14 +127,22 @@ class BackupController:
         grows at ``turn_gain_rps`` beyond, so a turn-over can be faster
         while the loop near level keeps the gain that is stable with the
         motor lag (an outer gain near the rate loop's, 18 rad/s, circles
-        about the hover with a 30 ms lag).
+        about the hover with a 30 ms lag). ``escape_gain`` (0: off) and
+        ``escape_range_m``: turn the thrust away from the faces it points
+        at first (see :func:`backup_law`).
         """
+        if not (escape_gain >= 0.0 and escape_range_m > 0.0):
+            raise ValueError('escape_gain must be >= 0 and escape_range_m > 0, got '
+                             f'{escape_gain!r} and {escape_range_m!r}')
         self.vehicle = vehicle
         self._reference = reference
         lo = np.asarray(box.min_m, dtype=float)
         hi = np.asarray(box.max_m, dtype=float)
         inset = np.minimum(inset_m, 0.25 * (hi - lo))
         self._lo, self._hi = lo + inset, hi - inset
+        self._face_lo, self._face_hi = lo, hi
+        self._escape = float(escape_gain)
+        self._escape_range = float(escape_range_m)
         self.kp, self.kv = float(kp), float(kv)
         self._tan = math.tan(max_tilt_rad)
         self._ramp = float(tilt_ramp) * vehicle.gravity_mps2
@@ -187,6 +195,10 @@ class BackupController:
         bp[B_HI:B_HI + 3] = self._hi
         bp[B_INVERTED] = self._inverted
         bp[B_KTURN] = self._k_turn
+        bp[B_ESCAPE] = self._escape
+        bp[B_ESCAPE_RANGE] = self._escape_range
+        bp[B_FACE_LO:B_FACE_LO + 3] = self._face_lo
+        bp[B_FACE_HI:B_FACE_HI + 3] = self._face_hi
         bp[B_NROWS] = len(self._rows)
         bp[B_ROWS:] = np.asarray(self._rows, dtype=float).reshape(-1)
         return bp
@@ -250,8 +262,12 @@ B_LO = 21          # 3: the box shrunk by the inset (reference without one)
 B_HI = 24          # 3
 B_INVERTED = 27    # the floor beyond 120 deg, times the hover thrust
 B_KTURN = 28       # turn_gain_rps: the attitude gain beyond 30 deg
-B_NROWS = 29       # projected rotor rows
-B_ROWS = 30        # then 4 per row: g0, gx, gy, c
+B_ESCAPE = 29      # escape_gain (0: off)
+B_ESCAPE_RANGE = 30  # escape_range_m, m
+B_FACE_LO = 31     # 3: the box itself (the escape's faces)
+B_FACE_HI = 34     # 3
+B_NROWS = 37       # projected rotor rows
+B_ROWS = 38        # then 4 per row: g0, gx, gy, c
 
 
 def torque_authority(bp, f_t, tx, ty):
@@ -276,6 +292,52 @@ def torque_authority(bp, f_t, tx, ty):
     elif ty < 0.0:
         s = min(s, min(bp[B_TMIN + 1], 0.0) / ty)
     return s
+
+
+def _escape(px, py, pz, bx, by, bz, dx, dy, dz, bp):
+    """
+    Return the backup's target direction (unit, world) bent away from faces.
+
+    The push ``p = sum_f w_f (z_B . n_f) n_f`` over the faces the thrust
+    points at (``z_B . n_f > 0``, outward normal ``n_f``) within
+    ``escape_range_m`` of the vehicle (``w_f = 1 - d_f / range``; the four
+    walls and the floor: the ceiling is where a hover's thrust points); the
+    target ``z_d`` is moved by ``escape_gain |p|`` along the direction on
+    the sphere that turns ``z_B`` away from ``p`` fastest (``-p`` without
+    its part along ``z_B``). An inverted or tilted vehicle whose thrust
+    points at a near wall then turns it away first, instead of along the
+    shortest arc to ``z_d``, on which the thrust keeps pushing toward the
+    wall.
+    """
+    rng = bp[B_ESCAPE_RANGE]
+    pos = (px, py, pz)
+    zb = (bx, by, bz)
+    p = [0.0, 0.0, 0.0]
+    for i in range(3):
+        d_lo = pos[i] - bp[B_FACE_LO + i]
+        d_hi = bp[B_FACE_HI + i] - pos[i]
+        if zb[i] < 0.0 and d_lo < rng:
+            p[i] += zb[i] * (1.0 - d_lo / rng)
+        if i < 2 and zb[i] > 0.0 and d_hi < rng:
+            p[i] += zb[i] * (1.0 - d_hi / rng)
+    pn = math.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2])
+    if pn < 1e-9:
+        return dx, dy, dz
+    along = -(p[0] * bx + p[1] * by + p[2] * bz)
+    tx = -p[0] - along * bx
+    ty = -p[1] - along * by
+    tz = -p[2] - along * bz
+    tn = math.sqrt(tx * tx + ty * ty + tz * tz)
+    if tn < 1e-9:
+        return dx, dy, dz
+    k = bp[B_ESCAPE] * pn / tn
+    ax = dx + k * tx
+    ay = dy + k * ty
+    az = dz + k * tz
+    n = math.sqrt(ax * ax + ay * ay + az * az)
+    if n < 1e-12:
+        return dx, dy, dz
+    return ax / n, ay / n, az / n
 
 
 def backup_law(x, force, has_force, ref, has_ref, bp, out):
@@ -334,6 +396,8 @@ def backup_law(x, force, has_force, ref, has_ref, bp, out):
     bx = 2.0 * (qx * qz + qw * qy)
     by = 2.0 * (qy * qz - qw * qx)
     bz = 1.0 - 2.0 * (qx * qx + qy * qy)
+    if bp[B_ESCAPE] > 0.0:
+        dx, dy, dz = _escape(px, py, pz, bx, by, bz, dx, dy, dz, bp)
     # the turning axis z_B x z_d (world), in the body frame: R^T axis
     cx, cy, cz = by * dz - bz * dy, bz * dx - bx * dz, bx * dy - by * dx
     s = math.sqrt(cx * cx + cy * cy + cz * cz)
@@ -450,7 +514,7 @@ def backup_rollout(x0, f0, force, has_force, bp, rp, mp, powers, lagged,
 
 
 #: the kernels of this module, compiled with the filter's step
-KERNELS = ('torque_authority', 'backup_law', 'backup_rollout')
+KERNELS = ('torque_authority', '_escape', 'backup_law', 'backup_rollout')
 
 
 def _kernels():
@@ -464,7 +528,8 @@ class PredictiveBackup:
     The backup chosen by prediction: the variant that keeps the vehicle inside.
 
     Several :class:`BackupController` variants (:data:`VARIANTS`: the gains
-    of the attitude loop and the thrust floors of a turn-over) are each
+    of the attitude loop, the thrust floors of a turn-over, and whether it
+    first turns the thrust away from a face it points at) are each
     flown from the current state by :func:`backup_rollout` (the filter's
     vehicle model, its rotors and lag, ``horizon_s`` ahead); the one whose
     predicted flight leaves the box least is used, the current one kept
@@ -477,8 +542,9 @@ class PredictiveBackup:
     the box's reference, not a polygon's or an obstacle's.
     """
 
-    #: (turn_gain_rps, authority_floor, inverted_floor, authority_margin) of
-    #: the variants, all with the default law's attitude gain near level:
+    #: (turn_gain_rps, authority_floor, inverted_floor, authority_margin,
+    #: escape_gain) of the variants, all with the default law's attitude
+    #: gain near level:
     #: the default law first; then turn-overs at 35 or 25 rad/s per rad
     #: beyond 30 deg that plan their stop on 0.8 of the angular
     #: acceleration the rotors make, with the thrust floor at 0.5, 0.25 or
@@ -488,17 +554,19 @@ class PredictiveBackup:
     #: ``bench/recovery_variants.py`` (a greedy choice among 160 laws by the
     #: excursion predicted from the starts that left the box in the
     #: campaigns of seeds 1 and 7, among the laws that pass
-    #: test/test_recovery_stability.py's checks)
-    VARIANTS = ((7.5, 0.5, 1.0, 0.5), (35.0, 0.5, 0.25, 0.8), (35.0, 0.25, 0.1, 0.8),
-                (25.0, 0.05, 0.25, 0.8))
+    #: test/test_recovery_stability.py's checks); then the same four with
+    #: the escape (gain 3, range 1 m: the thrust turned away first from a
+    #: wall or the floor it points at, :func:`_escape`), from the starts
+    #: the four alone lost on seeds 1, 13 and 29 (docs/falsification.md)
+    VARIANTS = ((7.5, 0.5, 1.0, 0.5, 0.0), (35.0, 0.5, 0.25, 0.8, 0.0),
+                (35.0, 0.25, 0.1, 0.8, 0.0), (25.0, 0.05, 0.25, 0.8, 0.0),
+                (7.5, 0.5, 1.0, 0.5, 3.0), (35.0, 0.5, 0.25, 0.8, 3.0),
+                (35.0, 0.25, 0.1, 0.8, 3.0), (25.0, 0.05, 0.25, 0.8, 3.0))
 
     def __init__(self, vehicle, box, control_period_s=0.005, horizon_s=1.5,
                  physics_dt_s=0.001, every_steps=10, hysteresis_m=1e-3):
         """Build the variants for ``vehicle`` in ``box`` (the filter's)."""
-        self.variants = [BackupController(vehicle, box, turn_gain_rps=turn,
-                                          authority_floor=f, inverted_floor=i,
-                                          authority_margin=eta)
-                         for turn, f, i, eta in self.VARIANTS]
+        self.variants = [self.law(vehicle, box, v) for v in self.VARIANTS]
         self.vehicle = vehicle
         self.rotors = RotorInputSet(vehicle)
         n_sub = max(1, int(round(control_period_s / physics_dt_s)))
@@ -523,6 +591,14 @@ class PredictiveBackup:
         self.choices = 0
         self._force = np.zeros(3)
         self._first = np.zeros(4)
+
+    @staticmethod
+    def law(vehicle, box, variant):
+        """Return the :class:`BackupController` of one entry of :data:`VARIANTS`."""
+        turn, floor, inverted, eta, escape = variant
+        return BackupController(vehicle, box, turn_gain_rps=turn, authority_floor=floor,
+                                inverted_floor=inverted, authority_margin=eta,
+                                escape_gain=escape)
 
     def restart(self):
         """Choose again, from the default law, on the next call (a recovery begins)."""
