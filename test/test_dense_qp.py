@@ -160,11 +160,16 @@ def test_a_hint_that_ends_infeasible_is_solved_again_without_it():
                   rotor_thrust_max_n=11.0)
     cfg = FilterConfig(box=BOX, vehicle=veh, solver='dense')
     filt = SafetyFilter(cfg)
-    for x, u0 in HINT_SEQUENCE:
+    for i, (x, u0) in enumerate(HINT_SEQUENCE):
+        if i == len(HINT_SEQUENCE) - 1:
+            # the state a fresh filter needs to fly the same recovery: the
+            # recovery under way and the backup variant chosen for it
+            pb = filt._predictive
+            before = (filt._recovering, pb.choice, pb._since)
         res = filt.step(np.array(x), np.array(u0))
         assert res.status is not FilterStatus.FALLBACK, res.solver_message
     fresh = SafetyFilter(cfg)
-    fresh._recovering = filt._recovering
+    fresh._recovering, fresh._predictive.choice, fresh._predictive._since = before
     ref = fresh.step(np.array(HINT_SEQUENCE[-1][0]), np.array(HINT_SEQUENCE[-1][1]))
     assert res.status is ref.status
     assert np.abs(res.command - ref.command).max() <= 1e-9 * (1.0 + np.abs(ref.command).max())
