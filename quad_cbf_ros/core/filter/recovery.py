@@ -129,7 +129,7 @@ class BackupController:
         motor lag (an outer gain near the rate loop's, 18 rad/s, circles
         about the hover with a 30 ms lag). ``escape_gain`` (0: off) and
         ``escape_range_m``: turn the thrust away from the faces it points
-        at first (see :func:`backup_law`).
+        at first (see :func:`_escape`).
         """
         if not (escape_gain >= 0.0 and escape_range_m > 0.0):
             raise ValueError('escape_gain must be >= 0 and escape_range_m > 0, got '
