@@ -294,6 +294,21 @@ def torque_authority(bp, f_t, tx, ty):
     return s
 
 
+def _face_push(b, d_lo, d_hi, rng, with_hi):
+    """
+    Return one axis of the escape's push (see :func:`_escape`).
+
+    ``b`` the axis's part of z_B, ``d_lo`` and ``d_hi`` the distances (m)
+    to its lower and upper faces, ``rng`` the escape's range (m);
+    ``with_hi`` False leaves the upper face out (the ceiling).
+    """
+    if b < 0.0 and d_lo < rng:
+        return 0.0 + b * (1.0 - d_lo / rng)
+    if with_hi and b > 0.0 and d_hi < rng:
+        return 0.0 + b * (1.0 - d_hi / rng)
+    return 0.0
+
+
 def _escape(px, py, pz, bx, by, bz, dx, dy, dz, bp):
     """
     Return the backup's target direction (unit, world) bent away from faces.
@@ -310,23 +325,16 @@ def _escape(px, py, pz, bx, by, bz, dx, dy, dz, bp):
     wall.
     """
     rng = bp[B_ESCAPE_RANGE]
-    pos = (px, py, pz)
-    zb = (bx, by, bz)
-    p = [0.0, 0.0, 0.0]
-    for i in range(3):
-        d_lo = pos[i] - bp[B_FACE_LO + i]
-        d_hi = bp[B_FACE_HI + i] - pos[i]
-        if zb[i] < 0.0 and d_lo < rng:
-            p[i] += zb[i] * (1.0 - d_lo / rng)
-        if i < 2 and zb[i] > 0.0 and d_hi < rng:
-            p[i] += zb[i] * (1.0 - d_hi / rng)
-    pn = math.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2])
+    p0 = _face_push(bx, px - bp[B_FACE_LO], bp[B_FACE_HI] - px, rng, True)
+    p1 = _face_push(by, py - bp[B_FACE_LO + 1], bp[B_FACE_HI + 1] - py, rng, True)
+    p2 = _face_push(bz, pz - bp[B_FACE_LO + 2], bp[B_FACE_HI + 2] - pz, rng, False)
+    pn = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
     if pn < 1e-9:
         return dx, dy, dz
-    along = -(p[0] * bx + p[1] * by + p[2] * bz)
-    tx = -p[0] - along * bx
-    ty = -p[1] - along * by
-    tz = -p[2] - along * bz
+    along = -(p0 * bx + p1 * by + p2 * bz)
+    tx = -p0 - along * bx
+    ty = -p1 - along * by
+    tz = -p2 - along * bz
     tn = math.sqrt(tx * tx + ty * ty + tz * tz)
     if tn < 1e-9:
         return dx, dy, dz
@@ -514,7 +522,7 @@ def backup_rollout(x0, f0, force, has_force, bp, rp, mp, powers, lagged,
 
 
 #: the kernels of this module, compiled with the filter's step
-KERNELS = ('torque_authority', '_escape', 'backup_law', 'backup_rollout')
+KERNELS = ('torque_authority', '_face_push', '_escape', 'backup_law', 'backup_rollout')
 
 
 def _kernels():
@@ -647,7 +655,7 @@ class PredictiveBackup:
             if pred[cur] > self.hysteresis_m:
                 # another variant may leave by hysteresis_m less: fly them
                 # (a prediction is >= 0, so none can when the current one
-                # stays within it: the usual case, one rollout not four)
+                # stays within it: the usual case, one rollout, not all)
                 others = [i for i in range(len(pred)) if i != cur]
                 for i, p in zip(others, self.predict(x, last_command, force_n, rotors,
                                                      variants=others)):
