@@ -407,6 +407,31 @@ def test_nan_and_malformed_inputs_are_rejected_never_published(ctx):
         h.close()
 
 
+def test_a_command_ahead_of_its_odometry_waits_for_it_even_the_first(ctx):
+    """A command whose odometry is still on the way is answered with that odometry.
+
+    Also the first command of a run, before any odometry at all (a lockstep
+    controller can hear tick 0 before the filter does): it must not become
+    a stale-state fallback while its state is in flight.
+    """
+    h = Harness(ctx, overrides=(Parameter('odom_match_timeout_s', value=5.0),))
+    try:
+        u = [HOVER, 0.01, 0.0, 0.0]
+        for t_ns in (1_000_000, 2_000_000):     # the first, then a later one
+            n = len(h.safe)
+            h.cmd_pub.publish(h.command(u, t_ns))
+            h.spin(0.3)
+            assert len(h.safe) == n, 'answered before its odometry came'
+            h.odom_pub.publish(h.odom(State(position_m=(0, 0, 4)), t_ns))
+            h.spin_until(lambda: len(h.safe) > n)
+            assert np.array_equal(as_u(h.safe[-1]), u)
+        assert h.filter.counts['stale'] == 0
+        assert h.filter.counts['unmatched'] == 0
+        assert h.filter.counts['pass_through'] == 2
+    finally:
+        h.close()
+
+
 def test_no_odometry_gives_the_hover_fallback_and_it_recovers(ctx):
     h = Harness(ctx)
     try:

@@ -1131,9 +1131,11 @@ def make_node(**node_kwargs):
                 self._process(*self._pending[:3])
                 self._pending = None
             newest = self._odom_buf[-1][0] if self._odom_buf else None
-            if (newest is not None and newest < stamp
+            if ((newest is None or newest < stamp)
                     and self._settings['odom_match_timeout_s'] > 0.0):
-                # its state is on the way
+                # its state is on the way (also the very first one: a
+                # controller that heard tick 0 before this node did must
+                # not turn it into a stale-state fallback)
                 self._pending = (header, u0, stamp, time.monotonic())
                 return
             self._process(header, u0, stamp)
