@@ -82,8 +82,8 @@
     exact_rescue: true
     # Iteration limit of the QP solver (> 0).
     max_iterations: 500
-    # Body-rate barrier |omega_x|, |omega_y| <= this, rad/s; 0 disables (docs/barrel_roll.md).
-    rate_limit_rps: 0.0
+    # Body-rate barrier |omega_x|, |omega_y| <= this, rad/s; 0 disables; -1: the input model's default (10 with rotors, off with box; docs/filter.md).
+    rate_limit_rps: -1.0
     # alpha of the body-rate barrier, 1/s (> 0).
     rate_gain: 10.0
     # Flip gate: brake the tilt before this unless a backup flip (one the rotors can fly) is covered, deg; 0 disables.

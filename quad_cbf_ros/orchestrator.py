@@ -202,7 +202,9 @@ def node_parameters(scenario):
         'solver': cfg.solver,
         'exact_rescue': cfg.exact_rescue,
         'max_iterations': cfg.max_iterations,
-        'rate_limit_rps': cfg.rate_limit_rps or 0.0,
+        # -1: 'auto', the node resolves it as the core does
+        'rate_limit_rps': (-1.0 if cfg.rate_limit_rps == 'auto'
+                           else cfg.rate_limit_rps or 0.0),
         'rate_gain': cfg.rate_gain,
         'flip_guard_tilt_deg': cfg.flip_guard_tilt_deg or 0.0,
         'flip_exit_tilt_deg': cfg.flip_exit_tilt_deg,

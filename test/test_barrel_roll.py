@@ -154,7 +154,8 @@ def test_every_guaranteed_step_meets_every_enforced_row(roll_run):
 
 def test_paper_settings_are_unchanged_by_the_new_fields():
     paper = load_scenario('barrel_roll_paper').filter_config
-    assert paper.rate_limit_rps is None and paper.flip_guard_tilt_deg is None
+    # 'auto' on the paper's input box: no rate barrier
+    assert paper.rate_limit() is None and paper.flip_guard_tilt_deg is None
     filt = SafetyFilter(paper)
     assert filt._rate is None and filt._gate is None
     assert filt._a_qp.shape == (14, 6)     # the same QP as before

@@ -221,6 +221,7 @@ BAD_PARAMETERS = [
     ('vehicle.radius_m', -0.1, 'vehicle.radius_m: expected a value >= 0'),
     ('vehicle.radius_m', 5.0, 'vehicle.radius_m: a radius plus margin'),
     ('gatekeeper', 'yes', 'gatekeeper'),
+    ('rate_limit_rps', -2.0, "rate_limit_rps: expected -1 (the input model's default)"),
 ]
 
 
@@ -251,6 +252,22 @@ def test_a_gatekeeper_without_what_it_needs_refuses_start(ctx, others, needle):
         cbf_filter_node.make_node(context=ctx, parameter_overrides=fenced(
             Parameter('gatekeeper', value=True), *others))
     assert f'parameter {needle}' in str(err.value)
+
+
+@pytest.mark.parametrize('overrides, omega_max', [
+    ([], 10.0),                                                  # -1: rotors
+    ([Parameter('limits.input_model', value='box')], None),      # -1: box
+    ([Parameter('rate_limit_rps', value=0.0)], None),
+    ([Parameter('rate_limit_rps', value=12.5),
+      Parameter('limits.input_model', value='box')], 12.5),
+])
+def test_the_rate_barrier_parameter_follows_the_input_model(ctx, overrides, omega_max):
+    node = cbf_filter_node.make_node(context=ctx, parameter_overrides=fenced(*overrides))
+    try:
+        rate = node._filter._rate
+        assert (rate.omega_max if rate is not None else None) == omega_max
+    finally:
+        node.destroy_node()
 
 
 @pytest.mark.parametrize('name, value, needle', BAD_PARAMETERS)

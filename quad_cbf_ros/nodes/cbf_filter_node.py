@@ -152,8 +152,9 @@ PARAMETERS = {
     'solver': (_F.solver, "QP solver: 'dense' (default, exact active set), 'osqp' or 'daqp'."),
     'exact_rescue': (_F.exact_rescue, 'With osqp: hand a QP OSQP stops short on to DAQP.'),
     'max_iterations': (_F.max_iterations, 'Iteration limit of the QP solver (> 0).'),
-    'rate_limit_rps': (0.0, 'Body-rate barrier |omega_x|, |omega_y| <= this, rad/s; '
-                            '0 disables (docs/barrel_roll.md).'),
+    'rate_limit_rps': (-1.0, 'Body-rate barrier |omega_x|, |omega_y| <= this, rad/s; '
+                             "0 disables; -1: the input model's default (10 with "
+                             'rotors, off with box; docs/filter.md).'),
     'rate_gain': (_F.rate_gain, 'alpha of the body-rate barrier, 1/s (> 0).'),
     'flip_guard_tilt_deg': (0.0, 'Flip gate: brake the tilt before this unless a '
                                  'backup flip (one the rotors can fly) is covered, '
@@ -279,6 +280,17 @@ def diagnostic_level(window, enabled):
     if w['commands'] == 0:
         return 1, 'no commands in the last period'
     return 0, 'filtering'
+
+
+def _rate_limit(name, value):
+    """Return 'auto' for -1, None for 0 (off), else the positive float."""
+    out = as_float(name, value)
+    if out == -1.0:
+        return 'auto'
+    if out < 0.0:
+        raise ParameterError(f"parameter {name}: expected -1 (the input model's "
+                             f'default), 0 (off) or a value > 0 (rad/s), got {out!r}')
+    return None if out == 0.0 else out
 
 
 def _zero_off(name, value):
@@ -409,7 +421,7 @@ def settings_from_parameters(values):
             solver=as_str('solver', v['solver']),
             exact_rescue=as_bool('exact_rescue', v['exact_rescue']),
             max_iterations=as_int('max_iterations', v['max_iterations']),
-            rate_limit_rps=_zero_off('rate_limit_rps', v['rate_limit_rps']),
+            rate_limit_rps=_rate_limit('rate_limit_rps', v['rate_limit_rps']),
             rate_gain=as_float('rate_gain', v['rate_gain']),
             flip_guard_tilt_deg=_zero_off('flip_guard_tilt_deg', v['flip_guard_tilt_deg']),
             flip_exit_tilt_deg=as_float('flip_exit_tilt_deg', v['flip_exit_tilt_deg']),

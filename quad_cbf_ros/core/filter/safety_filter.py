@@ -158,11 +158,14 @@ ground_z_m - touchdown_speed_mps / p_1`` (z gains), so that
 ``v_1 = z' + p_1 (z - z_g) >= 0`` holds the descent at the ground to
 ``touchdown_speed_mps``.
 
-Recoverability barriers (optional, off by default)
---------------------------------------------------
+Recoverability barriers
+-----------------------
 Two more barriers keep an aggressive nominal (the barrel roll) from
 driving the vehicle into states where no command meets the box rows
-(see :mod:`quad_cbf_ros.core.filter.extra_barriers` and docs/barrel_roll.md):
+(see :mod:`quad_cbf_ros.core.filter.extra_barriers` and docs/barrel_roll.md).
+The rate barrier is on by default with the rotor input model (10 rad/s,
+``rate_limit_rps='auto'``), off with the input box; the gate is off by
+default:
 
 * ``rate_limit_rps``: ``h_i = omega_max^2 - omega_i^2`` (body x, y). Its
   condition is a bound on tau_i alone, enforced by tightening the torque
@@ -180,8 +183,9 @@ Both are verified on their true form after the solve, like the box rows:
 a step is active (guarantee True) only if every enforced row of all three
 kinds holds to row_tolerance; if the box rows hold but a rate or gate row
 cannot, the step is relaxed with ``slack_m = 0`` and the violation (N m of
-torque) in ``max_residual``. With both options off (the default) the QP,
-its rows and the step are exactly as above.
+torque) in ``max_residual``. With both options off (``rate_limit_rps``
+None, or 'auto' on the input box) the QP, its rows and the step are
+exactly as above.
 """
 
 from dataclasses import dataclass, field, fields
@@ -217,6 +221,9 @@ SOLVERS = ('dense', 'osqp', 'daqp')
 RECOVERIES = ('backup', 'least_violation')
 #: a nominal passes through unchanged only with its rotors in range to this, N
 PASS_THROUGH_ROTOR_N = 1e-9
+#: FilterConfig.rate_limit_rps 'auto' (the default): this with
+#: input_model='rotors', off (None) with 'box'; see FilterConfig.rate_limit
+AUTO_RATE_LIMIT_RPS = {'rotors': 10.0, 'box': None}
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 _ZERO6 = np.zeros(6)
@@ -288,9 +295,16 @@ class FilterConfig:
         ``solver='dense'``: when the dense solver fails (reports an
         always-feasible QP infeasible, rounding on nearly dependent rows),
         the same with DAQP. ``FilterResult.rescued`` says so.
-    rate_limit_rps : float > 0 or None
+    rate_limit_rps : float > 0, None or 'auto'
         omega_max of the body-rate barrier ``h_i = omega_max^2 - omega_i^2``
-        (i = x, y); None (default) leaves it out. See :mod:`.extra_barriers`.
+        (i = x, y); None leaves it out. 'auto' (default): 10 rad/s with
+        ``input_model='rotors'``, none with 'box'
+        (:data:`AUTO_RATE_LIMIT_RPS`, resolved by :meth:`rate_limit`, so a
+        ``dataclasses.replace`` of the input model follows it). Measured
+        (docs/falsification.md): on rotors it keeps a tumbling vehicle
+        from spinning its yaw up beyond what the yaw torque can brake; on
+        the ideal wrench the same barrier makes a campaign's worst trial
+        far worse. See :mod:`.extra_barriers`.
     rate_gain : float > 0
         alpha of that barrier's condition ``dh_i/dt + alpha h_i >= 0``
         (1/s).
@@ -387,7 +401,7 @@ class FilterConfig:
     buffer_m: float = 1.0e-3
     max_iterations: int = 500
     exact_rescue: bool = True
-    rate_limit_rps: object = None
+    rate_limit_rps: object = 'auto'
     rate_gain: float = 10.0
     flip_guard_tilt_deg: object = None
     flip_exit_tilt_deg: float = 90.0
@@ -438,11 +452,14 @@ class FilterConfig:
         if not isinstance(self.exact_rescue, bool):
             raise ValueError('exact_rescue: expected true or false, got '
                              f'{self.exact_rescue!r}')
-        if self.rate_limit_rps is not None:
+        if self.rate_limit_rps is not None and self.rate_limit_rps != 'auto':
+            if isinstance(self.rate_limit_rps, str):
+                raise ValueError('rate_limit_rps: expected a value > 0 (rad/s), '
+                                 f"null or 'auto', got {self.rate_limit_rps!r}")
             val = _scalar('rate_limit_rps', self.rate_limit_rps)
             if val <= 0.0:
                 raise ValueError('rate_limit_rps: expected a value > 0 '
-                                 f'(rad/s) or null, got {val!r}')
+                                 f"(rad/s), null or 'auto', got {val!r}")
             object.__setattr__(self, 'rate_limit_rps', val)
         _set_scalar(self, 'rate_gain', 0.0)
         self._validate_flip_gate()
@@ -506,14 +523,15 @@ class FilterConfig:
             raise ValueError('flip_guard_tilt_deg: the flip gate works on the '
                              'box fence alone; expected null with a polygon '
                              'geofence, obstacles or neighbors')
-        if self.flip_guard_tilt_deg is None or self.rate_limit_rps is None:
+        rate = self.rate_limit()
+        if self.flip_guard_tilt_deg is None or rate is None:
             return
-        if self.flip_commit_rate_rps >= self.rate_limit_rps:
+        if self.flip_commit_rate_rps >= rate:
             raise ValueError(
                 'flip_commit_rate_rps: expected a rate below rate_limit_rps '
-                f'({self.rate_limit_rps!r}), got {self.flip_commit_rate_rps!r}')
+                f'({rate!r}), got {self.flip_commit_rate_rps!r}')
         # leaving a flip at the exit tilt, the brake must still be satisfied
-        stop = ((self.rate_limit_rps + FlipGate.RATE_MARGIN) ** 2
+        stop = ((rate + FlipGate.RATE_MARGIN) ** 2
                 / (2.0 * self.flip_brake_decel_rps2))
         room = math.radians(self.flip_guard_tilt_deg + self.flip_exit_tilt_deg)
         if stop >= room:
@@ -522,6 +540,16 @@ class FilterConfig:
                 f'{math.degrees(stop):.0f} deg, expected less than '
                 'flip_guard_tilt_deg + flip_exit_tilt_deg = '
                 f'{math.degrees(room):.0f} deg')
+
+    def rate_limit(self):
+        """Return the body-rate barrier's omega_max in force (rad/s), or None.
+
+        ``rate_limit_rps`` itself, or with 'auto' the input model's
+        (:data:`AUTO_RATE_LIMIT_RPS`).
+        """
+        if self.rate_limit_rps == 'auto':
+            return AUTO_RATE_LIMIT_RPS[self.input_model]
+        return self.rate_limit_rps
 
     def effective_box(self):
         """
@@ -776,8 +804,8 @@ class SafetyFilter:
         #: tightens the torque box (BodyRateBarrier.torque_box)
         self._tbox = self._limits
         self._rate = None
-        if cfg.rate_limit_rps is not None:
-            self._rate = BodyRateBarrier(cfg.rate_limit_rps, cfg.rate_gain,
+        if cfg.rate_limit() is not None:
+            self._rate = BodyRateBarrier(cfg.rate_limit(), cfg.rate_gain,
                                          veh)
         self._gate = None
         #: the gate's row of this step (see _set_gate_row)
