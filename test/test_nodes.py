@@ -425,7 +425,8 @@ def test_nan_and_malformed_inputs_are_rejected_never_published(ctx):
 
 
 def test_a_command_ahead_of_its_odometry_waits_for_it_even_the_first(ctx):
-    """A command whose odometry is still on the way is answered with that odometry.
+    """
+    A command whose odometry is still on the way is answered with that odometry.
 
     Also the first command of a run, before any odometry at all (a lockstep
     controller can hear tick 0 before the filter does): it must not become

@@ -63,3 +63,27 @@ def test_the_default_barrier_keeps_the_tumbling_start_inside():
     # the barrier does not stop the tumble itself (the rows hold while the
     # vehicle turns over), it caps how fast it turns
     assert kept['max_tilt_deg'] > 90.0
+
+
+def test_the_lp_check_asks_the_rows_the_filter_enforced(monkeypatch):
+    """
+    A step that meets the box rows but not the rate row is no feasible step lost.
+
+    Campaign trial 5507348272982179 (3 s) passes 10 rad/s at 0.085 s: the
+    QP meets every box row (slack 0) with a torque beyond the barrier's
+    bound, and the step is relaxed. Asked with the barrier's bounds as the
+    filter enforces them, the LP finds no command meeting every row there;
+    asked over the whole torque box (the check before the barrier was a
+    default) it reports that step as relaxed although feasible.
+    """
+    seed = 5507348272982179
+    rec = trial.run_trial(seed, duration_s=3.0, limit=False, trace=True)
+    assert rec['lost_but_feasible_t_s'] == []
+    helper_only = [row[0] for row in rec['trace']
+                   if row[0] == row[1] and row[3] == 'relaxed' and row[4] == 0.0]
+    assert helper_only == [pytest.approx(0.085)]
+    plain = trial.safe_set_margin
+    monkeypatch.setattr(trial, 'safe_set_margin',
+                        lambda *args: plain(*args[:5]))
+    rec = trial.run_trial(seed, duration_s=3.0, limit=False)
+    assert rec['lost_but_feasible_t_s'] == [pytest.approx(0.085)]

@@ -5,6 +5,9 @@ The safe-set LP: can some admissible command meet every row at a state.
 asks it at the steps the filter flew without its guarantee.
 """
 
+import dataclasses
+import math
+
 import numpy as np
 from quad_cbf_ros.core.filter.feasibility import row_margin
 from scipy.optimize import linprog
@@ -51,7 +54,7 @@ def lp_margin(x, model, vehicle):
     return -float(res.fun)
 
 
-def safe_set_margin(x, model, vehicle, vehicle_model, result=None):
+def safe_set_margin(x, model, vehicle, vehicle_model, result=None, rate=None):
     """
     Return the LP margin (m) of the rows at x for the trial's input set.
 
@@ -59,8 +62,19 @@ def safe_set_margin(x, model, vehicle, vehicle_model, result=None):
     :func:`quad_cbf_ros.core.filter.feasibility.row_margin` over the rotor set
     (checked only where the box LP, a superset, leaves a margin). With a
     filter ``result`` the rows are those it enforced: shifted by its
-    disturbance estimate, tightened by the estimate's bound.
+    disturbance estimate, tightened by the estimate's bound. With ``rate``
+    (the filter's :class:`~quad_cbf_ros.core.filter.extra_barriers.BodyRateBarrier`)
+    the torque box is the step's, tightened by the barrier's bounds as the
+    filter tightens it; where they leave no torque in the box, no command
+    meets the barrier's row and the margin is -inf. (The flip gate's row
+    is not part of the check.)
     """
+    if rate is not None:
+        lo, hi = vehicle.u_min, vehicle.u_max
+        (t_lo, t_hi), b = rate.torque_box(x, (lo, hi))
+        if any(b[2 * i - 2] > hi[i] or b[2 * i - 1] < lo[i] for i in (1, 2)):
+            return -math.inf
+        vehicle = dataclasses.replace(vehicle, u_min=t_lo, u_max=t_hi)
     if vehicle_model == 'ideal':
         return lp_margin(x, model, vehicle)
     force = bound = None

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 from quad_cbf_ros.core.filter.barriers import BarrierModel
+from quad_cbf_ros.core.filter.extra_barriers import BodyRateBarrier
 from quad_cbf_ros.core.filter.safety_filter import FilterConfig, FilterStatus, SafetyFilter
 from quad_cbf_ros.core.model.actuator import make_actuator
 from quad_cbf_ros.core.model.dynamics import rk4_step_fast
@@ -172,6 +173,9 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
         input_model='box' if ideal else 'rotors', **where,
         **dict(filter_options)))
     meter = SetMeter(tr['safe_set']) if fence else None
+    # the LP check asks the rows the filter enforced: with its rate barrier
+    rate = (BodyRateBarrier(filt.config.rate_limit(), filt.config.rate_gain, vehicle)
+            if filt.config.rate_limit() is not None else None)
     max_fence = max_pen = 0.0
     late_relaxed = 0
     nominal = tr['nominal']
@@ -222,7 +226,7 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
         if not res.guarantee and lp_checks < MAX_LP_CHECKS and not fence:
             # was some admissible command able to meet every row here?
             lp_checks += 1
-            m = safe_set_margin(x, model, vehicle, vehicle_model, res)
+            m = safe_set_margin(x, model, vehicle, vehicle_model, res, rate)
             if first_lost_margin is None:
                 first_lost_margin = m
             if m > FEASIBLE_MARGIN_M:

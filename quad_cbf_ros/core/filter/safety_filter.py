@@ -542,7 +542,8 @@ class FilterConfig:
                 f'{math.degrees(room):.0f} deg')
 
     def rate_limit(self):
-        """Return the body-rate barrier's omega_max in force (rad/s), or None.
+        """
+        Return the body-rate barrier's omega_max in force (rad/s), or None.
 
         ``rate_limit_rps`` itself, or with 'auto' the input model's
         (:data:`AUTO_RATE_LIMIT_RPS`).
