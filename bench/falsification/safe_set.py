@@ -72,7 +72,7 @@ def safe_set_margin(x, model, vehicle, vehicle_model, result=None, rate=None):
     if rate is not None:
         lo, hi = vehicle.u_min, vehicle.u_max
         (t_lo, t_hi), b = rate.torque_box(x, (lo, hi))
-        if any(b[2 * i - 2] > hi[i] or b[2 * i - 1] < lo[i] for i in (1, 2)):
+        if any(rate.empty_axes(b, (lo, hi))):
             return -math.inf
         vehicle = dataclasses.replace(vehicle, u_min=t_lo, u_max=t_hi)
     if vehicle_model == 'ideal':

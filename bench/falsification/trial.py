@@ -174,8 +174,9 @@ def run_trial(seed, duration_s=None, solver='dense', trace=False, kind=None,
         **dict(filter_options)))
     meter = SetMeter(tr['safe_set']) if fence else None
     # the LP check asks the rows the filter enforced: with its rate barrier
-    rate = (BodyRateBarrier(filt.config.rate_limit(), filt.config.rate_gain, vehicle)
-            if filt.config.rate_limit() is not None else None)
+    omega_max = filt.config.rate_limit()
+    rate = (BodyRateBarrier(omega_max, filt.config.rate_gain, vehicle)
+            if omega_max is not None else None)
     max_fence = max_pen = 0.0
     late_relaxed = 0
     nominal = tr['nominal']

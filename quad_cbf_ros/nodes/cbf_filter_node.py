@@ -283,14 +283,14 @@ def diagnostic_level(window, enabled):
 
 
 def _rate_limit(name, value):
-    """Return 'auto' for -1, None for 0 (off), else the positive float."""
+    """Return 'auto' for -1, else as :func:`_zero_off`."""
     out = as_float(name, value)
     if out == -1.0:
         return 'auto'
     if out < 0.0:
         raise ParameterError(f"parameter {name}: expected -1 (the input model's "
                              f'default), 0 (off) or a value > 0 (rad/s), got {out!r}')
-    return None if out == 0.0 else out
+    return _zero_off(name, out)
 
 
 def _zero_off(name, value):

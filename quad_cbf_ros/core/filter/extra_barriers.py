@@ -107,6 +107,19 @@ class BodyRateBarrier:
                 out += [-math.inf, math.inf]
         return tuple(out)
 
+    @staticmethod
+    def empty_axes(bounds, limits):
+        """
+        Return (x, y): True where the bounds leave no torque in the box.
+
+        ``bounds`` as :meth:`torque_bounds` returns them, ``limits`` the
+        input box (lo, hi), tuples of 4. Where an axis is empty no torque
+        in the box meets the barrier's condition.
+        """
+        lo, hi = limits
+        return tuple(max(lo[i], bounds[2 * i - 2]) > min(hi[i], bounds[2 * i - 1])
+                     for i in (1, 2))
+
     def torque_box(self, x, limits):
         """
         Intersect the input box ``limits`` (lo, hi) with the bounds at x.
@@ -121,14 +134,13 @@ class BodyRateBarrier:
         bounds = self.torque_bounds(x)
         t_lo = list(lo)
         t_hi = list(hi)
-        for i in (1, 2):
+        for i, empty in zip((1, 2), self.empty_axes(bounds, limits)):
             b_lo, b_hi = bounds[2 * i - 2], bounds[2 * i - 1]
-            new_lo = max(lo[i], b_lo)
-            new_hi = min(hi[i], b_hi)
-            if new_lo > new_hi:
-                new_lo = new_hi = hi[i] if b_lo > hi[i] else lo[i]
-            t_lo[i] = new_lo
-            t_hi[i] = new_hi
+            if empty:
+                t_lo[i] = t_hi[i] = hi[i] if b_lo > hi[i] else lo[i]
+            else:
+                t_lo[i] = max(lo[i], b_lo)
+                t_hi[i] = min(hi[i], b_hi)
         return (tuple(t_lo), tuple(t_hi)), bounds
 
 
